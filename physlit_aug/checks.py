@@ -1,0 +1,113 @@
+"""Argument checks used where data enters the library.
+
+Every public entry point validates its tensors once, here, with messages that name the argument,
+the value seen and what was expected (in the spirit of kornia's ``KORNIA_CHECK_SHAPE``). Inside the
+library the data is trusted.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+UNIT_TOLERANCE = 1e-2
+
+
+def check_tensor(name: str, value: object) -> Tensor:
+    """Raise ``TypeError`` unless ``value`` is a ``torch.Tensor``; return it."""
+    if not isinstance(value, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
+    return value
+
+
+def check_floating(name: str, value: Tensor) -> None:
+    """Raise ``TypeError`` unless ``value`` has a floating-point dtype."""
+    if not value.is_floating_point():
+        raise TypeError(f"{name} must have a floating-point dtype, got {value.dtype}")
+
+
+def check_shape(name: str, value: Tensor, pattern: Sequence[int | str | None]) -> None:
+    """Check ``value.shape`` against a pattern.
+
+    Args:
+        name: argument name used in the message.
+        value: tensor to check.
+        pattern: one entry per dimension: an ``int`` requires that size, a ``str`` names a size
+            (it may be given as ``"C in (1, 3)"``-style text for the message only) and ``None``
+            accepts any size. A tuple of ints inside the pattern is not supported; use
+            :func:`check_channels` for alternatives.
+
+    Raises:
+        ValueError: when the number of dimensions or a fixed size differs.
+    """
+    expected = "(" + ", ".join("*" if p is None else str(p) for p in pattern) + ")"
+    if value.ndim != len(pattern):
+        raise ValueError(
+            f"{name} must have shape {expected} ({len(pattern)} dims), got {tuple(value.shape)}"
+        )
+    for size, want in zip(value.shape, pattern, strict=True):
+        if isinstance(want, int) and size != want:
+            raise ValueError(f"{name} must have shape {expected}, got {tuple(value.shape)}")
+
+
+def check_channels(name: str, value: Tensor, allowed: Sequence[int], dim: int = 1) -> None:
+    """Raise ``ValueError`` unless ``value.shape[dim]`` is one of ``allowed``."""
+    if value.shape[dim] not in allowed:
+        raise ValueError(
+            f"{name} must have {' or '.join(map(str, allowed))} channels in dim {dim}, "
+            f"got shape {tuple(value.shape)}"
+        )
+
+
+def check_finite(name: str, value: Tensor) -> None:
+    """Raise ``ValueError`` if ``value`` holds NaN or Inf."""
+    if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+        n_bad = int((~torch.isfinite(value)).sum())
+        raise ValueError(f"{name} contains {n_bad} NaN/Inf values")
+
+
+def check_range(name: str, value: Tensor, low: float | None, high: float | None) -> None:
+    """Raise ``ValueError`` unless every element lies in ``[low, high]``."""
+    if value.numel() == 0:
+        return
+    if low is not None and float(value.min()) < low:
+        raise ValueError(f"{name} must be >= {low}, got min {float(value.min()):.6g}")
+    if high is not None and float(value.max()) > high:
+        raise ValueError(f"{name} must be <= {high}, got max {float(value.max()):.6g}")
+
+
+def check_unit_vectors(name: str, value: Tensor, dim: int, mask: Tensor | None = None) -> None:
+    """Raise ``ValueError`` unless vectors along ``dim`` have unit length (within 1e-2).
+
+    Args:
+        name: argument name used in the message.
+        value: tensor of vectors.
+        dim: the dimension holding the 3 components.
+        mask: optional boolean tensor broadcastable to the norm; only masked entries are checked.
+    """
+    norm = value.norm(dim=dim)
+    bad = (norm - 1.0).abs() > UNIT_TOLERANCE
+    if mask is not None:
+        bad = bad & mask
+    if bool(bad.any()):
+        worst = float((norm - 1.0).abs().max())
+        raise ValueError(
+            f"{name} must be unit vectors along dim {dim}; {int(bad.sum())} entries deviate "
+            f"(max | |v| - 1 | = {worst:.3g})"
+        )
+
+
+def check_batch(name: str, value: Tensor, batch: int) -> None:
+    """Raise ``ValueError`` unless ``value.shape[0]`` equals ``batch``."""
+    if value.shape[0] != batch:
+        raise ValueError(f"{name} has batch size {value.shape[0]}, expected {batch}")
+
+
+def check_spatial(name: str, value: Tensor, height: int, width: int) -> None:
+    """Raise ``ValueError`` unless the last two dims are ``(height, width)``."""
+    if tuple(value.shape[-2:]) != (height, width):
+        raise ValueError(
+            f"{name} has spatial size {tuple(value.shape[-2:])}, expected {(height, width)}"
+        )

@@ -1,0 +1,181 @@
+"""Public image-level entry points: ``render``, ``relight`` and ``fit_lighting``.
+
+They validate at the door (shape, dtype, range, NaN, batch agreement), accept a single image
+``(3,H,W)`` or a batch ``(B,3,H,W)``, float in [0, 1] or uint8, and return the same layout and
+dtype. The maths lives in :mod:`physlit_aug.physics`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import torch
+from torch import Tensor
+
+from physlit_aug import checks
+from physlit_aug.physics import shading
+from physlit_aug.physics.color import srgb_to_linear
+from physlit_aug.physics.lights import DirectionalLights, Lighting, PointLights
+from physlit_aug.physics.scene import SceneEstimate
+from physlit_aug.physics.sh import sh_fit
+
+ALBEDO_FIT_FLOOR = 0.03
+
+
+def image_to_batch(name: str, image: object) -> tuple[Tensor, bool, torch.dtype]:
+    """Validate an sRGB image tensor; return it as float ``(B,3,H,W)``, whether it was unbatched,
+    and its original dtype.
+    """
+    image = checks.check_tensor(name, image)
+    if image.ndim not in (3, 4):
+        raise ValueError(f"{name} must have shape (3,H,W) or (B,3,H,W), got {tuple(image.shape)}")
+    unbatched = image.ndim == 3
+    batch = image[None] if unbatched else image
+    if batch.shape[1] != 3:
+        raise ValueError(
+            f"{name} must have 3 channels in dim {0 if unbatched else 1} (channel-first RGB), "
+            f"got shape {tuple(image.shape)}"
+        )
+    dtype = image.dtype
+    if dtype == torch.uint8:
+        return batch.float() / 255.0, unbatched, dtype
+    if not image.is_floating_point():
+        raise TypeError(f"{name} must be uint8 or floating point, got {dtype}")
+    checks.check_finite(name, batch)
+    checks.check_range(name, batch, 0.0, 1.0)
+    return batch, unbatched, dtype
+
+
+def batch_to_image(batch: Tensor, unbatched: bool, dtype: torch.dtype) -> Tensor:
+    """Inverse of :func:`image_to_batch`."""
+    if dtype == torch.uint8:
+        batch = (batch.clamp(0.0, 1.0) * 255.0).round().to(torch.uint8)
+    else:
+        batch = batch.to(dtype)
+    return batch[0] if unbatched else batch
+
+
+def match_lighting(lighting: object, batch: int, device: torch.device,
+                   dtype: torch.dtype) -> Lighting:
+    """Check ``lighting`` and expand a batch-1 lighting to ``batch`` (explicitly, not silently)."""
+    if not isinstance(lighting, Lighting):
+        raise TypeError(f"lighting must be a physlit_aug.Lighting, got {type(lighting).__name__}")
+    lighting = lighting.to(device=device, dtype=dtype)
+    if lighting.batch_size == batch:
+        return lighting
+    if lighting.batch_size != 1:
+        raise ValueError(
+            f"lighting has batch size {lighting.batch_size}; expected {batch} or 1 (shared)"
+        )
+    points = lighting.point_lights
+    suns = lighting.directional_lights
+    return Lighting(
+        sh=lighting.sh.expand(batch, -1, -1),
+        point_lights=None if points is None else PointLights(
+            points.position.expand(batch, -1, -1), points.intensity.expand(batch, -1, -1)),
+        directional_lights=None if suns is None else DirectionalLights(
+            suns.direction.expand(batch, -1, -1), suns.irradiance.expand(batch, -1, -1)),
+    )
+
+
+def match_scene(scene: object, batch: int, height: int, width: int, device: torch.device,
+                dtype: torch.dtype) -> SceneEstimate:
+    if not isinstance(scene, SceneEstimate):
+        raise TypeError(f"scene must be a physlit_aug.SceneEstimate, got {type(scene).__name__}")
+    if scene.batch_size != batch:
+        raise ValueError(f"scene has batch size {scene.batch_size}, image has {batch}")
+    if scene.size != (height, width):
+        raise ValueError(f"scene has size {scene.size}, image has {(height, width)}")
+    if scene.device != device or scene.depth.dtype != dtype:
+        scene = scene.to(device=device, dtype=dtype)
+    return scene
+
+
+def _check_visibility(visibility: Tensor | None, lighting: Lighting, batch: int, height: int,
+                      width: int) -> None:
+    if visibility is None:
+        return
+    checks.check_tensor("visibility", visibility)
+    lights = lighting.num_point_lights + lighting.num_directional_lights
+    checks.check_shape("visibility", visibility, (batch, lights, height, width))
+    checks.check_finite("visibility", visibility)
+    checks.check_range("visibility", visibility, 0.0, 1.0)
+
+
+def render(scene: SceneEstimate, lighting: Lighting, visibility: Tensor | None = None) -> Tensor:
+    """Linear radiance ``(B,3,H,W)`` of ``scene`` under ``lighting`` (see
+    :func:`physlit_aug.physics.shading.render`).
+
+    Example:
+        >>> import physlit_aug as pa
+        >>> n = torch.zeros(1, 3, 2, 2); n[:, 2] = -1
+        >>> scene = pa.SceneEstimate(depth=torch.ones(1, 1, 2, 2), normals=n,
+        ...     albedo=torch.full((1, 3, 2, 2), 0.5), shading=torch.ones(1, 1, 2, 2),
+        ...     K=torch.eye(3)[None])
+        >>> sh = torch.zeros(1, 9, 3); sh[:, 0] = 1 / 0.282095  # L(w) = 1 everywhere
+        >>> pa.render(scene, pa.Lighting(sh=sh))[0, :, 0, 0]  # albedo * E / pi = 0.5 * 1
+        tensor([0.5000, 0.5000, 0.5000])
+    """
+    if not isinstance(scene, SceneEstimate):
+        raise TypeError(f"scene must be a physlit_aug.SceneEstimate, got {type(scene).__name__}")
+    batch = scene.batch_size
+    height, width = scene.size
+    lighting = match_lighting(lighting, batch, scene.device, scene.depth.dtype)
+    _check_visibility(visibility, lighting, batch, height, width)
+    return shading.render(scene, lighting, visibility)
+
+
+def relight(image: Tensor, lighting: Lighting, scene: SceneEstimate | None = None,
+            visibility: Tensor | None = None) -> Tensor:
+    """Relight an sRGB image under ``lighting`` given its ``scene`` estimate.
+
+    Args:
+        image: ``(3,H,W)`` or ``(B,3,H,W)`` sRGB, float in [0, 1] or uint8.
+        lighting: target lighting, batch ``B`` or 1.
+        scene: the image's :class:`SceneEstimate`.
+        visibility: optional per-light visibility ``(B,N+M,H,W)`` (shadows).
+
+    Returns:
+        The relit image, same shape, dtype and device as ``image``.
+    """
+    batch, unbatched, dtype = image_to_batch("image", image)
+    if scene is None:
+        raise NotImplementedError(
+            "relight(image, lighting) without scene= needs scene estimation, which is not "
+            "available yet; pass scene=SceneEstimate(...) (e.g. from physlit_aug.scenes)"
+        )
+    work_dtype = batch.dtype
+    b, _, height, width = batch.shape
+    scene = match_scene(scene, b, height, width, batch.device, work_dtype)
+    lighting = match_lighting(lighting, b, batch.device, work_dtype)
+    _check_visibility(visibility, lighting, b, height, width)
+    out = shading.relight(batch, lighting, scene, visibility)
+    return batch_to_image(out, unbatched, dtype)
+
+
+def fit_lighting(image: Tensor, scene: SceneEstimate, ridge: float = 1e-3) -> Lighting:
+    """Least-squares SH lighting that explains ``image`` given ``scene`` (albedo and normals).
+
+    The diffuse part of the linear image divided by albedo is the observed shading ``S``; SH
+    coefficients are fitted so that ``E(n) / pi ~ S`` over pixels with albedo above
+    :data:`ALBEDO_FIT_FLOOR` (and inside ``scene.mask``).
+
+    Returns:
+        :class:`Lighting` with ``sh`` only, batch ``B``.
+    """
+    batch, _, _ = image_to_batch("image", image)
+    b, _, height, width = batch.shape
+    scene = match_scene(scene, b, height, width, batch.device, batch.dtype)
+    diffuse = srgb_to_linear(batch)
+    if scene.specular is not None:
+        diffuse = (diffuse - scene.specular).clamp_min(0.0)
+    valid = (scene.albedo > ALBEDO_FIT_FLOOR).all(dim=1, keepdim=True)
+    if scene.mask is not None:
+        valid = valid & scene.mask
+    observed = diffuse / scene.albedo.clamp_min(ALBEDO_FIT_FLOOR)
+    return Lighting(sh=sh_fit(scene.normals, observed, mask=valid, ridge=ridge))
+
+
+def with_shading(scene: SceneEstimate, shading_map: Tensor) -> SceneEstimate:
+    """A copy of ``scene`` whose ``shading`` is replaced (validated by the dataclass)."""
+    return replace(scene, shading=shading_map)
