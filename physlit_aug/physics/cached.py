@@ -17,8 +17,9 @@ work is a few single-channel passes over ``(B, H*W, lights)`` plus three small m
   ``v.h = (1 + l.v)/|l+v|``.
 * Cook-Torrance with separable Smith masking:
   ``f (n.l) E = D(n.h) G1(n.l) F(v.h) E G1(n.v)/(4 n.v)`` (Walter et al. 2007; Schlick 1994).
-  The last factor is cached; with Schlick's ``F = f0 + (1 - f0) w`` the colour sum is ``f0 (P - W) + W`` with ``P = sum_k lobe_k c_k`` and
-  ``W = sum_k lobe_k w_k c_k``, two matrix products over the lights.
+  The last factor is cached; with Schlick's ``F = f0 + (1 - f0) w`` the colour sum is
+  ``f0 (P - W) + W`` with ``P = sum_k lobe_k c_k`` and ``W = sum_k lobe_k w_k c_k``, two matrix
+  products over the lights.
 
 The result equals the reference path (tested in float64 to 1e-9).
 """

@@ -26,6 +26,8 @@ import torch
 from kornia.filters import spatial_gradient
 from torch import Tensor
 
+from physlit_aug.physics.color import luminance
+
 DEFAULT_FOV_DEG = 60.0
 """Horizontal field of view assumed when the intrinsics of an image are unknown."""
 
@@ -34,10 +36,6 @@ EPS = 1e-6
 
 DEFAULT_PERCENTILES = (2.0, 98.0)
 """Robust range of :func:`inverse_depth_to_depth`: the low and high percentiles of the input."""
-
-LUMINANCE_WEIGHTS = (0.2126, 0.7152, 0.0722)
-"""Rec. 709 / sRGB luminance weights used by :func:`sobel_normals`."""
-
 
 def intrinsics_from_fov(
     fov_deg: float | Tensor,
@@ -391,8 +389,7 @@ def sobel_normals(image: Tensor, strength: float = 1.0) -> Tensor:
         (torch.Size([1, 3, 4, 4]), -1.0)
     """
     if image.shape[1] == 3:
-        weights = torch.tensor(LUMINANCE_WEIGHTS, device=image.device, dtype=image.dtype)
-        luma = (image * weights.view(1, 3, 1, 1)).sum(dim=1, keepdim=True)
+        luma = luminance(image, dim=1)
     else:
         luma = image
     gradient = spatial_gradient(luma, mode="sobel", order=1, normalized=True)
