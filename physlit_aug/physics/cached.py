@@ -2,11 +2,13 @@
 
 The ratio form of :func:`physlit_aug.physics.shading.relight_linear` factors as
 
-    I' = Q * S' + specular',    Q = t (I - specular) / S + (1 - t) albedo,   t = S / (S + floor)
+    I' = Q * S' + R + specular',   Q = t D / S + (1 - t) albedo,   R = (1 - t)(D - albedo S)
 
-so the image, its old shading and its albedo collapse into one cached map ``Q`` (an "effective
-albedo"). Everything else is rewritten in terms of per-pixel scalars, so that the per-lighting
-work is a few single-channel passes over ``(B, H*W, lights)`` plus three small matrix products:
+with ``D = I - specular`` and ``t = S / (S + floor)``, so the image, its old shading and its
+albedo collapse into two cached maps: ``Q`` (an "effective albedo") and ``R`` (what the additive
+form keeps in dark regions). Everything else is rewritten in terms of per-pixel scalars, so that
+the per-lighting work is a few single-channel passes over ``(B, lights, H*W)`` plus three small
+matrix products:
 
 * SH irradiance is linear in the coefficients: ``E_sh = Y(n) @ (A_l L_lm)`` with the basis
   ``Y(n)`` cached (Ramamoorthi & Hanrahan 2001).
@@ -45,8 +47,8 @@ class PreparedRelight:
     """Lighting-independent buffers of a batch of images, flattened to ``(B, C, H*W)``.
 
     ``basis`` holds ``Y(n)`` (9), ``normals``/``points`` (3), ``n_dot_x``, ``x_norm2``,
-    ``inv_x_norm`` (1); ``effective_albedo`` ``Q`` (3). Glossy scenes add ``n_dot_v``,
-    ``alpha2`` (GGX ``alpha^2``), ``view_term`` ``G1(n.v)/(4 n.v)`` (1) and ``f0`` (3).
+    ``inv_x_norm`` (1); ``effective_albedo`` ``Q`` and ``kept`` ``R`` (3). Glossy scenes add
+    ``n_dot_v``, ``alpha2`` (GGX ``alpha^2``), ``view_term`` ``G1(n.v)/(4 n.v)`` (1) and ``f0`` (3).
     """
 
     height: int
@@ -58,6 +60,7 @@ class PreparedRelight:
     x_norm2: Tensor
     inv_x_norm: Tensor
     effective_albedo: Tensor
+    kept: Tensor
     n_dot_v: Tensor | None = None
     alpha2: Tensor | None = None
     view_term: Tensor | None = None
@@ -91,6 +94,7 @@ def prepare_relight(image_linear: Tensor, scene: SceneEstimate) -> PreparedRelig
     old = scene.shading
     trust = old / (old + RATIO_SHADING_FLOOR)
     effective_albedo = trust * diffuse / old.clamp_min(EPS) + (1.0 - trust) * scene.albedo
+    kept = (1.0 - trust) * (diffuse - scene.albedo * old)
     normals = _flat(scene.normals)
     points_flat = _flat(points)
     x_norm2 = (points_flat * points_flat).sum(dim=1, keepdim=True)
@@ -109,6 +113,7 @@ def prepare_relight(image_linear: Tensor, scene: SceneEstimate) -> PreparedRelig
     return PreparedRelight(height=height, width=width, basis=basis, normals=normals,
                            points=points_flat, n_dot_x=n_dot_x, x_norm2=x_norm2,
                            inv_x_norm=inv_x_norm, effective_albedo=_flat(effective_albedo),
+                           kept=_flat(kept),
                            **glossy)
 
 
@@ -189,7 +194,7 @@ def relight_prepared(prepared: PreparedRelight, lighting: Lighting,
             lobe = distribution * g1_l * prepared.view_term * scale
             lobe = torch.where((n_dot_l > 0.0) & (n_dot_h > 0.0), lobe, torch.zeros_like(lobe))
             grazing = (1.0 - v_dot_h) ** 5
-    out = shading.clamp_min_(0.0).mul_(prepared.effective_albedo)
+    out = shading.clamp_min_(0.0).mul_(prepared.effective_albedo).add_(prepared.kept)
     if lobe is not None and grazing is not None and colours_t is not None:
         assert prepared.f0 is not None
         total = torch.bmm(colours_t, lobe)

@@ -156,9 +156,11 @@ def relight_linear(image_linear: Tensor, scene: SceneEstimate, lighting: Lightin
     """Relight a linear image by the ratio form on its diffuse part.
 
     ``I' = (I - specular) * S'/S + specular'``, so texture, residual detail and anything the
-    estimate got slightly wrong in albedo survive untouched. Where the old shading ``S`` is below
-    :data:`RATIO_SHADING_FLOOR` the ratio is unreliable, so the result blends smoothly toward
-    ``albedo * S' + specular'`` with weight ``S / (S + floor)``.
+    estimate got slightly wrong in albedo survive untouched. Where the old shading ``S`` is small
+    the ratio is unreliable (noise over a tiny denominator), so the result blends smoothly, with
+    weight ``t = S / (S + floor)`` (:data:`RATIO_SHADING_FLOOR`), toward the additive form
+    ``I + albedo * (S' - S)``: the light added or removed, reflected by the albedo. Both forms
+    give back ``I`` exactly when ``S' = S``.
 
     Shape:
         image_linear: ``(B,3,H,W)``; output ``(B,3,H,W)``.
@@ -171,7 +173,8 @@ def relight_linear(image_linear: Tensor, scene: SceneEstimate, lighting: Lightin
     old_shading = scene.shading
     trust = old_shading / (old_shading + RATIO_SHADING_FLOOR)
     ratio = new_shading / old_shading.clamp_min(EPS)
-    out = trust * diffuse * ratio + (1.0 - trust) * scene.albedo * new_shading
+    additive = diffuse + scene.albedo * (new_shading - old_shading)
+    out = trust * diffuse * ratio + (1.0 - trust) * additive
     if scene.roughness is not None and scene.f0 is not None:
         out = out + specular_radiance(scene.normals, points, lighting, scene.roughness, scene.f0,
                                       visibility)

@@ -1,0 +1,269 @@
+"""Sampling a new lighting relative to an image's own: sample the parameters, then apply them.
+
+The image's lighting is first explained by an SH environment (:func:`physlit_aug.fit_lighting`).
+A :class:`RelightParams` then describes, per sample and in physical units, how the new light
+differs: rotation of the environment (azimuth about the camera's vertical axis, elevation about
+its horizontal axis), exposure in stops, colour temperature shift in mireds (black-body white
+points), ambient change, and optionally a lamp inside the room (a point light with inverse-square
+falloff, placed in front of a visible surface) and a sun (a directional light), both with shadows
+from screen-space rays through the depth map. Sampling and applying are separate so that a draw
+can be replayed exactly (``PhysicsRelight(params=...)``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+
+import torch
+from torch import Tensor
+
+from physlit_aug.lighting.severity import severity_level
+from physlit_aug.physics.color import kelvin_to_rgb, luminance, mired_to_kelvin
+from physlit_aug.physics.geometry import depth_to_points
+from physlit_aug.physics.lights import DirectionalLights, Lighting, PointLights
+from physlit_aug.physics.scene import SceneEstimate
+from physlit_aug.physics.sh import sh_rotate
+from physlit_aug.physics.shading import diffuse_shading
+from physlit_aug.physics.shadows import screen_space_visibility
+
+NEUTRAL_KELVIN = 6504.0
+NEUTRAL_MIRED = 1e6 / NEUTRAL_KELVIN
+LAMP_KELVIN = (2700.0, 4000.0)
+SUN_KELVIN = (4500.0, 6500.0)
+SUN_ELEVATION_DEG = (20.0, 65.0)
+# A lamp sits at this fraction of the way from the camera to a visible surface point...
+LAMP_DEPTH_FRACTION = (0.35, 0.8)
+# ...raised by this fraction of that point's depth (camera up is -y).
+LAMP_LIFT = 0.15
+SHADOW_STEPS = 16
+
+
+@dataclass(frozen=True)
+class RelightParams:
+    """One draw of relighting parameters for a batch; every field is a ``(B,...)`` tensor.
+
+    Fields: ``applied`` (B,) bool (the per-sample ``p`` decision), ``azimuth_deg``,
+    ``elevation_deg``, ``stops``, ``mired_shift``, ``ambient_stops`` (B,), ``lamp_on`` (B,) bool,
+    ``lamp_position`` (B,3) camera frame, ``lamp_intensity`` (B,3) radiant intensity, ``sun_on``
+    (B,) bool, ``sun_direction`` (B,3) unit toward the sun, ``sun_irradiance`` (B,3),
+    ``shadow_strength`` (B,) in [0, 1].
+    """
+
+    applied: Tensor
+    azimuth_deg: Tensor
+    elevation_deg: Tensor
+    stops: Tensor
+    mired_shift: Tensor
+    ambient_stops: Tensor
+    lamp_on: Tensor
+    lamp_position: Tensor
+    lamp_intensity: Tensor
+    sun_on: Tensor
+    sun_direction: Tensor
+    sun_irradiance: Tensor
+    shadow_strength: Tensor
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.applied.shape[0])
+
+    def to(self, device: torch.device | str) -> RelightParams:
+        return RelightParams(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+
+    def select(self, index: int) -> RelightParams:
+        """The parameters of one sample, batch size 1."""
+        return RelightParams(**{f.name: getattr(self, f.name)[index : index + 1]
+                                for f in fields(self)})
+
+    def as_dict(self) -> dict[str, list[object]]:
+        """Plain Python values (for manifests and logs)."""
+        return {f.name: getattr(self, f.name).tolist() for f in fields(self)}
+
+
+def identity_params(batch: int, device: torch.device | str | None = None,
+                    dtype: torch.dtype = torch.float32) -> RelightParams:
+    """Parameters that change nothing (no rotation, 0 stops, no lamp, no sun)."""
+    def zeros(*shape: int) -> Tensor:
+        return torch.zeros(batch, *shape, device=device, dtype=dtype)
+
+    off = torch.zeros(batch, dtype=torch.bool, device=device)
+    up = zeros(3)
+    up[:, 1] = -1.0
+    return RelightParams(applied=torch.ones(batch, dtype=torch.bool, device=device),
+                         azimuth_deg=zeros(), elevation_deg=zeros(), stops=zeros(),
+                         mired_shift=zeros(), ambient_stops=zeros(), lamp_on=off,
+                         lamp_position=zeros(3), lamp_intensity=zeros(3), sun_on=off.clone(),
+                         sun_direction=up, sun_irradiance=zeros(3), shadow_strength=zeros())
+
+
+def _signed(generator: torch.Generator, batch: int, bound: float) -> Tensor:
+    """Magnitude in ``[0.5, 1] * bound`` with a random sign (see :mod:`severity`)."""
+    magnitude = (0.5 + 0.5 * torch.rand(batch, generator=generator)) * bound
+    sign = torch.where(torch.rand(batch, generator=generator) < 0.5, -1.0, 1.0)
+    return magnitude * sign
+
+
+def _uniform(generator: torch.Generator, batch: int, low: float, high: float) -> Tensor:
+    return low + (high - low) * torch.rand(batch, generator=generator)
+
+
+def reference_irradiance(scene: SceneEstimate) -> Tensor:
+    """Mean irradiance ``pi * mean(luminance(S))`` of each image, ``(B,)``: the scale new lights
+    are sized against, so that a 'lamp share' means the same in any exposure."""
+    shading = scene.shading
+    if shading.shape[1] == 3:
+        shading = luminance(shading, dim=1)
+    if scene.mask is not None:
+        weights = scene.mask.to(shading.dtype)
+        mean = (shading * weights).sum(dim=(1, 2, 3)) / weights.sum(dim=(1, 2, 3)).clamp_min(1.0)
+    else:
+        mean = shading.mean(dim=(1, 2, 3))
+    return math.pi * mean.clamp_min(1e-4)
+
+
+def sample_relight_params(scene: SceneEstimate, severity: int, generator: torch.Generator,
+                          p: float = 1.0) -> RelightParams:
+    """Draw relighting parameters for every image of ``scene`` at ``severity`` (1..5).
+
+    Random numbers come only from ``generator`` (CPU), in a fixed order, so a seed reproduces a
+    draw on any device. Lamp placement and light magnitudes depend on the scene's geometry and
+    brightness (:func:`reference_irradiance`).
+
+    Args:
+        scene: the images' scene estimates.
+        severity: 1..5, see :mod:`physlit_aug.lighting.severity`.
+        generator: a CPU ``torch.Generator``.
+        p: probability that each sample is relit at all.
+
+    Returns:
+        :class:`RelightParams` on the scene's device.
+    """
+    level = severity_level(severity)
+    if not 0.0 <= p <= 1.0:
+        raise ValueError(f"p must be in [0, 1], got {p}")
+    batch = scene.batch_size
+    height, width = scene.size
+    applied = torch.rand(batch, generator=generator) < p
+    azimuth = _signed(generator, batch, level.rotation_deg)
+    elevation = _signed(generator, batch, level.elevation_deg)
+    stops = _signed(generator, batch, level.stops)
+    mired = _signed(generator, batch, level.mireds)
+    ambient = _signed(generator, batch, level.ambient_stops)
+    lamp_on = torch.rand(batch, generator=generator) < level.lamp_probability
+    lamp_u = torch.rand(batch, generator=generator) * (width - 1)
+    lamp_v = torch.rand(batch, generator=generator) * 0.7 * (height - 1)  # upper 70% of view
+    lamp_fraction = _uniform(generator, batch, *LAMP_DEPTH_FRACTION)
+    lamp_kelvin = _uniform(generator, batch, *LAMP_KELVIN)
+    lamp_share = (0.5 + 0.5 * torch.rand(batch, generator=generator)) * level.lamp_share
+    sun_on = torch.rand(batch, generator=generator) < level.sun_probability
+    sun_elevation = torch.deg2rad(_uniform(generator, batch, *SUN_ELEVATION_DEG))
+    sun_azimuth = torch.deg2rad(_uniform(generator, batch, -180.0, 180.0))
+    sun_kelvin = _uniform(generator, batch, *SUN_KELVIN)
+    sun_share = (0.5 + 0.5 * torch.rand(batch, generator=generator)) * level.sun_share
+
+    device, dtype = scene.device, scene.depth.dtype
+    e_ref = reference_irradiance(scene).to(dtype)
+    # Lamp: in front of the surface seen at a random pixel, lifted toward the ceiling.
+    rows = lamp_v.round().long().clamp(0, height - 1).to(device)
+    cols = lamp_u.round().long().clamp(0, width - 1).to(device)
+    batch_index = torch.arange(batch, device=device)
+    points = depth_to_points(scene.depth, scene.K)
+    anchor = points[batch_index, :, rows, cols]  # (B,3)
+    lamp_position = anchor * lamp_fraction.to(device, dtype)[:, None]
+    lamp_position[:, 1] -= LAMP_LIFT * anchor[:, 2]
+    lamp_position[:, 2] = lamp_position[:, 2].clamp_min(0.1 * anchor[:, 2])
+    distance = (points - lamp_position[:, :, None, None]).norm(dim=1).flatten(1)
+    median_distance2 = distance.median(dim=1).values ** 2
+    lamp_colour = kelvin_to_rgb(lamp_kelvin.to(dtype), white_balance_k=NEUTRAL_KELVIN).to(device)
+    lamp_power = lamp_share.to(device, dtype) * e_ref * median_distance2
+    lamp_intensity = lamp_power[:, None] * lamp_colour
+    # Sun: elevation above the horizon (camera up is -y), any azimuth (0 = behind the camera).
+    cos_e = torch.cos(sun_elevation)
+    sun_direction = torch.stack([cos_e * torch.sin(sun_azimuth), -torch.sin(sun_elevation),
+                                 -cos_e * torch.cos(sun_azimuth)], dim=-1).to(device, dtype)
+    sun_colour = kelvin_to_rgb(sun_kelvin.to(dtype), white_balance_k=NEUTRAL_KELVIN).to(device)
+    sun_irradiance = (sun_share.to(device, dtype) * e_ref)[:, None] * sun_colour
+    return RelightParams(
+        applied=applied.to(device), azimuth_deg=azimuth.to(device, dtype),
+        elevation_deg=elevation.to(device, dtype), stops=stops.to(device, dtype),
+        mired_shift=mired.to(device, dtype), ambient_stops=ambient.to(device, dtype),
+        lamp_on=lamp_on.to(device), lamp_position=lamp_position, lamp_intensity=lamp_intensity,
+        sun_on=sun_on.to(device), sun_direction=sun_direction, sun_irradiance=sun_irradiance,
+        shadow_strength=torch.full((batch,), level.shadow_strength, device=device, dtype=dtype),
+    )
+
+
+def rotation_matrix(azimuth_deg: Tensor, elevation_deg: Tensor) -> Tensor:
+    """``R = R_x(elevation) R_y(azimuth)`` in the camera frame, ``(B,3,3)``.
+
+    ``R_y`` turns about the vertical axis (y, down), ``R_x`` about the horizontal axis (x).
+    """
+    a, e = torch.deg2rad(azimuth_deg), torch.deg2rad(elevation_deg)
+    zero, one = torch.zeros_like(a), torch.ones_like(a)
+    ry = torch.stack([torch.cos(a), zero, torch.sin(a), zero, one, zero,
+                      -torch.sin(a), zero, torch.cos(a)], dim=-1).view(-1, 3, 3)
+    rx = torch.stack([one, zero, zero, zero, torch.cos(e), -torch.sin(e),
+                      zero, torch.sin(e), torch.cos(e)], dim=-1).view(-1, 3, 3)
+    return rx @ ry
+
+
+def relit_lighting(base: Lighting, params: RelightParams) -> Lighting:
+    """Apply ``params`` to the images' own lighting ``base`` (SH part; its lights are dropped).
+
+    The new lighting always carries one point light and one directional light (zero where the
+    draw has none), so batches keep one shape.
+    """
+    dtype = base.sh.dtype
+    rotation = rotation_matrix(params.azimuth_deg, params.elevation_deg).to(dtype)
+    sh = sh_rotate(base.sh, rotation)
+    scale = torch.exp2(params.stops)[:, None, None]
+    ambient = torch.exp2(params.ambient_stops)
+    kelvin = mired_to_kelvin(NEUTRAL_MIRED + params.mired_shift)
+    tint = kelvin_to_rgb(kelvin.to(dtype), white_balance_k=NEUTRAL_KELVIN).to(base.sh.device)
+    sh = sh * scale * tint[:, None, :]
+    sh = torch.cat([sh[:, :1] * ambient[:, None, None], sh[:, 1:]], dim=1)
+    lamp = params.lamp_on.to(dtype)[:, None] * params.lamp_intensity * scale[:, :, 0]
+    sun = params.sun_on.to(dtype)[:, None] * params.sun_irradiance * scale[:, :, 0]
+    return Lighting(
+        sh=sh,
+        point_lights=PointLights(position=params.lamp_position[:, None], intensity=lamp[:, None]),
+        directional_lights=DirectionalLights(direction=params.sun_direction[:, None],
+                                             irradiance=sun[:, None]),
+    )
+
+
+def ratio_scene(scene: SceneEstimate, base: Lighting) -> SceneEstimate:
+    """``scene`` with its shading replaced by the shading of its fitted lighting ``base``.
+
+    Relighting by the ratio ``S'(L') / S(L)`` of two renders of the same smooth lighting model (the
+    quotient-image idea, Shashua & Riklin-Raviv 2001) changes only what the lighting change
+    explains: parameters that change nothing give back the input exactly, and detail the model
+    cannot represent (contact shadows, interreflections, estimation errors) is carried over instead
+    of being re-shaded wrongly.
+    """
+    points = depth_to_points(scene.depth, scene.K)
+    shading = diffuse_shading(scene.normals, base, points)
+    return replace(scene, shading=shading)
+
+
+def relight_visibility(scene: SceneEstimate, params: RelightParams,
+                       steps: int = SHADOW_STEPS) -> Tensor:
+    """Per-light visibility ``(B,2,H,W)`` (lamp, sun) with the draw's shadow strength.
+
+    Shadows come from :func:`physlit_aug.physics.shadows.screen_space_visibility`; a light that is
+    off gets visibility 1 (it contributes nothing anyway).
+    """
+    points = depth_to_points(scene.depth, scene.K)
+    to_lamp = params.lamp_position[:, :, None, None] - points
+    lamp_distance = to_lamp.norm(dim=1, keepdim=True).clamp_min(1e-6)
+    lamp = screen_space_visibility(points, scene.depth, scene.K, to_lamp / lamp_distance,
+                                   lamp_distance, steps=steps)
+    scene_size = scene.depth.flatten(1).max(dim=1).values.view(-1, 1, 1, 1)
+    sun = screen_space_visibility(points, scene.depth, scene.K,
+                                  params.sun_direction[:, :, None, None], scene_size, steps=steps)
+    strength = params.shadow_strength.view(-1, 1, 1, 1)
+    visibility = torch.cat([lamp, sun], dim=1)
+    visibility = 1.0 - strength * (1.0 - visibility)
+    on = torch.stack([params.lamp_on, params.sun_on], dim=1)[:, :, None, None]
+    return torch.where(on, visibility, torch.ones_like(visibility))

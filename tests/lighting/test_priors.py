@@ -1,0 +1,119 @@
+"""Lighting priors: physical meaning of each parameter, determinism, severity ordering."""
+
+import math
+from dataclasses import replace
+
+import pytest
+import torch
+
+import physlit_aug as pa
+from physlit_aug.lighting import (
+    identity_params,
+    ratio_scene,
+    relight_visibility,
+    relit_lighting,
+    rotation_matrix,
+    sample_relight_params,
+    severity_level,
+)
+from physlit_aug.physics.cached import prepare_relight, relight_prepared
+from physlit_aug.physics.color import srgb_to_linear
+from physlit_aug.physics.sh import sh_irradiance, sh_project_directional
+
+from ..physics.test_shading import _lighting, _observed, _sphere_scene
+
+
+def _scene_and_image(batch: int = 1) -> tuple[pa.SceneEstimate, torch.Tensor, pa.Lighting]:
+    scene = _sphere_scene(size=24, dtype=torch.float32)
+    seen, image = _observed(scene, pa.Lighting(sh=_lighting(dtype=torch.float32).sh))
+    if batch > 1:
+        seen = pa.SceneEstimate(**{k: v.expand(batch, *v.shape[1:]).clone()
+                                   for k, v in seen.tensors().items()})
+        image = image.expand(batch, -1, -1, -1).clone()
+    return seen, image, pa.fit_lighting(image, seen)
+
+
+def test_identity_params_leave_the_image_unchanged() -> None:
+    scene, image, base = _scene_and_image()
+    light = relit_lighting(base, identity_params(1))
+    out = pa.relight(image, light, scene=ratio_scene(scene, base))
+    assert float((out - image).abs().max()) < 1e-5
+
+
+def test_sampling_is_deterministic_and_seed_dependent() -> None:
+    scene, _, _ = _scene_and_image(batch=4)
+    a = sample_relight_params(scene, 3, torch.Generator().manual_seed(1))
+    b = sample_relight_params(scene, 3, torch.Generator().manual_seed(1))
+    c = sample_relight_params(scene, 3, torch.Generator().manual_seed(2))
+    assert a.as_dict() == b.as_dict()
+    assert a.as_dict() != c.as_dict()
+    assert a.batch_size == 4 and a.select(2).batch_size == 1
+
+
+def test_rotation_moves_a_light_lobe_to_the_rotated_direction() -> None:
+    direction = torch.tensor([[1.0, 0.0, 0.0]])
+    base = pa.Lighting(sh=sh_project_directional(direction, torch.ones(1, 3)))
+    params = identity_params(1)
+    params = replace(params, azimuth_deg=torch.tensor([90.0]))
+    rotated = relit_lighting(base, params)
+    expected_direction = (rotation_matrix(torch.tensor([90.0]), torch.tensor([0.0]))
+                          @ direction[0])[0]
+    # R_y(90) maps +x to -z: the light now comes from the camera side.
+    torch.testing.assert_close(expected_direction, torch.tensor([0.0, 0.0, -1.0]), atol=1e-6,
+                               rtol=0)
+    expected = sh_project_directional(expected_direction[None], torch.ones(1, 3))
+    torch.testing.assert_close(rotated.sh, expected, atol=1e-5, rtol=1e-5)
+
+
+def test_stops_scale_and_mireds_warm_the_light() -> None:
+    base = pa.Lighting(sh=_lighting(dtype=torch.float32).sh)
+    params = identity_params(1)
+    brighter = relit_lighting(base, replace(params, stops=torch.tensor([1.0])))
+    torch.testing.assert_close(brighter.sh, 2 * base.sh)
+    warm = relit_lighting(base, replace(params, mired_shift=torch.tensor([100.0])))
+    normal = torch.tensor([0.0, 0.0, -1.0]).view(1, 3, 1, 1)
+    e_base = sh_irradiance(normal, base.sh)[0, :, 0, 0]
+    e_warm = sh_irradiance(normal, warm.sh)[0, :, 0, 0]
+    # +100 mired from D65 is ~3870 K: redder than blue relative to the original light
+    assert float(e_warm[0] / e_warm[2]) > 1.3 * float(e_base[0] / e_base[2])
+
+
+def test_lamp_sits_in_front_of_a_visible_surface_and_shadows_are_bounded() -> None:
+    scene, _, _ = _scene_and_image(batch=8)
+    params = sample_relight_params(scene, 5, torch.Generator().manual_seed(0))
+    assert bool((params.lamp_position[:, 2] > 0).all())
+    assert bool((params.lamp_position[:, 2] < scene.depth.flatten(1).max(dim=1).values).all())
+    torch.testing.assert_close(params.sun_direction.norm(dim=-1), torch.ones(8))
+    assert bool((params.sun_direction[:, 1] < 0).all())  # the sun is above the horizon
+    visibility = relight_visibility(scene, params)
+    assert visibility.shape == (8, 2, *scene.size)
+    assert float(visibility.min()) >= 0.0 and float(visibility.max()) <= 1.0
+
+
+def test_higher_severity_changes_the_image_more() -> None:
+    scene, image, base = _scene_and_image(batch=32)
+    prepared = prepare_relight(srgb_to_linear(image), ratio_scene(scene, base))
+    change = []
+    for severity in (1, 3, 5):
+        params = sample_relight_params(scene, severity, torch.Generator().manual_seed(severity))
+        light = relit_lighting(base, params)
+        out = relight_prepared(prepared, light, relight_visibility(scene, params))
+        change.append(float((out - srgb_to_linear(image)).abs().mean()))
+    assert change[0] < change[1] < change[2]
+    assert change[0] > 0.002
+
+
+@pytest.mark.parametrize("bad", [0, 6, 2.5, True, "3"])
+def test_bad_severity_is_named(bad: object) -> None:
+    with pytest.raises(ValueError, match="severity must be an integer in 1..5"):
+        severity_level(bad)  # type: ignore[arg-type]
+
+
+def test_p_zero_applies_nothing_and_bad_p_is_refused() -> None:
+    scene, _, _ = _scene_and_image(batch=4)
+    params = sample_relight_params(scene, 3, torch.Generator().manual_seed(0), p=0.0)
+    assert not bool(params.applied.any())
+    with pytest.raises(ValueError, match="p must be in"):
+        sample_relight_params(scene, 3, torch.Generator(), p=1.5)
+    assert math.isclose(float(params.shadow_strength[0]), severity_level(3).shadow_strength,
+                        rel_tol=1e-6)

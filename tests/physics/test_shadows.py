@@ -1,0 +1,70 @@
+"""Screen-space shadows against the analytic shadow of a floating slab on a wall."""
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from physlit_aug.physics.geometry import depth_to_points, intrinsics_from_fov
+from physlit_aug.physics.shadows import screen_space_visibility
+
+SIZE = 96
+
+
+def _dilate(mask: torch.Tensor) -> torch.Tensor:
+    return F.max_pool2d(mask[None, None].double(), 3, stride=1, padding=1)[0, 0] > 0
+
+
+def _slab_scene() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A 1 m square slab at z=4 in front of a wall at z=5; returns depth, K, rays' x', y'."""
+    K = intrinsics_from_fov(60.0, SIZE, SIZE, dtype=torch.float64)
+    v, u = torch.meshgrid(torch.arange(SIZE, dtype=torch.float64),
+                          torch.arange(SIZE, dtype=torch.float64), indexing="ij")
+    xr, yr = (u - K[0, 0, 2]) / K[0, 0, 0], (v - K[0, 1, 2]) / K[0, 1, 1]
+    slab = ((4 * xr).abs() <= 0.5) & ((4 * yr).abs() <= 0.5)
+    depth = torch.where(slab, 4.0, 5.0).to(torch.float64)[None, None]
+    return depth, K, xr, yr
+
+
+def test_directional_shadow_matches_the_analytic_region() -> None:
+    depth, K, xr, yr = _slab_scene()
+    theta = math.radians(30.0)
+    light = torch.tensor([math.sin(theta), 0.0, -math.cos(theta)], dtype=torch.float64)
+    points = depth_to_points(depth, K)
+    # The slab is infinitely thin: tell the marcher (thicker occluders would also shadow rays
+    # that pass just behind the slab's rim, which is the screen-space thickness assumption).
+    vis = screen_space_visibility(points, depth, K, light.view(1, 3, 1, 1),
+                                  torch.full((1, 1, 1, 1), 3.0, dtype=torch.float64), steps=48,
+                                  thickness=0.02)
+    # Wall point (xw, yw, 5) is shadowed when xw + tan(theta) lies on the slab (|x|, |y| <= 0.5).
+    xw, yw = 5 * xr, 5 * yr
+    on_wall = depth[0, 0] == 5.0
+    expected = on_wall & ((xw + math.tan(theta)).abs() <= 0.5) & (yw.abs() <= 0.5)
+    shadow = vis[0, 0] < 0.5
+    assert int(expected.sum()) > 100
+    # Equal up to one pixel of discretisation at the region's rim.
+    assert not bool((shadow & ~_dilate(expected)).any())
+    assert not bool((~shadow & ~_dilate(~expected)).any())
+    assert float((shadow & expected).sum()) / float(expected.sum()) > 0.8
+    assert not bool(shadow[depth[0, 0] == 4.0].any())  # the slab's lit face is not shadowed
+
+
+def test_point_light_shadow_is_the_slab_projected_from_the_lamp() -> None:
+    depth, K, xr, yr = _slab_scene()
+    points = depth_to_points(depth, K)
+    lamp = (-1.5, 0.0, 1.0)
+    to_light = torch.tensor(lamp, dtype=torch.float64).view(1, 3, 1, 1) - points
+    distance = to_light.norm(dim=1, keepdim=True)
+    vis = screen_space_visibility(points, depth, K, to_light / distance, distance, steps=48,
+                                  thickness=0.02)
+    # Wall point w (z=5) is shadowed when the segment to the lamp L crosses the slab plane z=4
+    # inside the slab: s = L + (w - L) * (4 - Lz) / (5 - Lz), |s_x|, |s_y| <= 0.5.
+    xw, yw = 5 * xr, 5 * yr
+    frac = (4.0 - lamp[2]) / (5.0 - lamp[2])
+    sx, sy = lamp[0] + (xw - lamp[0]) * frac, lamp[1] + (yw - lamp[1]) * frac
+    expected = (depth[0, 0] == 5.0) & (sx.abs() <= 0.5) & (sy.abs() <= 0.5)
+    shadow = vis[0, 0] < 0.5
+    assert int(expected.sum()) > 100
+    assert not bool((shadow & ~_dilate(expected)).any())
+    assert not bool((~shadow & ~_dilate(~expected)).any())
+    assert not bool(shadow[depth[0, 0] == 4.0].any())
