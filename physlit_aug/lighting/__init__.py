@@ -3,6 +3,7 @@
 from physlit_aug.lighting.priors import (
     RelightParams,
     identity_params,
+    mean_sh_basis,
     ratio_scene,
     reference_irradiance,
     relight_visibility,
@@ -17,6 +18,7 @@ __all__ = [
     "RelightParams",
     "SeverityLevel",
     "identity_params",
+    "mean_sh_basis",
     "ratio_scene",
     "reference_irradiance",
     "relight_visibility",

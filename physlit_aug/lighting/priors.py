@@ -23,7 +23,7 @@ from physlit_aug.physics.color import kelvin_to_rgb, luminance, mired_to_kelvin
 from physlit_aug.physics.geometry import depth_to_points
 from physlit_aug.physics.lights import DirectionalLights, Lighting, PointLights
 from physlit_aug.physics.scene import SceneEstimate
-from physlit_aug.physics.sh import sh_rotate
+from physlit_aug.physics.sh import SH_BAND, SH_C00, SH_ZONAL_A, sh_basis, sh_rotate
 from physlit_aug.physics.shading import diffuse_shading
 from physlit_aug.physics.shadows import screen_space_visibility
 
@@ -37,6 +37,8 @@ LAMP_DEPTH_FRACTION = (0.35, 0.8)
 # ...raised by this fraction of that point's depth (camera up is -y).
 LAMP_LIFT = 0.15
 SHADOW_STEPS = 16
+# After a rotation the view keeps at least this fraction of its mean brightness (ambient fill).
+MIN_LIT_FRACTION = 0.35
 
 
 @dataclass(frozen=True)
@@ -208,8 +210,36 @@ def rotation_matrix(azimuth_deg: Tensor, elevation_deg: Tensor) -> Tensor:
     return rx @ ry
 
 
-def relit_lighting(base: Lighting, params: RelightParams) -> Lighting:
+def mean_sh_basis(scene: SceneEstimate) -> Tensor:
+    """Mean over each image's valid pixels of the SH basis at its normals, ``(B,9)``.
+
+    The mean diffuse shading of any SH lighting ``L`` over the image is then
+    ``sum_lm (A_l / pi) L_lm mean(Y_lm)``: exposure can be metered without rendering.
+    """
+    normals = scene.normals.flatten(2).transpose(1, 2)
+    basis = sh_basis(normals)  # (B,HW,9)
+    if scene.mask is None:
+        return basis.mean(dim=1)
+    weights = scene.mask.flatten(2).transpose(1, 2).to(basis.dtype)
+    return (basis * weights).sum(dim=1) / weights.sum(dim=1).clamp_min(1.0)
+
+
+def _mean_shading(sh: Tensor, mean_basis: Tensor) -> Tensor:
+    """Mean shading ``(B,3)`` of SH lighting ``sh`` (B,9,3) given :func:`mean_sh_basis`."""
+    zonal = torch.tensor([SH_ZONAL_A[band] / math.pi for band in SH_BAND], dtype=sh.dtype,
+                         device=sh.device)
+    return torch.einsum("bk,bkc->bc", mean_basis.to(sh.dtype) * zonal, sh)
+
+
+def relit_lighting(base: Lighting, params: RelightParams,
+                   mean_basis: Tensor | None = None) -> Lighting:
     """Apply ``params`` to the images' own lighting ``base`` (SH part; its lights are dropped).
+
+    With ``mean_basis`` (:func:`mean_sh_basis` of the scene) the camera re-meters after the
+    rotation, as an auto-exposing camera would: the rotated environment is scaled back to the
+    image's original mean brightness (and, where rotation left the view almost unlit, topped up
+    with ambient light to at least :data:`MIN_LIT_FRACTION` of it) before the exposure change in
+    stops. Rotation then moves light across the scene instead of switching it off.
 
     The new lighting always carries one point light and one directional light (zero where the
     draw has none), so batches keep one shape.
@@ -217,6 +247,14 @@ def relit_lighting(base: Lighting, params: RelightParams) -> Lighting:
     dtype = base.sh.dtype
     rotation = rotation_matrix(params.azimuth_deg, params.elevation_deg).to(dtype)
     sh = sh_rotate(base.sh, rotation)
+    if mean_basis is not None:
+        before = luminance(_mean_shading(base.sh, mean_basis), dim=-1)[:, 0]
+        after = luminance(_mean_shading(sh, mean_basis), dim=-1)[:, 0]
+        floor = MIN_LIT_FRACTION * before
+        lift = (floor - after).clamp_min(0.0) / SH_C00  # band-0 radiance adding `lift` shading
+        sh = torch.cat([sh[:, :1] + lift[:, None, None], sh[:, 1:]], dim=1)
+        after = torch.maximum(after, floor)
+        sh = sh * (before / after.clamp_min(1e-8))[:, None, None]
     scale = torch.exp2(params.stops)[:, None, None]
     ambient = torch.exp2(params.ambient_stops)
     kelvin = mired_to_kelvin(NEUTRAL_MIRED + params.mired_shift)
