@@ -1,0 +1,144 @@
+"""W+ inversion: it recovers an image the generator can make, and its losses know their values."""
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import kornia
+import pytest
+import torch
+
+from physlit_aug.latent.inversion import (
+    VGGPerceptualLoss,
+    invert,
+    multiscale_ssim_loss,
+    ssim_map,
+)
+from physlit_aug.latent.stylegan2 import Generator, estimate_w_avg, to_unit_range
+
+Z_DIM = W_DIM = 32
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> Iterator[None]:
+    # Hundreds of tiny convolutions: a second intra-op thread only adds synchronisation, and on a
+    # busy machine it can slow these tests down tenfold.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _tiny(resolution: int = 16) -> Generator:
+    torch.manual_seed(0)
+    G = Generator(Z_DIM, 0, W_DIM, resolution, 3, mapping_kwargs={"num_layers": 2},
+                  synthesis_kwargs={"channel_base": 32 * resolution, "channel_max": 32})
+    G.eval().requires_grad_(False)
+    G.mapping.w_avg.copy_(estimate_w_avg(G, num_samples=2000))
+    return G
+
+
+def _target(G: Generator, batch: int = 2) -> torch.Tensor:
+    z = torch.randn(batch, Z_DIM, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        return to_unit_range(G(z))
+
+
+def _psnr(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return 10.0 * torch.log10(1.0 / (a - b).square().mean(dim=(1, 2, 3)))
+
+
+def test_inversion_recovers_a_generated_image() -> None:
+    G = _tiny()
+    before = {k: v.clone() for k, v in G.state_dict().items()}
+    target = _target(G)
+    with torch.no_grad():
+        start = to_unit_range(G.synthesis(G.mapping.w_avg.expand(2, G.num_ws, W_DIM)))
+    ws = invert(target, G, steps=40, lr=0.1, seed=0)
+    assert ws.shape == (2, G.num_ws, W_DIM) and not ws.requires_grad
+    with torch.no_grad():
+        recovered = to_unit_range(G.synthesis(ws))
+    gain = _psnr(recovered, target) - _psnr(start, target)
+    assert (gain > 10.0).all(), gain
+    assert all(torch.equal(v, before[k]) for k, v in G.state_dict().items())
+    assert all(p.grad is None for p in G.parameters())
+    first = invert(target, G, steps=5, lr=0.1, seed=3)
+    assert torch.equal(invert(target, G, steps=5, lr=0.1, seed=3), first)  # deterministic
+
+
+def test_inversion_resizes_and_accepts_single_images() -> None:
+    G = _tiny(8)
+    image = torch.rand(3, 20, 20, generator=torch.Generator().manual_seed(2))
+    assert invert(image, G, steps=2).shape == (1, G.num_ws, W_DIM)
+
+
+def test_ssim_loss_known_values() -> None:
+    x = torch.rand(2, 3, 16, 16, generator=torch.Generator().manual_seed(3))
+    assert multiscale_ssim_loss(x, x).abs().item() < 1e-6
+    # Two constant images a, b: SSIM = (2ab + C1) / (a^2 + b^2 + C1), C1 = 0.01^2, at every scale.
+    a, b = torch.full((1, 1, 16, 16), 0.2), torch.full((1, 1, 16, 16), 0.6)
+    expected = 1.0 - (2 * 0.2 * 0.6 + 1e-4) / (0.2**2 + 0.6**2 + 1e-4)
+    assert abs(multiscale_ssim_loss(a, b).item() - expected) < 1e-3
+    assert multiscale_ssim_loss(x, x.flip(-1)).item() > 0.1
+
+
+@pytest.mark.parametrize("window", [3, 7, 11])
+def test_ssim_map_matches_kornia(window: int) -> None:
+    g = torch.Generator().manual_seed(6)
+    x = torch.rand(2, 3, 16, 12, generator=g, dtype=torch.float64)
+    y = (x + 0.2 * torch.randn(2, 3, 16, 12, generator=g, dtype=torch.float64)).clamp(0, 1)
+    reference = kornia.metrics.ssim(x, y, window, max_val=1.0, eps=0.0)
+    assert torch.allclose(ssim_map(x, y, window), reference, atol=1e-10)
+
+
+def _vgg_weights(tmp_path: Path) -> Path:
+    # A torchvision-layout vgg16 state dict for the first two stages (features.0/2/5/7), random.
+    g = torch.Generator().manual_seed(4)
+    shapes = {0: (64, 3), 2: (64, 64), 5: (128, 64), 7: (128, 128)}
+    state = {}
+    for index, (cout, cin) in shapes.items():
+        state[f"features.{index}.weight"] = torch.randn(cout, cin, 3, 3, generator=g) * 0.1
+        state[f"features.{index}.bias"] = torch.zeros(cout)
+    state["classifier.0.weight"] = torch.zeros(1)  # ignored
+    path = tmp_path / "vgg16.pth"
+    torch.save(state, path)
+    return path
+
+
+def test_vgg_perceptual_loss_from_local_weights(tmp_path: Path) -> None:
+    loss = VGGPerceptualLoss(_vgg_weights(tmp_path), taps=("relu1_2", "relu2_2"))
+    x = torch.rand(1, 3, 16, 16, generator=torch.Generator().manual_seed(5))
+    assert loss(x, x).item() == 0.0
+    assert loss(x, 1.0 - x).item() > 0.0
+    with pytest.raises(ValueError, match=r"vgg16.pth: not VGG16 weights .*features.10"):
+        VGGPerceptualLoss(tmp_path / "vgg16.pth", taps=("relu3_3",))
+    G = _tiny(8)
+    assert torch.isfinite(invert(_target(G, 1), G, steps=3, perceptual=loss)).all()
+    with pytest.raises(ValueError, match=r"vgg16.pth: not VGG16 weights .*relu4_3"):
+        invert(_target(G, 1), G, steps=3, perceptual=tmp_path / "vgg16.pth")  # default taps
+    calls: list[int] = []
+
+    def custom(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        calls.append(1)
+        return (x - y).abs().mean()
+
+    invert(_target(G, 1), G, steps=3, perceptual=custom)
+    assert len(calls) == 3
+
+
+def test_bad_inputs() -> None:
+    G = _tiny(8)
+    with pytest.raises(ValueError, match=r"image must have shape \(B, 3, H, W\)"):
+        invert(torch.rand(1, 4, 8, 8), G)
+    with pytest.raises(ValueError, match="steps must be >= 1"):
+        invert(torch.rand(1, 3, 8, 8), G, steps=0)
+    with pytest.raises(TypeError, match="floating-point"):
+        invert(torch.zeros(1, 3, 8, 8, dtype=torch.uint8), G)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_inversion_on_cuda() -> None:
+    G = _tiny().cuda()
+    target = _target(G.cpu()).cuda()
+    G.cuda()
+    ws = invert(target, G, steps=20, lr=0.1)
+    assert ws.device.type == "cuda" and torch.isfinite(ws).all()
