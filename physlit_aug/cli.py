@@ -38,6 +38,34 @@ def _cmd_scenes_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _severity(text: str) -> int:
+    value = int(text)
+    if not 1 <= value <= 5:
+        raise argparse.ArgumentTypeError(f"severity must be in 1..5, got {text}")
+    return value
+
+
+def _cmd_relight(args: argparse.Namespace) -> int:
+    from physlit_aug.files import relight_files
+    from physlit_aug.transforms import PhysicsRelight
+
+    transform = PhysicsRelight(severity=args.severity, seed=args.seed, depth=args.depth,
+                               intrinsics=args.intrinsics, fov_deg=args.fov,
+                               shadows=not args.no_shadows)
+    written = 0
+    try:
+        for _ in relight_files(args.inputs, args.out, variants=args.variants,
+                               severity=args.severity, seed=args.seed, transform=transform,
+                               progress=not args.quiet):
+            written += 1
+    except KeyboardInterrupt:
+        print(f"interrupted after {written} new images; finished files are complete, rerun the "
+              "same command to continue", file=sys.stderr)
+        return 130
+    print(f"{written} relit images written to {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from physlit_aug import __version__
 
@@ -55,6 +83,20 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--size", type=_positive_int, default=192, help="image side in pixels")
     demo.add_argument("--seed", type=int, default=0)
     demo.set_defaults(run=_cmd_demo)
+
+    relight = commands.add_parser("relight", help="relight image files (PNG out, resumable)")
+    relight.add_argument("inputs", nargs="+", help="image files and/or folders")
+    relight.add_argument("--out", required=True, help="output folder")
+    relight.add_argument("--variants", type=_positive_int, default=4, help="copies per image")
+    relight.add_argument("--severity", type=_severity, default=3, help="1..5")
+    relight.add_argument("--seed", type=int, default=0)
+    relight.add_argument("--depth", default=None,
+                         help="depth estimator: 'bundled' (default), 'midas:DIR', 'hf:DIR'")
+    relight.add_argument("--intrinsics", default=None, help="decomposer name (default: bundled)")
+    relight.add_argument("--fov", type=float, default=None, help="horizontal field of view, deg")
+    relight.add_argument("--no-shadows", action="store_true")
+    relight.add_argument("--quiet", action="store_true", help="no progress bar")
+    relight.set_defaults(run=_cmd_relight)
 
     scenes = commands.add_parser("scenes", help="procedural scenes with exact ground truth")
     scene_commands = scenes.add_subparsers(dest="scenes_command", required=True)

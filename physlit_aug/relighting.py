@@ -132,7 +132,8 @@ def relight(image: Tensor, lighting: Lighting, scene: SceneEstimate | None = Non
     Args:
         image: ``(3,H,W)`` or ``(B,3,H,W)`` sRGB, float in [0, 1] or uint8.
         lighting: target lighting, batch ``B`` or 1.
-        scene: the image's :class:`SceneEstimate`.
+        scene: the image's :class:`SceneEstimate`; estimated with the default estimators
+            (:func:`physlit_aug.estimate`) when not given.
         visibility: optional per-light visibility ``(B,N+M,H,W)`` (shadows).
 
     Returns:
@@ -140,10 +141,10 @@ def relight(image: Tensor, lighting: Lighting, scene: SceneEstimate | None = Non
     """
     batch, unbatched, dtype = image_to_batch("image", image)
     if scene is None:
-        raise NotImplementedError(
-            "relight(image, lighting) without scene= needs scene estimation, which is not "
-            "available yet; pass scene=SceneEstimate(...) (e.g. from physlit_aug.scenes)"
-        )
+        # Imported here: the estimators use this module's image checks.
+        from physlit_aug.estimators.api import estimate
+
+        scene = estimate(batch)
     work_dtype = batch.dtype
     b, _, height, width = batch.shape
     scene = match_scene(scene, b, height, width, batch.device, work_dtype)

@@ -2,6 +2,7 @@
 
 from physlit_aug.lighting.priors import (
     RelightParams,
+    ambient_floor,
     identity_params,
     mean_sh_basis,
     ratio_scene,
@@ -17,6 +18,7 @@ __all__ = [
     "SEVERITY_LEVELS",
     "RelightParams",
     "SeverityLevel",
+    "ambient_floor",
     "identity_params",
     "mean_sh_basis",
     "ratio_scene",

@@ -39,6 +39,11 @@ LAMP_LIFT = 0.15
 SHADOW_STEPS = 16
 # After a rotation the view keeps at least this fraction of its mean brightness (ambient fill).
 MIN_LIT_FRACTION = 0.35
+# ...and no surface orientation gets less than this fraction of the mean shading (ambient floor).
+MIN_SHADING_FRACTION = 0.1
+
+
+_BOOL_FIELDS = ("applied", "lamp_on", "sun_on")
 
 
 @dataclass(frozen=True)
@@ -79,8 +84,20 @@ class RelightParams:
                                 for f in fields(self)})
 
     def as_dict(self) -> dict[str, list[object]]:
-        """Plain Python values (for manifests and logs)."""
+        """Plain Python values (for manifests and logs); :meth:`from_dict` inverts it."""
         return {f.name: getattr(self, f.name).tolist() for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, values: dict[str, list[object]],
+                  dtype: torch.dtype = torch.float32) -> RelightParams:
+        """Rebuild parameters from :meth:`as_dict` output (booleans stay booleans)."""
+        names = {f.name for f in fields(cls)}
+        if set(values) != names:
+            raise ValueError(f"RelightParams.from_dict: expected keys {sorted(names)}, got "
+                             f"{sorted(values)}")
+        return cls(**{name: torch.tensor(values[name], dtype=torch.bool
+                                         if name in _BOOL_FIELDS else dtype)
+                      for name in names})
 
 
 def identity_params(batch: int, device: torch.device | str | None = None,
@@ -231,6 +248,46 @@ def _mean_shading(sh: Tensor, mean_basis: Tensor) -> Tensor:
     return torch.einsum("bk,bkc->bc", mean_basis.to(sh.dtype) * zonal, sh)
 
 
+def _sphere_directions(count: int = 128) -> Tensor:
+    """A Fibonacci lattice of ``count`` unit directions covering the sphere evenly."""
+    i = torch.arange(count, dtype=torch.float64) + 0.5
+    z = 1.0 - 2.0 * i / count
+    phi = i * math.pi * (3.0 - math.sqrt(5.0))
+    r = torch.sqrt(1.0 - z * z)
+    return torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], dim=-1)
+
+
+_SPHERE = _sphere_directions()
+
+
+def _min_shading(sh: Tensor) -> Tensor:
+    """Smallest luminance of the shading ``E(n)/pi`` over all normal directions, ``(B,)``."""
+    zonal = torch.tensor([SH_ZONAL_A[band] / math.pi for band in SH_BAND], dtype=sh.dtype,
+                         device=sh.device)
+    basis = sh_basis(_SPHERE.to(device=sh.device, dtype=sh.dtype)) * zonal  # (D,9)
+    shading = torch.einsum("dk,bkc->bdc", basis, sh)
+    return luminance(shading, dim=-1)[..., 0].amin(dim=1)
+
+
+def ambient_floor(lighting: Lighting, mean_basis: Tensor,
+                  fraction: float = MIN_SHADING_FRACTION) -> Lighting:
+    """Add uniform ambient light until no surface orientation gets less than ``fraction`` of the
+    image's mean shading.
+
+    An order-2 fit can have negative lobes (ringing) toward directions the image does not show;
+    a rotation would bring them into view as black regions. Indoors, interreflections never leave
+    a surface fully unlit, so the fitted environment is given that floor. The minimum over all
+    orientations is invariant under rotation, so the floor holds for every rotated draw, and
+    applying it twice changes nothing.
+    """
+    mean = luminance(_mean_shading(lighting.sh, mean_basis), dim=-1)[:, 0]
+    # min + d = fraction * (mean + d): the added ambient raises the mean as well.
+    lift = (fraction * mean.clamp_min(0.0) - _min_shading(lighting.sh)).clamp_min(0.0)
+    lift = lift / (1.0 - fraction) / SH_C00
+    sh = torch.cat([lighting.sh[:, :1] + lift[:, None, None], lighting.sh[:, 1:]], dim=1)
+    return replace(lighting, sh=sh)
+
+
 def relit_lighting(base: Lighting, params: RelightParams,
                    mean_basis: Tensor | None = None) -> Lighting:
     """Apply ``params`` to the images' own lighting ``base`` (SH part; its lights are dropped).
@@ -239,7 +296,8 @@ def relit_lighting(base: Lighting, params: RelightParams,
     rotation, as an auto-exposing camera would: the rotated environment is scaled back to the
     image's original mean brightness (and, where rotation left the view almost unlit, topped up
     with ambient light to at least :data:`MIN_LIT_FRACTION` of it) before the exposure change in
-    stops. Rotation then moves light across the scene instead of switching it off.
+    stops. Rotation then moves light across the scene instead of switching it off (pass a base
+    through :func:`ambient_floor` first so that no orientation it can turn into view is unlit).
 
     The new lighting always carries one point light and one directional light (zero where the
     draw has none), so batches keep one shape.

@@ -117,3 +117,36 @@ def test_p_zero_applies_nothing_and_bad_p_is_refused() -> None:
         sample_relight_params(scene, 3, torch.Generator(), p=1.5)
     assert math.isclose(float(params.shadow_strength[0]), severity_level(3).shadow_strength,
                         rel_tol=1e-6)
+
+
+def test_ambient_floor_lights_every_orientation_and_is_rotation_proof() -> None:
+    from physlit_aug.lighting import ambient_floor, mean_sh_basis
+    from physlit_aug.lighting.priors import _mean_shading, _min_shading
+
+    scene, _, _ = _scene_and_image()
+    # a strongly one-sided environment: a directional lobe rings negative on the far side
+    sh = sh_project_directional(torch.tensor([[0.0, -1.0, 0.0]]), torch.full((1, 3), 3.0))
+    base = pa.Lighting(sh=sh)
+    mean_basis = mean_sh_basis(scene)
+    assert float(_min_shading(base.sh)[0]) < 0.0
+    floored = ambient_floor(base, mean_basis, fraction=0.1)
+    mean = float(_mean_shading(floored.sh, mean_basis).mean())
+    assert float(_min_shading(floored.sh)[0]) >= 0.1 * mean * 0.98
+    torch.testing.assert_close(ambient_floor(floored, mean_basis).sh, floored.sh)
+    params = replace(identity_params(1), azimuth_deg=torch.tensor([120.0]),
+                     elevation_deg=torch.tensor([35.0]))
+    rotated = relit_lighting(floored, params)
+    torch.testing.assert_close(_min_shading(rotated.sh), _min_shading(floored.sh), atol=2e-2,
+                               rtol=2e-2)
+
+
+def test_params_dict_round_trip() -> None:
+    scene, _, _ = _scene_and_image(batch=3)
+    params = sample_relight_params(scene, 4, torch.Generator().manual_seed(3))
+    from physlit_aug.lighting import RelightParams
+
+    again = RelightParams.from_dict(params.as_dict())
+    assert again.as_dict() == params.as_dict()
+    assert again.lamp_on.dtype == torch.bool
+    with pytest.raises(ValueError, match="expected keys"):
+        RelightParams.from_dict({"stops": [1.0]})

@@ -214,8 +214,6 @@ def test_relight_rejects_bad_input_with_named_errors() -> None:
     scene = _sphere_scene(dtype=torch.float32)
     light = _lighting(dtype=torch.float32)
     image = torch.rand(1, 3, *scene.size)
-    with pytest.raises(NotImplementedError, match="scene="):
-        pa.relight(image, light)
     with pytest.raises(ValueError, match="3 channels"):
         pa.relight(torch.rand(1, 4, *scene.size), light, scene=scene)
     with pytest.raises(ValueError, match=r"image must be <= 1.0"):
@@ -235,6 +233,23 @@ def test_relight_rejects_bad_input_with_named_errors() -> None:
         pa.relight(image, three, scene=scene)
     with pytest.raises(ValueError, match="visibility"):
         pa.relight(image, light, scene=scene, visibility=torch.ones(1, 5, *scene.size))
+
+
+def test_relight_without_scene_estimates_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    from physlit_aug.estimators import api
+    from physlit_aug.estimators.base import DepthPrediction, register_depth_estimator
+
+    class Wall:
+        identity = "wall"
+
+        def __call__(self, image: torch.Tensor) -> DepthPrediction:
+            return DepthPrediction(depth=torch.full_like(image[:, :1], 3.0))
+
+    register_depth_estimator("wall_shading_test", Wall)
+    monkeypatch.setattr(api, "DEFAULT_DEPTH_ESTIMATOR", "wall_shading_test")
+    image = torch.rand(1, 3, 24, 24, generator=torch.Generator().manual_seed(0))
+    out = pa.relight(image, pa.Lighting(sh=_lighting(dtype=torch.float32).sh))
+    assert out.shape == image.shape and bool(torch.isfinite(out).all())
 
 
 def test_shared_lighting_applies_to_every_image_in_the_batch() -> None:
