@@ -87,7 +87,7 @@ def check_unit_vectors(name: str, value: Tensor, dim: int, mask: Tensor | None =
         dim: the dimension holding the 3 components.
         mask: optional boolean tensor broadcastable to the norm; only masked entries are checked.
     """
-    norm = value.norm(dim=dim)
+    norm = (value * value).sum(dim=dim).sqrt()  # vector_norm is ~20x slower on CPU here
     bad = (norm - 1.0).abs() > UNIT_TOLERANCE
     if mask is not None:
         bad = bad & mask

@@ -16,6 +16,7 @@ import math
 from dataclasses import dataclass, fields, replace
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from physlit_aug.lighting.severity import severity_level
@@ -26,6 +27,7 @@ from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.physics.sh import SH_BAND, SH_C00, SH_ZONAL_A, sh_basis, sh_rotate
 from physlit_aug.physics.shading import diffuse_shading
 from physlit_aug.physics.shadows import screen_space_visibility
+from physlit_aug.physics.vectors import length
 
 NEUTRAL_KELVIN = 6504.0
 NEUTRAL_MIRED = 1e6 / NEUTRAL_KELVIN
@@ -37,6 +39,7 @@ LAMP_DEPTH_FRACTION = (0.35, 0.8)
 # ...raised by this fraction of that point's depth (camera up is -y).
 LAMP_LIFT = 0.15
 SHADOW_STEPS = 16
+SHADOW_MAX_SIDE = 128
 # After a rotation the view keeps at least this fraction of its mean brightness (ambient fill).
 MIN_LIT_FRACTION = 0.35
 # ...and no surface orientation gets less than this fraction of the mean shading (ambient floor).
@@ -142,7 +145,7 @@ def reference_irradiance(scene: SceneEstimate) -> Tensor:
 
 
 def sample_relight_params(scene: SceneEstimate, severity: int, generator: torch.Generator,
-                          p: float = 1.0) -> RelightParams:
+                          p: float = 1.0, points: Tensor | None = None) -> RelightParams:
     """Draw relighting parameters for every image of ``scene`` at ``severity`` (1..5).
 
     Random numbers come only from ``generator`` (CPU), in a fixed order, so a seed reproduces a
@@ -154,6 +157,7 @@ def sample_relight_params(scene: SceneEstimate, severity: int, generator: torch.
         severity: 1..5, see :mod:`physlit_aug.lighting.severity`.
         generator: a CPU ``torch.Generator``.
         p: probability that each sample is relit at all.
+        points: the scene's camera-frame points (``depth_to_points``), if already computed.
 
     Returns:
         :class:`RelightParams` on the scene's device.
@@ -187,12 +191,14 @@ def sample_relight_params(scene: SceneEstimate, severity: int, generator: torch.
     rows = lamp_v.round().long().clamp(0, height - 1).to(device)
     cols = lamp_u.round().long().clamp(0, width - 1).to(device)
     batch_index = torch.arange(batch, device=device)
-    points = depth_to_points(scene.depth, scene.K)
+    points = depth_to_points(scene.depth, scene.K) if points is None else points
     anchor = points[batch_index, :, rows, cols]  # (B,3)
     lamp_position = anchor * lamp_fraction.to(device, dtype)[:, None]
     lamp_position[:, 1] -= LAMP_LIFT * anchor[:, 2]
     lamp_position[:, 2] = lamp_position[:, 2].clamp_min(0.1 * anchor[:, 2])
-    distance = (points - lamp_position[:, :, None, None]).norm(dim=1).flatten(1)
+    # The median distance over a regular subsample of pixels (every 4th row and column).
+    sparse = points[:, :, ::4, ::4]
+    distance = length(sparse - lamp_position[:, :, None, None], keepdim=False).flatten(1)
     median_distance2 = distance.median(dim=1).values ** 2
     lamp_colour = kelvin_to_rgb(lamp_kelvin.to(dtype), white_balance_k=NEUTRAL_KELVIN).to(device)
     lamp_power = lamp_share.to(device, dtype) * e_ref * median_distance2
@@ -344,22 +350,52 @@ def ratio_scene(scene: SceneEstimate, base: Lighting) -> SceneEstimate:
 
 
 def relight_visibility(scene: SceneEstimate, params: RelightParams,
-                       steps: int = SHADOW_STEPS) -> Tensor:
+                       steps: int = SHADOW_STEPS, max_side: int = SHADOW_MAX_SIDE) -> Tensor:
     """Per-light visibility ``(B,2,H,W)`` (lamp, sun) with the draw's shadow strength.
 
-    Shadows come from :func:`physlit_aug.physics.shadows.screen_space_visibility`; a light that is
-    off gets visibility 1 (it contributes nothing anyway).
+    Shadows come from :func:`physlit_aug.physics.shadows.screen_space_visibility`, traced at a
+    working resolution whose longer side is at most ``max_side`` (shadow edges from a depth map
+    are soft anyway) and upsampled bilinearly. A light that is off gets visibility 1 (it
+    contributes nothing) and costs nothing.
     """
-    points = depth_to_points(scene.depth, scene.K)
-    to_lamp = params.lamp_position[:, :, None, None] - points
-    lamp_distance = to_lamp.norm(dim=1, keepdim=True).clamp_min(1e-6)
-    lamp = screen_space_visibility(points, scene.depth, scene.K, to_lamp / lamp_distance,
-                                   lamp_distance, steps=steps)
-    scene_size = scene.depth.flatten(1).max(dim=1).values.view(-1, 1, 1, 1)
-    sun = screen_space_visibility(points, scene.depth, scene.K,
-                                  params.sun_direction[:, :, None, None], scene_size, steps=steps)
+    batch = scene.batch_size
+    height, width = scene.size
+    on = torch.stack([params.lamp_on, params.sun_on], dim=1)  # (B,2)
+    visibility = torch.ones(batch, 2, height, width, dtype=scene.depth.dtype,
+                            device=scene.device)
+    if not bool(on.any()):
+        return visibility
+    depth, K = scene.depth, scene.K
+    scale = min(1.0, max_side / max(height, width))
+    if scale < 1.0:
+        size = (max(2, round(height * scale)), max(2, round(width * scale)))
+        depth = F.interpolate(depth, size=size, mode="nearest")
+        K = K.clone()
+        K[:, 0, :] = K[:, 0, :] * (size[1] / width)
+        K[:, 1, :] = K[:, 1, :] * (size[0] / height)
+        # pixel centres at integer coordinates: c' = (c + 0.5) s - 0.5
+        K[:, 0, 2] = (scene.K[:, 0, 2] + 0.5) * (size[1] / width) - 0.5
+        K[:, 1, 2] = (scene.K[:, 1, 2] + 0.5) * (size[0] / height) - 0.5
+    points = depth_to_points(depth, K)
+    traced = []
+    if bool(params.lamp_on.any()):
+        to_lamp = params.lamp_position[:, :, None, None] - points
+        lamp_distance = length(to_lamp).clamp_min(1e-6)
+        traced.append(screen_space_visibility(points, depth, K, to_lamp / lamp_distance,
+                                              lamp_distance, steps=steps))
+    else:
+        traced.append(torch.ones_like(depth))
+    if bool(params.sun_on.any()):
+        scene_size = depth.flatten(1).max(dim=1).values.view(-1, 1, 1, 1)
+        traced.append(screen_space_visibility(points, depth, K,
+                                              params.sun_direction[:, :, None, None], scene_size,
+                                              steps=steps))
+    else:
+        traced.append(torch.ones_like(depth))
+    binary = torch.cat(traced, dim=1)
+    if scale < 1.0:
+        binary = F.interpolate(binary, size=(height, width), mode="bilinear", align_corners=False)
     strength = params.shadow_strength.view(-1, 1, 1, 1)
-    visibility = torch.cat([lamp, sun], dim=1)
-    visibility = 1.0 - strength * (1.0 - visibility)
-    on = torch.stack([params.lamp_on, params.sun_on], dim=1)[:, :, None, None]
+    visibility = 1.0 - strength * (1.0 - binary)
+    on = on[:, :, None, None]
     return torch.where(on, visibility, torch.ones_like(visibility))

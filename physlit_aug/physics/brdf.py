@@ -31,6 +31,8 @@ import math
 import torch
 from torch import Tensor
 
+from physlit_aug.physics.vectors import length
+
 EPS = 1e-6
 """Guard for divisions by cosines and for normalising the half vector."""
 
@@ -289,7 +291,7 @@ def half_vector(light_dir: Tensor, view_dir: Tensor, dim: int = 1) -> Tensor:
         tensor([[0.7071, 0.7071, 0.0000]])
     """
     total = light_dir + view_dir
-    return total / total.norm(dim=dim, keepdim=True).clamp_min(EPS)
+    return total / length(total, dim=dim).clamp_min(EPS)
 
 
 def cook_torrance(

@@ -28,11 +28,15 @@ from physlit_aug.physics.geometry import depth_to_points
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.physics.sh import sh_irradiance
+from physlit_aug.physics.vectors import length
 
 EPS = 1e-6
 # Below this shading the ratio I * S'/S is unreliable (noise / residual dominate); relight blends
 # smoothly toward albedo * S' there. In linear shading units (1 = white surface at exposure).
 RATIO_SHADING_FLOOR = 0.02
+# Pixels whose brightest linear channel reaches this were clipped by the camera: their value is
+# not a measurement of A * S, so the ratio is not trusted there (the additive form is used).
+SATURATED_LINEAR = 0.98
 
 
 def _discrete_lights(normals: Tensor, points: Tensor | None, lighting: Lighting,
@@ -124,7 +128,7 @@ def specular_radiance(normals: Tensor, points: Tensor, lighting: Lighting, rough
     Shape:
         normals, points, f0: ``(B,3,H,W)``; roughness: ``(B,1,H,W)``; output ``(B,3,H,W)``.
     """
-    view = -points / points.norm(dim=1, keepdim=True).clamp_min(EPS)
+    view = -points / length(points).clamp_min(EPS)
     radiance = torch.zeros_like(normals)
     for direction, light_irradiance in _discrete_lights(normals, points, lighting, visibility):
         cosine = (normals * direction).sum(dim=1, keepdim=True).clamp_min(0.0)
@@ -151,6 +155,17 @@ def render(scene: SceneEstimate, lighting: Lighting, visibility: Tensor | None =
     return radiance
 
 
+def ratio_trust(image_linear: Tensor, shading: Tensor) -> Tensor:
+    """Weight ``t = S / (S + floor)`` of the ratio form, 0 on saturated (clipped) pixels.
+
+    Shape:
+        image_linear: ``(B,3,H,W)``; shading ``(B,1|3,H,W)``; output like ``shading``.
+    """
+    trust = shading / (shading + RATIO_SHADING_FLOOR)
+    clipped = image_linear.amax(dim=1, keepdim=True) >= SATURATED_LINEAR
+    return torch.where(clipped, torch.zeros_like(trust), trust)
+
+
 def relight_linear(image_linear: Tensor, scene: SceneEstimate, lighting: Lighting,
                    visibility: Tensor | None = None) -> Tensor:
     """Relight a linear image by the ratio form on its diffuse part.
@@ -160,7 +175,8 @@ def relight_linear(image_linear: Tensor, scene: SceneEstimate, lighting: Lightin
     the ratio is unreliable (noise over a tiny denominator), so the result blends smoothly, with
     weight ``t = S / (S + floor)`` (:data:`RATIO_SHADING_FLOOR`), toward the additive form
     ``I + albedo * (S' - S)``: the light added or removed, reflected by the albedo. Both forms
-    give back ``I`` exactly when ``S' = S``.
+    give back ``I`` exactly when ``S' = S``. Pixels the camera clipped (any linear channel
+    >= :data:`SATURATED_LINEAR`) use the additive form only (:func:`ratio_trust`).
 
     Shape:
         image_linear: ``(B,3,H,W)``; output ``(B,3,H,W)``.
@@ -171,7 +187,7 @@ def relight_linear(image_linear: Tensor, scene: SceneEstimate, lighting: Lightin
     if scene.specular is not None:
         diffuse = (diffuse - scene.specular).clamp_min(0.0)
     old_shading = scene.shading
-    trust = old_shading / (old_shading + RATIO_SHADING_FLOOR)
+    trust = ratio_trust(image_linear, old_shading)
     ratio = new_shading / old_shading.clamp_min(EPS)
     additive = diffuse + scene.albedo * (new_shading - old_shading)
     out = trust * diffuse * ratio + (1.0 - trust) * additive

@@ -282,3 +282,19 @@ def test_relight_runs_on_cuda() -> None:
     image = torch.rand(1, 3, *scene.size, device="cuda")
     out = pa.relight(image, light, scene=scene)
     assert out.device.type == "cuda" and out.shape == image.shape
+
+
+def test_clipped_pixels_take_the_additive_form() -> None:
+    scene = _sphere_scene(size=12)
+    light = pa.Lighting(sh=_lighting().sh)
+    seen, image = _observed(scene, light)
+    from physlit_aug.physics.color import srgb_to_linear
+
+    linear = srgb_to_linear(image).clone()
+    linear[..., 3, 4] = 1.0  # the camera clipped this pixel
+    doubled = pa.Lighting(sh=2 * light.sh)
+    out = shading.relight_linear(linear, seen, doubled)
+    s = seen.shading[..., 3, 4]
+    expected_clipped = linear[..., 3, 4] + seen.albedo[..., 3, 4] * s
+    torch.testing.assert_close(out[..., 3, 4], expected_clipped)
+    torch.testing.assert_close(out[..., 5, 5], 2 * linear[..., 5, 5])

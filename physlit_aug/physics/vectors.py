@@ -1,0 +1,34 @@
+"""Vector length and normalisation along a dimension.
+
+``(x * x).sum(dim).sqrt()`` rather than ``torch.linalg.vector_norm``: on CPU the latter is
+about 20x slower for the channel dimension of ``(B,3,H,W)`` tensors (a strided reduction), and the
+two agree to rounding.
+"""
+
+from __future__ import annotations
+
+from torch import Tensor
+
+EPS = 1e-12
+
+
+def length(x: Tensor, dim: int = 1, keepdim: bool = True) -> Tensor:
+    """Euclidean length of the vectors along ``dim``.
+
+    Example:
+        >>> import torch
+        >>> length(torch.tensor([[3.0, 4.0]]), dim=1).item()
+        5.0
+    """
+    return (x * x).sum(dim=dim, keepdim=keepdim).sqrt()
+
+
+def normalize(x: Tensor, dim: int = 1, eps: float = EPS) -> Tensor:
+    """Unit vectors along ``dim`` (zero vectors stay zero).
+
+    Example:
+        >>> import torch
+        >>> normalize(torch.tensor([[0.0, 2.0]]), dim=1).tolist()
+        [[0.0, 1.0]]
+    """
+    return x / length(x, dim=dim).clamp_min(eps)
