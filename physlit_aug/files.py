@@ -99,11 +99,11 @@ def relight_files(inputs: Sequence[str | Path], out: str | Path, variants: int =
             array = np.array(handle.convert("RGB"))
         image = torch.from_numpy(array).permute(2, 0, 1)[None].float() / 255.0
         scene = transform.estimate_scene(image)
-        base = fit_lighting(image, scene)
+        context = transform.prepare(image, scene, fit_lighting(image, scene))
         for k in todo:
             generator = torch.Generator().manual_seed(variant_seed(seed, job.relative, k))
             params = sample_relight_params(scene, transform.severity, generator, p=1.0)
-            relit = transform.transform(image, scene, params, base=base)
+            relit = transform.transform(image, scene, params, context=context)
             pixels = (relit[0].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().numpy()
             path = output_path(out, job, k)
             save_png_atomic(pixels, path)

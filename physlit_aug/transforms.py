@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -39,11 +40,23 @@ from physlit_aug.lighting import (
     sample_relight_params,
     severity_level,
 )
-from physlit_aug.physics.cached import prepare_relight, relight_prepared
+from physlit_aug.physics.cached import PreparedRelight, prepare_relight, relight_prepared
 from physlit_aug.physics.color import linear_to_srgb, srgb_to_linear
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.relighting import fit_lighting, match_scene
+
+
+@dataclass(frozen=True)
+class RelightContext:
+    """Draw-independent state of relighting one batch: the floored fitted lighting, the mean SH
+    basis used for metering, and the cached shading buffers (:class:`PreparedRelight`)."""
+
+    image: Tensor
+    scene: SceneEstimate
+    base: Lighting
+    mean_basis: Tensor
+    prepared: PreparedRelight
 
 
 def combined_seed(seed: int, worker_seed: int | None) -> int:
@@ -153,26 +166,35 @@ class PhysicsRelight(nn.Module):
         """Draw parameters for a batch (the 'sample' half)."""
         return sample_relight_params(scene, self.severity, self.generator, self.p)
 
+    def prepare(self, image: Tensor, scene: SceneEstimate,
+                base: Lighting | None = None) -> RelightContext:
+        """Everything about a batch that does not depend on the draw (reuse it across draws)."""
+        if base is None:
+            base = fit_lighting(image, scene)
+        mean_basis = mean_sh_basis(scene)
+        base = ambient_floor(base, mean_basis)
+        prepared = prepare_relight(srgb_to_linear(image), ratio_scene(scene, base))
+        return RelightContext(image=image, scene=scene, base=base, mean_basis=mean_basis,
+                              prepared=prepared)
+
     def transform(self, image: Tensor, scene: SceneEstimate, params: RelightParams,
-                  base: Lighting | None = None) -> Tensor:
+                  base: Lighting | None = None,
+                  context: RelightContext | None = None) -> Tensor:
         """Relight a float ``(B,3,H,W)`` sRGB batch with given parameters (the 'apply' half;
         named like torchvision v2's ``transform``, since ``nn.Module.apply`` is taken).
 
-        ``base`` is the images' own fitted lighting (computed when not given).
+        ``base`` is the images' own fitted lighting (computed when not given); ``context`` (from
+        :meth:`prepare` on the same image and scene) skips all draw-independent work.
         """
         if params.batch_size != image.shape[0]:
             raise ValueError(f"params has batch size {params.batch_size}, image has "
                              f"{image.shape[0]}")
         params = params.to(image.device)
-        if base is None:
-            base = fit_lighting(image, scene)
-        mean_basis = mean_sh_basis(scene)
-        base = ambient_floor(base, mean_basis)
-        lighting = relit_lighting(base, params, mean_basis)
+        if context is None:
+            context = self.prepare(image, scene, base)
+        lighting = relit_lighting(context.base, params, context.mean_basis)
         visibility = relight_visibility(scene, params) if self.shadows else None
-        linear = srgb_to_linear(image)
-        relit = relight_prepared(prepare_relight(linear, ratio_scene(scene, base)), lighting,
-                                 visibility)
+        relit = relight_prepared(context.prepared, lighting, visibility)
         out = linear_to_srgb(relit.clamp(0.0, 1.0))
         applied = params.applied.view(-1, 1, 1, 1)
         return torch.where(applied, out, image)
