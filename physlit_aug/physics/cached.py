@@ -39,7 +39,7 @@ from physlit_aug.physics.geometry import depth_to_points
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.physics.sh import SH_BAND, SH_ZONAL_A, sh_basis
-from physlit_aug.physics.shading import EPS, ratio_trust
+from physlit_aug.physics.shading import EPS, ratio_trust, unclipped_diffuse
 
 
 @dataclass(frozen=True)
@@ -92,7 +92,8 @@ def prepare_relight(image_linear: Tensor, scene: SceneEstimate) -> PreparedRelig
     if scene.specular is not None:
         diffuse = (diffuse - scene.specular).clamp_min(0.0)
     old = scene.shading
-    trust = ratio_trust(image_linear, old)
+    diffuse = unclipped_diffuse(diffuse, image_linear, scene.albedo, old)
+    trust = ratio_trust(old)
     effective_albedo = trust * diffuse / old.clamp_min(EPS) + (1.0 - trust) * scene.albedo
     kept = (1.0 - trust) * (diffuse - scene.albedo * old)
     normals = _flat(scene.normals)

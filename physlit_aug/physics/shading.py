@@ -34,9 +34,12 @@ EPS = 1e-6
 # Below this shading the ratio I * S'/S is unreliable (noise / residual dominate); relight blends
 # smoothly toward albedo * S' there. In linear shading units (1 = white surface at exposure).
 RATIO_SHADING_FLOOR = 0.02
-# Pixels whose brightest linear channel reaches this were clipped by the camera: their value is
-# not a measurement of A * S, so the ratio is not trusted there (the additive form is used).
+# Pixels whose brightest linear channel reaches SATURATED_LINEAR were clipped by the camera: the
+# true value is at least the recorded one, so the diffuse part is taken as max(I, A * S) there.
+# The weight fades in linearly from NEAR_SATURATED_LINEAR (next to a clipped region the brightest
+# channel is usually clipped already and the others are not).
 SATURATED_LINEAR = 0.98
+NEAR_SATURATED_LINEAR = 0.8
 
 
 def _discrete_lights(normals: Tensor, points: Tensor | None, lighting: Lighting,
@@ -155,15 +158,26 @@ def render(scene: SceneEstimate, lighting: Lighting, visibility: Tensor | None =
     return radiance
 
 
-def ratio_trust(image_linear: Tensor, shading: Tensor) -> Tensor:
-    """Weight ``t = S / (S + floor)`` of the ratio form, 0 on saturated (clipped) pixels.
+def ratio_trust(shading: Tensor) -> Tensor:
+    """Weight ``t = S / (S + floor)`` of the ratio form against the additive form."""
+    return shading / (shading + RATIO_SHADING_FLOOR)
+
+
+def unclipped_diffuse(diffuse: Tensor, image_linear: Tensor, albedo: Tensor,
+                      shading: Tensor) -> Tensor:
+    """The diffuse radiance with camera clipping undone where the estimate says so.
+
+    A clipped pixel only tells that the radiance was at least the recorded value, so it is
+    replaced by ``max(D, A S)``, blended in as the brightest channel goes from
+    :data:`NEAR_SATURATED_LINEAR` to :data:`SATURATED_LINEAR`.
 
     Shape:
-        image_linear: ``(B,3,H,W)``; shading ``(B,1|3,H,W)``; output like ``shading``.
+        diffuse, image_linear, albedo: ``(B,3,H,W)``; shading ``(B,1|3,H,W)``.
     """
-    trust = shading / (shading + RATIO_SHADING_FLOOR)
-    clipped = image_linear.amax(dim=1, keepdim=True) >= SATURATED_LINEAR
-    return torch.where(clipped, torch.zeros_like(trust), trust)
+    brightest = image_linear.amax(dim=1, keepdim=True)
+    clipped = ((brightest - NEAR_SATURATED_LINEAR)
+               / (SATURATED_LINEAR - NEAR_SATURATED_LINEAR)).clamp(0.0, 1.0)
+    return diffuse + clipped * (torch.maximum(diffuse, albedo * shading) - diffuse)
 
 
 def relight_linear(image_linear: Tensor, scene: SceneEstimate, lighting: Lighting,
@@ -175,8 +189,8 @@ def relight_linear(image_linear: Tensor, scene: SceneEstimate, lighting: Lightin
     the ratio is unreliable (noise over a tiny denominator), so the result blends smoothly, with
     weight ``t = S / (S + floor)`` (:data:`RATIO_SHADING_FLOOR`), toward the additive form
     ``I + albedo * (S' - S)``: the light added or removed, reflected by the albedo. Both forms
-    give back ``I`` exactly when ``S' = S``. Pixels the camera clipped (any linear channel
-    >= :data:`SATURATED_LINEAR`) use the additive form only (:func:`ratio_trust`).
+    give back ``I`` exactly when ``S' = S`` (up to :func:`unclipped_diffuse` on pixels the camera
+    clipped).
 
     Shape:
         image_linear: ``(B,3,H,W)``; output ``(B,3,H,W)``.
@@ -187,7 +201,8 @@ def relight_linear(image_linear: Tensor, scene: SceneEstimate, lighting: Lightin
     if scene.specular is not None:
         diffuse = (diffuse - scene.specular).clamp_min(0.0)
     old_shading = scene.shading
-    trust = ratio_trust(image_linear, old_shading)
+    diffuse = unclipped_diffuse(diffuse, image_linear, scene.albedo, old_shading)
+    trust = ratio_trust(old_shading)
     ratio = new_shading / old_shading.clamp_min(EPS)
     additive = diffuse + scene.albedo * (new_shading - old_shading)
     out = trust * diffuse * ratio + (1.0 - trust) * additive

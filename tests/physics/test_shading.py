@@ -284,17 +284,23 @@ def test_relight_runs_on_cuda() -> None:
     assert out.device.type == "cuda" and out.shape == image.shape
 
 
-def test_clipped_pixels_take_the_additive_form() -> None:
+def test_clipped_pixels_are_relit_from_at_least_their_reconstruction() -> None:
     scene = _sphere_scene(size=12)
     light = pa.Lighting(sh=_lighting().sh)
     seen, image = _observed(scene, light)
     from physlit_aug.physics.color import srgb_to_linear
 
-    linear = srgb_to_linear(image).clone()
-    linear[..., 3, 4] = 1.0  # the camera clipped this pixel
-    doubled = pa.Lighting(sh=2 * light.sh)
-    out = shading.relight_linear(linear, seen, doubled)
-    s = seen.shading[..., 3, 4]
-    expected_clipped = linear[..., 3, 4] + seen.albedo[..., 3, 4] * s
-    torch.testing.assert_close(out[..., 3, 4], expected_clipped)
-    torch.testing.assert_close(out[..., 5, 5], 2 * linear[..., 5, 5])
+    original = srgb_to_linear(image)
+    linear = original.clone()
+    k = 2.0 / float((seen.albedo * seen.shading)[..., 3, 4].min())
+    # The estimate says this pixel is k times brighter than recorded (> 1): the camera clipped it.
+    bright = pa.SceneEstimate(**{**seen.tensors(), "shading": seen.shading * k})
+    linear[..., 3, 4] = 1.0
+    out = shading.relight_linear(linear, bright, pa.Lighting(sh=2 * k * light.sh))
+    # relit from max(I, A kS) = A kS: the exact answer A S' = 2 k A S
+    torch.testing.assert_close(out[..., 3, 4], 2 * k * (seen.albedo * seen.shading)[..., 3, 4])
+    # every other pixel is relit exactly as if nothing had been clipped
+    reference = shading.relight_linear(original, bright, pa.Lighting(sh=2 * k * light.sh))
+    keep = torch.ones(12, 12, dtype=torch.bool)
+    keep[3, 4] = False
+    torch.testing.assert_close(out[..., keep], reference[..., keep])
