@@ -20,11 +20,15 @@ def _positive_int(text: str) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from physlit_aug.demo import run_demo
+    from physlit_aug.demo import run_demo, run_estimated_demo
 
     path = run_demo(out=Path(args.out), n_rooms=args.rooms, n_lightings=args.lightings,
                     size=args.size, seed=args.seed)
-    print(f"demo grid written to {path}")
+    print(f"demo grid (ground-truth geometry) written to {path}")
+    if not args.no_estimated:
+        estimated = run_estimated_demo(out=Path(args.out), images=args.images, seed=args.seed)
+        if estimated is not None:
+            print(f"demo grid (estimated geometry) written to {estimated}")
     return 0
 
 
@@ -82,6 +86,10 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--lightings", type=_positive_int, default=4, help="relit columns")
     demo.add_argument("--size", type=_positive_int, default=192, help="image side in pixels")
     demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--images", nargs="*", type=Path, default=None,
+                      help="your own images for the estimated-geometry grid")
+    demo.add_argument("--no-estimated", action="store_true",
+                      help="only the ground-truth grid (no scene estimation)")
     demo.set_defaults(run=_cmd_demo)
 
     relight = commands.add_parser("relight", help="relight image files (PNG out, resumable)")

@@ -138,3 +138,93 @@ def run_demo(out: Path, n_rooms: int = 4, n_lightings: int = 4, size: int = 192,
     path = out / GRID_NAME
     canvas.save(path)
     return path
+
+
+ESTIMATED_GRID_NAME = "demo_estimated.png"
+DIFFERENCE_GAIN = 4.0
+"""Amplification of the ``|relit - original|`` maps in the estimated-geometry grid."""
+
+
+def _photo_inputs(images: list[Path] | None, size: int) -> list[tuple[str, Tensor]]:
+    """The user's images, or a few scikit-image photos when it is installed (dev extra)."""
+    loaded: list[tuple[str, Tensor]] = []
+    if images:
+        for path in images:
+            with Image.open(path) as handle:
+                array = np.array(handle.convert("RGB"))
+            loaded.append((Path(path).name, torch.from_numpy(array).permute(2, 0, 1)))
+    else:
+        try:
+            from skimage import data
+        except ImportError:
+            return []
+        loaded = [(name, torch.from_numpy(getattr(data, name)()).permute(2, 0, 1))
+                  for name in ("astronaut", "coffee", "chelsea")]
+    out = []
+    for name, image in loaded:
+        side = min(image.shape[1:])
+        top, left = (image.shape[1] - side) // 2, (image.shape[2] - side) // 2
+        crop = image[:, top:top + side, left:left + side][None].float() / 255.0
+        out.append((name, torch.nn.functional.interpolate(crop, size=(size, size),
+                                                          mode="area")[0].clamp(0, 1)))
+    return out
+
+
+def run_estimated_demo(out: Path, images: list[Path] | None = None, n_rooms: int = 2,
+                       n_variants: int = 3, size: int = 160, seed: int = 0,
+                       severity: int = 4) -> Path | None:
+    """The product path on estimated geometry: rows are procedural rooms and photos; columns are
+    the original, ``n_variants`` draws of :class:`~physlit_aug.transforms.PhysicsRelight` (scene
+    estimated by the default estimators, nothing from the renderer) and, after them, each
+    variant's ``|relit - original|`` amplified by :data:`DIFFERENCE_GAIN`.
+
+    Returns the PNG path, or None (with a message) when the default depth network is missing.
+    """
+    from physlit_aug.estimators.base import EstimatorNotAvailableError
+    from physlit_aug.transforms import PhysicsRelight
+
+    start = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rooms = sample_rooms(list(range(seed + 100, seed + 100 + n_rooms)), size=size)
+    rendered = render_room(rooms, sample_room_lighting(rooms, torch.Generator().manual_seed(seed)))
+    inputs = [(f"room {seed + 100 + i}", rendered.image_srgb[i]) for i in range(n_rooms)]
+    inputs += _photo_inputs(images, size)
+    transform = PhysicsRelight(severity=severity, seed=seed)
+    rows: list[tuple[str, list[Tensor]]] = []
+    try:
+        for name, image in inputs:
+            scene = transform.estimate_scene(image[None])
+            context = transform.prepare(image[None], scene)
+            variants = []
+            for _ in range(n_variants):
+                params = transform.make_params(scene)
+                variants.append(transform.transform(image[None], scene, params,
+                                                    context=context)[0])
+            differences = [((v - image).abs() * DIFFERENCE_GAIN).clamp(0, 1) for v in variants]
+            rows.append((name, [image, *variants, *differences]))
+    except EstimatorNotAvailableError as error:
+        print(f"estimated-geometry grid skipped: {str(error).splitlines()[0]}")
+        return None
+    labels = (["original"] + [f"relit {k + 1}" for k in range(n_variants)]
+              + [f"|diff {k + 1}| x{DIFFERENCE_GAIN:g}" for k in range(n_variants)])
+    columns = len(labels)
+    width = columns * size + (columns + 1) * GAP
+    height = TITLE_HEIGHT + len(rows) * (size + LABEL_HEIGHT + GAP) + GAP
+    canvas = Image.new("RGB", (width, height), BACKGROUND)
+    draw = ImageDraw.Draw(canvas)
+    draw.text((GAP, 4), f"physlit-aug demo: PhysicsRelight(severity={severity}) on ESTIMATED "
+              f"geometry ({transform.estimator_identity()[:90]})", fill=TEXT, font=_font(13))
+    draw.text((GAP, 22), f"rows: procedural rooms and photos; {size}x{size}; "
+              f"{time.perf_counter() - start:.1f} s on the CPU", fill=DIM_TEXT, font=_font(11))
+    label_font = _font(12)
+    for r, (name, cells) in enumerate(rows):
+        top = TITLE_HEIGHT + r * (size + LABEL_HEIGHT + GAP)
+        for c, cell in enumerate(cells):
+            left = GAP + c * (size + GAP)
+            text = f"{name}: {labels[c]}" if c == 0 else labels[c]
+            draw.text((left + 2, top + 2), text, fill=TEXT, font=label_font)
+            canvas.paste(_to_pil(cell), (left, top + LABEL_HEIGHT))
+    path = out / ESTIMATED_GRID_NAME
+    canvas.save(path)
+    return path
