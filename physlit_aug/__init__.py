@@ -3,6 +3,7 @@
 Same scene, same materials, new light that a real light source could have made.
 """
 
+from physlit_aug import bench
 from physlit_aug._version import __version__
 from physlit_aug.datasets import RelitDataset
 from physlit_aug.estimators.api import estimate
@@ -19,6 +20,7 @@ __all__ = [
     "RelitDataset",
     "SceneEstimate",
     "__version__",
+    "bench",
     "estimate",
     "fit_lighting",
     "relight",

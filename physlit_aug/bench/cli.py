@@ -1,0 +1,171 @@
+"""The ``physlit-aug bench`` sub-commands (``build`` and ``eval``), added to the main parser by
+:func:`add_bench_parser`. Each parses its arguments and calls one library function."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from physlit_aug.bench.build import SEVERITIES, parse_severities, parse_shard
+from physlit_aug.bench.evaluate import IMAGENET_MEAN, IMAGENET_STD
+
+EXIT_USAGE = 2
+"""Exit code of a user error (bad path, unknown model), as argparse uses."""
+
+EXIT_INTERRUPTED = 130
+"""Exit code after Ctrl-C (128 + SIGINT)."""
+
+
+def _argument_type(parse: Callable[[str], Any]) -> Callable[[str], Any]:
+    """Turn a parser's ValueError into argparse's usage error."""
+    def convert(text: str) -> Any:
+        try:
+            return parse(text)
+        except ValueError as error:
+            raise argparse.ArgumentTypeError(str(error)) from None
+
+    convert.__name__ = parse.__name__
+    return convert
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value <= 0:
+        raise ValueError(f"expected a positive integer, got {text}")
+    return value
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    from physlit_aug.estimators.base import EstimatorNotAvailableError
+
+    return (FileNotFoundError, ValueError, TypeError, ImportError, EstimatorNotAvailableError)
+
+
+def _cmd_bench_build(args: argparse.Namespace) -> int:
+    from physlit_aug.bench.build import iter_relit_set, shard_from_env
+    from physlit_aug.transforms import PhysicsRelight
+
+    written = skipped = 0
+    try:
+        shard = args.shard if args.shard is not None else shard_from_env()
+        transform = PhysicsRelight(seed=args.seed, depth=args.depth, intrinsics=args.intrinsics,
+                                   fov_deg=args.fov, shadows=not args.no_shadows,
+                                   max_side=args.max_side)
+        for step in iter_relit_set(args.src, args.out, severities=args.severities,
+                                   seed=args.seed, transform=transform, shard=shard,
+                                   progress=not args.quiet):
+            written += step.written
+            skipped += step.skipped
+    except KeyboardInterrupt:
+        print(f"interrupted after {written} new images; finished files and manifest lines are "
+              "complete, rerun the same command to continue", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except _user_errors() as error:
+        print(f"physlit-aug bench build: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    print(f"{written} relit images written to {args.out} ({skipped} already done), shard "
+          f"{shard[0]}/{shard[1]}")
+    return 0
+
+
+def _cmd_bench_eval(args: argparse.Namespace) -> int:
+    from physlit_aug.bench.evaluate import (
+        Preprocess,
+        benchmark_classes,
+        evaluate,
+        load_model,
+        model_info,
+        plot_report,
+        save_report_json,
+    )
+
+    try:
+        classes = benchmark_classes(args.data, args.clean, args.severities)
+        model = load_model(args.model, args.weights, num_classes=len(classes))
+        preprocess = Preprocess(size=args.size, resize=args.resize, mean=tuple(args.mean),
+                                std=tuple(args.std))
+        report = evaluate(model, args.data, clean=args.clean, severities=args.severities,
+                          classes=classes, batch_size=args.batch_size, device=args.device,
+                          preprocess=preprocess, num_workers=args.workers,
+                          progress=not args.quiet, info=model_info(args.model, args.weights))
+        json_path = save_report_json(report, args.out)
+        print(f"report written to {json_path}")
+        if not args.no_plot:
+            plot_path = args.plot if args.plot is not None else Path(args.out).with_suffix(".png")
+            plot_report(report, plot_path)
+            print(f"plot written to {plot_path}")
+    except _user_errors() as error:
+        print(f"physlit-aug bench eval: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    if report.clean is not None:
+        print(f"clean: accuracy {report.clean.accuracy:.4f} ({report.clean.total} images)")
+    for severity, result in report.severities.items():
+        increase = report.relative_error_increase(severity)
+        extra = "" if increase is None else f", relative error increase {increase:+.3f}"
+        print(f"severity {severity}: accuracy {result.accuracy:.4f} ({result.total} images)"
+              f"{extra}")
+    mean = report.mean_relative_error_increase
+    if mean is not None:
+        print(f"mean relative error increase (relative mCE style): {mean:+.4f}")
+    return 0
+
+
+def add_bench_parser(commands: Any) -> argparse.ArgumentParser:
+    """Add ``bench`` with its ``build`` and ``eval`` sub-commands to a sub-parsers object
+    (``parser.add_subparsers(...)``); each sets ``run`` to its handler. Returns the ``bench``
+    parser."""
+    severities = _argument_type(parse_severities)
+    bench = commands.add_parser("bench", help="relit robustness benchmarks (build, eval)")
+    bench_commands = bench.add_subparsers(dest="bench_command", required=True)
+
+    build = bench_commands.add_parser(
+        "build", help="relit copies of an image folder at severities 1..5, with a manifest")
+    build.add_argument("src", help="source image folder (ImageFolder tree)")
+    build.add_argument("out", help="output folder (severity_<s>/... and manifest*.jsonl)")
+    build.add_argument("--severities", type=severities, default=SEVERITIES,
+                       help="e.g. 1-5 (default) or 1,3,5")
+    build.add_argument("--seed", type=int, default=0, help="base seed of the draws")
+    build.add_argument("--shard", type=_argument_type(parse_shard), default=None,
+                       help="i/n: handle shard i of n (default: torchrun's RANK/WORLD_SIZE, "
+                            "else 0/1)")
+    build.add_argument("--depth", default=None,
+                       help="depth estimator: 'bundled' (default), 'midas:DIR', 'hf:DIR'")
+    build.add_argument("--intrinsics", default=None,
+                       help="intrinsic decomposer name (default: the library's default)")
+    build.add_argument("--fov", type=float, default=None, help="horizontal field of view, deg")
+    build.add_argument("--max-side", type=_argument_type(_positive_int), default=512,
+                       help="working resolution of the estimators (default 512)")
+    build.add_argument("--no-shadows", action="store_true")
+    build.add_argument("--quiet", action="store_true", help="no progress bar")
+    build.set_defaults(run=_cmd_bench_build)
+
+    evaluate = bench_commands.add_parser(
+        "eval", help="accuracy of a classifier per severity of a built benchmark")
+    evaluate.add_argument("--model", required=True,
+                          help="torchvision:NAME or python:module:function (a model factory)")
+    evaluate.add_argument("--weights", default=None,
+                          help="local state dict (torch.load weights_only=True; never downloads)")
+    evaluate.add_argument("--data", required=True, help="the benchmark folder (bench build OUT)")
+    evaluate.add_argument("--clean", default=None, help="the clean source folder")
+    evaluate.add_argument("--out", default="report.json", help="JSON report (default report.json)")
+    evaluate.add_argument("--plot", default=None, help="plot file (default: --out with .png)")
+    evaluate.add_argument("--no-plot", action="store_true", help="JSON only (no matplotlib)")
+    evaluate.add_argument("--severities", type=severities, default=None,
+                          help="subset to evaluate (default: every severity_<s> folder)")
+    evaluate.add_argument("--batch-size", type=_argument_type(_positive_int), default=32)
+    evaluate.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    evaluate.add_argument("--workers", type=int, default=0, help="DataLoader workers")
+    evaluate.add_argument("--size", type=_argument_type(_positive_int), default=224,
+                          help="center-crop side (default 224)")
+    evaluate.add_argument("--resize", type=_argument_type(_positive_int), default=None,
+                          help="shorter side before the crop (default size / 0.875)")
+    evaluate.add_argument("--mean", type=float, nargs=3, default=list(IMAGENET_MEAN),
+                          metavar=("R", "G", "B"), help="normalisation mean (ImageNet)")
+    evaluate.add_argument("--std", type=float, nargs=3, default=list(IMAGENET_STD),
+                          metavar=("R", "G", "B"), help="normalisation std (ImageNet)")
+    evaluate.add_argument("--quiet", action="store_true", help="no progress bars")
+    evaluate.set_defaults(run=_cmd_bench_eval)
+    return bench
