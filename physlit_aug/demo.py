@@ -141,7 +141,7 @@ def run_demo(out: Path, n_rooms: int = 4, n_lightings: int = 4, size: int = 192,
 
 
 ESTIMATED_GRID_NAME = "demo_estimated.png"
-DIFFERENCE_GAIN = 4.0
+DIFFERENCE_GAIN = 2.0
 """Amplification of the ``|relit - original|`` maps in the estimated-geometry grid."""
 
 
@@ -172,7 +172,7 @@ def _photo_inputs(images: list[Path] | None, size: int) -> list[tuple[str, Tenso
 
 def run_estimated_demo(out: Path, images: list[Path] | None = None, n_rooms: int = 2,
                        n_variants: int = 3, size: int = 160, seed: int = 0,
-                       severity: int = 4) -> Path | None:
+                       severity: int = 3) -> Path | None:
     """The product path on estimated geometry: rows are procedural rooms and photos; columns are
     the original, ``n_variants`` draws of :class:`~physlit_aug.transforms.PhysicsRelight` (scene
     estimated by the default estimators, nothing from the renderer) and, after them, each

@@ -1,0 +1,792 @@
+"""Bundled networks: depth + normals (:class:`BundledDepth`) and intrinsic images
+(:class:`BundledIntrinsics`).
+
+Two small fully convolutional U-Nets (Ronneberger et al. 2015) trained by
+``python -m training.train_estimators`` on the procedural rooms of :mod:`physlit_aug.scenes`
+(plus procedural curved shapes) with heavy domain randomisation; their weights ship in
+``physlit_aug/assets`` (``*.safetensors``, with ``bundled_estimators.json`` saying how they were
+trained and what they scored on held-out scenes).
+
+What they predict:
+
+* the depth net (:func:`depth_net_config`): per pixel **log z-depth** (the scale is learned from
+  rooms, so depth is roughly in metres indoors but *not* metric: ``is_metric=False``) **and
+  camera-frame normals** (unit, facing the camera). Normals are predicted directly rather than
+  differentiated from the predicted depth: that is far more robust (a depth error of a few
+  percent is a normal error of tens of degrees once differentiated).
+* the intrinsics net (:func:`intrinsic_net_config`): one encoder, two decoders: **albedo** (3
+  channels, linear, in [0, 1]) and **shading** (1 channel of log luminance shading plus a smooth
+  3-channel tint of luminance 1), from the sRGB image and the normals.
+
+The nets never run at the working resolution itself: their first convolution halves it and the
+heads predict at half (depth, normals, albedo) or a quarter (shading) of it, which keeps them
+fast on a CPU.
+
+Inference runs the nets at a bounded working resolution (short side
+:data:`WORKING_SHORT_SIDE`, long side at most :data:`MAX_ASPECT` times that, both multiples of
+:data:`SIZE_MULTIPLE`) and upsamples: network memory is bounded by that size (about 25 MB of
+activations per image in float32, processed in chunks of ``batch_size`` images) whatever the
+input; only the output maps have the input's size. Albedo gets its high-frequency detail back
+from the full-resolution image (detail transfer, Petschnigg et al. 2004), then the shading is
+refined with the albedo fixed (:func:`refine_shading`: a few Jacobi iterations of
+geometry-weighted smoothness at the net's resolution, the seed's section 5.2).
+
+References:
+    O. Ronneberger, P. Fischer, T. Brox, "U-Net: Convolutional Networks for Biomedical Image
+    Segmentation", MICCAI 2015.
+    D. Eigen, C. Puhrsch, R. Fergus, "Depth Map Prediction from a Single Image using a Multi-Scale
+    Deep Network", NIPS 2014 (log depth, scale-invariant loss).
+    W. Liu, A. Rabinovich, A. Berg, "ParseNet: Looking Wider to See Better", 2015 (global context).
+    G. Petschnigg et al., "Digital Photography with Flash and No-Flash Image Pairs", SIGGRAPH 2004
+    (detail transfer).
+    Z. Farbman et al., "Edge-Preserving Decompositions for Multi-Scale Tone and Detail
+    Manipulation", SIGGRAPH 2008 (weighted least squares smoothing).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from physlit_aug import checks
+from physlit_aug.estimators.base import (
+    IDENTITY_HASH_CHARS,
+    DepthPrediction,
+    EstimatorNotAvailableError,
+    settings_hash,
+    sha256_file,
+    tensor_hash,
+)
+from physlit_aug.physics.color import luminance, srgb_to_linear
+from physlit_aug.physics.geometry import DEFAULT_FOV_DEG, intrinsics_from_fov
+
+VERSION = "1"
+"""Code version in the identities; bump when the output for the same weights could change."""
+
+ASSETS_DIR = Path(__file__).resolve().parent.parent / "assets"
+DEPTH_WEIGHTS_FILE = "bundled_depth.safetensors"
+INTRINSICS_WEIGHTS_FILE = "bundled_intrinsics.safetensors"
+MANIFEST_FILE = "bundled_estimators.json"
+TRAIN_COMMAND = "python -m training.train_estimators --config training/configs/estimators.yaml"
+WEIGHTS_FORMAT = "physlit_aug.bundled/1"
+"""``format`` entry of the safetensors metadata of a bundled weight file."""
+
+WORKING_SHORT_SIDE = 128
+"""Short side (pixels) of the working resolution the nets run at."""
+MAX_ASPECT = 2.0
+"""The long side of the working resolution is at most this times the short side."""
+SIZE_MULTIPLE = 16
+"""Working sizes are multiples of this (four stride-2 levels)."""
+MIN_INPUT_SIZE = 8
+"""Images with a side below this many pixels are refused (too little to estimate from)."""
+DEFAULT_BATCH_SIZE = 16
+"""Images per network call (bounds memory for large batches)."""
+
+EPS = 1e-6
+LOG_DEPTH_RANGE = (-4.0, 5.0)
+"""Clamp of the predicted log depth: depth in ``[0.018, 148]`` scene units."""
+LOG_SHADING_RANGE = (-9.0, 4.0)
+"""Clamp of log shading in image units (linear RGB)."""
+TINT_LOG_RANGE = 1.0
+"""The tint's log channel ratios are bounded by ``+-`` this (``tanh``), a saturation bound."""
+FACING_COSINE = 1e-3
+"""Normals are made to satisfy ``dot(n, ray) <= -FACING_COSINE`` (strictly facing)."""
+FACING_MARGIN = 0.05
+"""Facing margin at the net's resolution: larger than the ray change across a bilinear
+upsampling footprint (``sqrt(2)`` net pixels, 0.026 rad for a 64-px-wide output at 60 deg)."""
+INPUT_STD_FLOOR = 0.05
+"""Floor of the per-image standard deviation used to normalise the network input."""
+
+DETAIL_RATIO_RANGE = (0.5, 2.0)
+"""Bounds of the full-resolution detail ratio transferred to the albedo."""
+REFINE_ITERATIONS = 8
+REFINE_SMOOTHNESS = 2.0
+"""Weight of the geometry-weighted smoothness relative to the data term in the refinement."""
+REFINE_NORMAL_SIGMA = 0.02
+"""Neighbour weight ``exp(-(1 - n_p . n_q) / sigma)``: a 20 degree crease weighs 0.05."""
+REFINE_LOW_CONFIDENCE = 0.1
+"""Data weight of clipped or nearly black pixels in the refinement (they say little about S)."""
+CLIPPED_SRGB = 0.99
+DARK_LINEAR = 0.002
+
+
+class BundledWeightsError(EstimatorNotAvailableError):
+    """A bundled weight file is missing, unreadable or does not match the network."""
+
+
+# --- networks ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class UNetConfig:
+    """Architecture of a bundled U-Net (stored in the weight file's metadata).
+
+    Args:
+        in_channels: input channels.
+        channels: feature channels per level; level ``i`` has stride ``2**(i + 1)`` (the first
+            convolution already halves the resolution: nothing runs at the input resolution).
+        heads: decoder name -> ``(out_channels, finest_level)``; a head predicts at the stride of
+            its finest level (``0``: half the input resolution) and the caller upsamples.
+    """
+
+    in_channels: int
+    channels: tuple[int, ...] = (16, 32, 64, 96)
+    heads: dict[str, tuple[int, int]] = field(default_factory=dict)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> UNetConfig:
+        raw = json.loads(text)
+        return cls(in_channels=int(raw["in_channels"]),
+                   channels=tuple(int(c) for c in raw["channels"]),
+                   heads={k: (int(v[0]), int(v[1])) for k, v in raw["heads"].items()})
+
+
+def _conv_bn_relu(in_channels: int, out_channels: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(in_channels, out_channels, 3, stride, 1, bias=False),
+        nn.BatchNorm2d(out_channels),
+        nn.ReLU(inplace=True),
+    )
+
+
+class UNet(nn.Module):
+    """Stride-2 encoder levels, global context at the bottleneck, one decoder per head.
+
+    The input size must be a multiple of ``2 ** len(channels)``.
+
+    Example:
+        >>> net = UNet(UNetConfig(3, (8, 16), {"out": (2, 0)}))
+        >>> net(torch.rand(1, 3, 16, 16))["out"].shape  # half resolution
+        torch.Size([1, 2, 8, 8])
+    """
+
+    def __init__(self, config: UNetConfig) -> None:
+        super().__init__()
+        self.config = config
+        channels = config.channels
+        self.encoder = nn.ModuleList()
+        previous = config.in_channels
+        for level, width in enumerate(channels):
+            if level == 0:  # a single strided convolution: the cheap stem
+                self.encoder.append(_conv_bn_relu(previous, width, stride=2))
+            else:
+                self.encoder.append(nn.Sequential(_conv_bn_relu(previous, width, stride=2),
+                                                  _conv_bn_relu(width, width)))
+            previous = width
+        self.context = nn.Conv2d(channels[-1], channels[-1], 1)
+        self.decoders = nn.ModuleDict()
+        self.outputs = nn.ModuleDict()
+        for name, (out_channels, finest) in config.heads.items():
+            blocks = nn.ModuleList()
+            previous = channels[-1]
+            for level in range(len(channels) - 2, finest - 1, -1):
+                blocks.append(_conv_bn_relu(previous + channels[level], channels[level]))
+                previous = channels[level]
+            self.decoders[name] = blocks
+            self.outputs[name] = nn.Conv2d(previous, out_channels, 3, 1, 1)
+
+    def forward(self, x: Tensor) -> dict[str, Tensor]:
+        skips = []
+        for stage in self.encoder:
+            x = stage(x)
+            skips.append(x)
+        # Image-level context: every pixel sees a summary of the whole image (ParseNet).
+        x = x + self.context(x.mean(dim=(2, 3), keepdim=True))
+        out: dict[str, Tensor] = {}
+        for name, blocks in self.decoders.items():
+            y = x
+            for index, block in enumerate(blocks):
+                skip = skips[len(skips) - 2 - index]
+                y = F.interpolate(y, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+                y = block(torch.cat([y, skip], dim=1))
+            out[name] = self.outputs[name](y)
+        return out
+
+
+def depth_net_config(channels: Sequence[int] = (16, 32, 64, 96)) -> UNetConfig:
+    """Depth + normals: sRGB in, one head of 4 channels (log depth, normal xyz) at 1/2 res."""
+    return UNetConfig(in_channels=3, channels=tuple(channels), heads={"geometry": (4, 0)})
+
+
+def intrinsic_net_config(channels: Sequence[int] = (16, 32, 64, 96)) -> UNetConfig:
+    """Intrinsics: sRGB + normals in; albedo head (3, 1/2 res), shading head (4, 1/4 res)."""
+    return UNetConfig(in_channels=6, channels=tuple(channels),
+                      heads={"albedo": (3, 0), "shading": (4, 1)})
+
+
+def unit_vectors(vectors: Tensor) -> Tensor:
+    """Normalise ``(B,3,H,W)`` vectors over dim 1 (``rsqrt`` of the summed squares: several times
+    faster on a CPU than ``Tensor.norm(dim=1)`` for channel-first maps).
+
+    Example:
+        >>> unit_vectors(torch.tensor([3.0, 0.0, -4.0]).view(1, 3, 1, 1)).flatten().tolist()
+        [0.6000000238418579, 0.0, -0.800000011920929]
+    """
+    return vectors * torch.rsqrt((vectors * vectors).sum(dim=1, keepdim=True)
+                                 .clamp_min(EPS * EPS))
+
+
+def _dot(a: Tensor, b: Tensor) -> Tensor:
+    return a[:, 0:1] * b[:, 0:1] + a[:, 1:2] * b[:, 1:2] + a[:, 2:3] * b[:, 2:3]
+
+
+def normalize_input(image_srgb: Tensor) -> Tensor:
+    """Per-image standardisation ``(x - mean) / max(std, floor)`` (exposure/contrast invariance).
+
+    Example:
+        >>> x = torch.tensor([0.25, 0.5, 0.75]).view(1, 3, 1, 1)  # mean 0.5, std 0.25
+        >>> normalize_input(x).flatten().tolist()
+        [-1.0, 0.0, 1.0]
+    """
+    mean = image_srgb.mean(dim=(1, 2, 3), keepdim=True)
+    std = image_srgb.std(dim=(1, 2, 3), keepdim=True).clamp_min(INPUT_STD_FLOOR)
+    return (image_srgb - mean) / std
+
+
+def camera_rays(K: Tensor, height: int, width: int) -> Tensor:
+    """Unit camera-frame viewing rays ``K^-1 (u, v, 1)`` normalised, ``(B,3,H,W)``.
+
+    Example:
+        >>> K = intrinsics_from_fov(60.0, 3, 3)
+        >>> camera_rays(K, 3, 3)[0, :, 1, 1].tolist()
+        [0.0, 0.0, 1.0]
+    """
+    v, u = torch.meshgrid(torch.arange(height, device=K.device, dtype=K.dtype),
+                          torch.arange(width, device=K.device, dtype=K.dtype), indexing="ij")
+    fx, fy = K[:, 0, 0, None, None], K[:, 1, 1, None, None]
+    cx, cy, skew = K[:, 0, 2, None, None], K[:, 1, 2, None, None], K[:, 0, 1, None, None]
+    y = (v - cy) / fy
+    x = (u - cx - skew * y) / fx
+    return unit_vectors(torch.stack([x, y, torch.ones_like(x)], dim=1))
+
+
+def face_camera(normals: Tensor, rays: Tensor, min_cosine: float = FACING_COSINE) -> Tensor:
+    """Unit normals with ``dot(n, ray) <= -min_cosine``: the offending ray component is removed.
+
+    ``n' = normalize(n - (dot(n, r) + c) r)`` where ``dot(n, r) > -c``; other normals unchanged.
+    Continuous in ``n``.
+
+    Shape:
+        normals ``(B,3,H,W)`` unit, rays ``(B,3,H,W)`` unit -> ``(B,3,H,W)``.
+
+    Example:
+        >>> n = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1)  # facing away
+        >>> r = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1)
+        >>> (face_camera(n, r) * r).sum(1).item() < 0
+        True
+    """
+    excess = (_dot(normals, rays) + min_cosine).clamp_min(0.0)
+    fixed = normals - excess * rays
+    # A normal exactly along the ray has nothing left: fall back to facing the camera.
+    fixed = torch.where(_dot(fixed, fixed) < EPS * EPS, -rays, fixed)
+    return unit_vectors(fixed)
+
+
+def decode_geometry(raw: Tensor) -> tuple[Tensor, Tensor]:
+    """Network geometry head ``(B,4,h,w)`` -> log depth ``(B,1,h,w)``, unit normals ``(B,3,h,w)``.
+
+    Normals are normalised here but not yet made camera-facing (that needs the rays at the output
+    size, :func:`face_camera`).
+
+    Example:
+        >>> log_depth, normals = decode_geometry(torch.randn(2, 4, 5, 5))
+        >>> log_depth.shape, torch.allclose(normals.norm(dim=1), torch.ones(2, 5, 5))
+        (torch.Size([2, 1, 5, 5]), True)
+    """
+    log_depth = raw[:, :1].clamp(*LOG_DEPTH_RANGE)
+    normals = unit_vectors(raw[:, 1:4])
+    return log_depth, normals
+
+
+def decode_intrinsics(albedo_raw: Tensor, shading_raw: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Intrinsic heads -> albedo ``(B,3,h,w)`` in (0, 1), log shading ``(B,1,h',w')``, tint.
+
+    The tint ``(B,3,h',w')`` has luminance 1 (Rec. 709 weights); shading = ``exp(log) * tint``.
+
+    Example:
+        >>> a, log_s, tint = decode_intrinsics(torch.zeros(1, 3, 4, 4), torch.zeros(1, 4, 2, 2))
+        >>> a.mean().item(), log_s.mean().item(), round(luminance(tint).mean().item(), 6)
+        (0.5, 0.0, 1.0)
+    """
+    albedo = torch.sigmoid(albedo_raw)
+    log_shading = shading_raw[:, :1].clamp(*LOG_SHADING_RANGE)
+    tint = torch.exp(TINT_LOG_RANGE * torch.tanh(shading_raw[:, 1:4]))
+    tint = tint / luminance(tint).clamp_min(EPS)
+    return albedo, log_shading, tint
+
+
+# --- refinement ----------------------------------------------------------------------------------
+
+
+def _neighbour_weights(normals: Tensor, sigma: float) -> list[Tensor]:
+    """Weights ``(B,1,H,W)`` toward the up, down, left and right neighbours (replicated border)."""
+    padded = F.pad(normals, (1, 1, 1, 1), mode="replicate")
+    height, width = normals.shape[-2:]
+    out = []
+    for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
+        neighbour = padded[:, :, dy:dy + height, dx:dx + width]
+        cosine = _dot(normals, neighbour)
+        out.append(torch.exp(-(1.0 - cosine).clamp_min(0.0) / sigma))
+    return out
+
+
+def refine_shading(image_linear: Tensor, albedo: Tensor, log_shading: Tensor, tint: Tensor,
+                   normals: Tensor, iterations: int = REFINE_ITERATIONS,
+                   smoothness: float = REFINE_SMOOTHNESS,
+                   normal_sigma: float = REFINE_NORMAL_SIGMA,
+                   confidence: Tensor | None = None) -> Tensor:
+    """Refine log luminance shading with the albedo fixed: geometry-weighted smoothness.
+
+    Minimises ``sum_p w_p (s_p - t_p)^2 + lambda sum_{p~q} w_pq (s_p - s_q)^2`` over the log
+    shading ``s``, where ``t = log(<I, g> / <g, g>)`` with ``g = albedo * tint`` is the per-pixel
+    least-squares log shading given the fixed albedo (``I ~ g exp(s)``), ``w_p`` the data
+    confidence and ``w_pq = exp(-(1 - n_p . n_q) / sigma)`` over 4-neighbours, by ``iterations``
+    Jacobi sweeps started from the network's ``log_shading`` (Farbman et al. 2008's weighted least
+    squares with geometric instead of luminance edge weights).
+
+    Args:
+        image_linear: ``(B,3,H,W)`` linear RGB image.
+        albedo: ``(B,3,H,W)`` fixed albedo.
+        log_shading: ``(B,1,H,W)`` initial log luminance shading.
+        tint: ``(B,3,H,W)`` shading tint (luminance 1).
+        normals: ``(B,3,H,W)`` unit normals (edge weights).
+        iterations: Jacobi sweeps.
+        smoothness: ``lambda``.
+        normal_sigma: ``sigma`` of the neighbour weights.
+        confidence: ``(B,1,H,W)`` data weights ``w_p`` (default ones).
+
+    Returns:
+        ``(B,1,H,W)`` refined log shading.
+
+    Example:
+        >>> I = torch.full((1, 3, 4, 4), 0.25); A = torch.full((1, 3, 4, 4), 0.5)
+        >>> n = torch.zeros(1, 3, 4, 4); n[:, 2] = -1
+        >>> s = refine_shading(I, A, torch.zeros(1, 1, 4, 4), torch.ones(1, 3, 4, 4), n,
+        ...                    iterations=200)
+        >>> round(s.exp().mean().item(), 4)  # the exact I / A
+        0.5
+    """
+    guide = albedo * tint
+    target = _dot(image_linear, guide) / _dot(guide, guide).clamp_min(EPS)
+    target = target.clamp_min(EPS).log().clamp(*LOG_SHADING_RANGE)
+    data = torch.ones_like(log_shading) if confidence is None else confidence
+    weights = [w * smoothness for w in _neighbour_weights(normals, normal_sigma)]
+    denominator = data + sum(weights)
+    height, width = log_shading.shape[-2:]
+    s = log_shading
+    for _ in range(iterations):
+        padded = F.pad(s, (1, 1, 1, 1), mode="replicate")
+        neighbours = (padded[:, :, 0:height, 1:width + 1], padded[:, :, 2:height + 2, 1:width + 1],
+                      padded[:, :, 1:height + 1, 0:width], padded[:, :, 1:height + 1, 2:width + 2])
+        numerator = data * target
+        for w, value in zip(weights, neighbours, strict=True):
+            numerator = numerator + w * value
+        s = numerator / denominator
+    return s
+
+
+def refinement_confidence(image_srgb: Tensor, image_linear: Tensor) -> Tensor:
+    """Data weights of :func:`refine_shading`: low where clipped or nearly black, else 1.
+
+    Example:
+        >>> refinement_confidence(torch.ones(1, 3, 1, 1), torch.ones(1, 3, 1, 1)) < 1
+        tensor([[[[True]]]])
+    """
+    clipped = image_srgb.amax(dim=1, keepdim=True) >= CLIPPED_SRGB
+    dark = luminance(image_linear) <= DARK_LINEAR
+    low = torch.full_like(image_linear[:, :1], REFINE_LOW_CONFIDENCE)
+    return torch.where(clipped | dark, low, torch.ones_like(low))
+
+
+def transfer_detail(albedo_up: Tensor, image_linear: Tensor, image_low_up: Tensor) -> Tensor:
+    """Give an upsampled albedo the image's full-resolution detail: ``A * I / up(down(I))``.
+
+    The ratio is bounded by :data:`DETAIL_RATIO_RANGE` and the result clamped to [0, 1]
+    (Petschnigg et al. 2004, detail transfer).
+
+    Example:
+        >>> a = torch.full((1, 3, 2, 2), 0.25)
+        >>> detail = transfer_detail(a, torch.full_like(a, 0.2), torch.full_like(a, 0.1))
+        >>> round(detail.mean().item(), 4)
+        0.5
+    """
+    ratio = (image_linear + EPS) / (image_low_up + EPS)
+    return (albedo_up * ratio.clamp(*DETAIL_RATIO_RANGE)).clamp(0.0, 1.0)
+
+
+# --- working resolution and weights ---------------------------------------------------------------
+
+
+def working_size(height: int, width: int, short_side: int = WORKING_SHORT_SIDE) -> tuple[int, int]:
+    """Working resolution for an ``(H, W)`` image: short side ``short_side``, aspect kept up to
+    :data:`MAX_ASPECT`, both multiples of :data:`SIZE_MULTIPLE`.
+
+    Example:
+        >>> working_size(480, 640), working_size(1000, 100), working_size(256, 256)
+        ((128, 176), (256, 128), (128, 128))
+    """
+    def snap(x: float) -> int:
+        return max(SIZE_MULTIPLE, round(x / SIZE_MULTIPLE) * SIZE_MULTIPLE)
+
+    aspect = min(max(height, width) / min(height, width), MAX_ASPECT)
+    short, long = snap(short_side), snap(short_side * aspect)
+    return (short, long) if height <= width else (long, short)
+
+
+def resize(x: Tensor, size: tuple[int, int]) -> Tensor:
+    """Bilinear resize (antialiased when shrinking); identity when the size already matches."""
+    if tuple(x.shape[-2:]) == tuple(size):
+        return x
+    shrinking = size[0] < x.shape[-2] or size[1] < x.shape[-1]
+    return F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=shrinking)
+
+
+def _not_available(path: Path, problem: str) -> BundledWeightsError:
+    return BundledWeightsError(
+        f"bundled estimator weights {path} {problem}. They ship with physlit_aug in "
+        f"physlit_aug/assets/; reinstall the package, or regenerate them from a source checkout "
+        f"with `{TRAIN_COMMAND}` (writes {DEPTH_WEIGHTS_FILE}, {INTRINSICS_WEIGHTS_FILE} and "
+        f"{MANIFEST_FILE}); or use another estimator (depth='midas:...'/'hf:...', "
+        f"intrinsics='retinex').")
+
+
+def save_net(net: UNet, path: str | Path, extra: dict[str, str] | None = None) -> None:
+    """Write a net's weights and architecture as safetensors (no code, no pickle)."""
+    from safetensors.torch import save_file
+
+    metadata = {"format": WEIGHTS_FORMAT, "config": net.config.to_json(), **(extra or {})}
+    state = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
+    save_file(state, str(path), metadata=metadata)
+
+
+def load_net(path: str | Path) -> UNet:
+    """Read a net written by :func:`save_net`; a clear :class:`BundledWeightsError` otherwise."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise _not_available(path, "are missing")
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as handle:
+            metadata = handle.metadata() or {}
+            state = {key: handle.get_tensor(key) for key in handle.keys()}
+    except Exception as error:  # safetensors raises several types for a damaged file
+        raise _not_available(path, f"are corrupt or not a safetensors file ({error})") from None
+    if metadata.get("format") != WEIGHTS_FORMAT or "config" not in metadata:
+        raise _not_available(path, f"have no {WEIGHTS_FORMAT!r} metadata (not a bundled weight "
+                                   "file)")
+    try:
+        net = UNet(UNetConfig.from_json(metadata["config"]))
+        net.load_state_dict(state, strict=True)
+    except (KeyError, ValueError, RuntimeError, TypeError) as error:
+        raise _not_available(path, f"do not match the network ({error})") from None
+    return net.eval()
+
+
+def _resolve_weights(weights: str | Path | None, default_name: str) -> Path:
+    if weights is None or str(weights) == "":
+        return ASSETS_DIR / default_name
+    path = Path(weights)
+    return path / default_name if path.is_dir() else path
+
+
+def _check_finite(name: str, value: Tensor) -> None:
+    """``checks.check_finite``, after a cheap test: a sum is finite iff every (bounded) value is
+    (inputs here are images and unit vectors, far from overflowing a float sum)."""
+    if not bool(torch.isfinite(value.sum())):
+        checks.check_finite(name, value)
+
+
+def _check_image(name: str, image: object) -> Tensor:
+    image = checks.check_tensor(name, image)
+    checks.check_floating(name, image)
+    checks.check_shape(name, image, ("B", 3, "H", "W"))
+    _check_finite(name, image)
+    if min(image.shape[-2:]) < MIN_INPUT_SIZE:
+        raise ValueError(f"{name} is {tuple(image.shape[-2:])} pixels; the bundled estimators need "
+                         f"at least {MIN_INPUT_SIZE} pixels on each side (resize it up first)")
+    return image
+
+
+class _BundledNet:
+    """Shared plumbing: weights, device placement, chunked batches, identity."""
+
+    kind = ""
+
+    def __init__(self, weights: str | Path | None, default_name: str,
+                 device: torch.device | str | None, batch_size: int,
+                 short_side: int, net: UNet | None) -> None:
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if short_side < SIZE_MULTIPLE:
+            raise ValueError(f"short_side must be >= {SIZE_MULTIPLE}, got {short_side}")
+        self.weights_path: Path | None = None
+        if net is None:
+            self.weights_path = _resolve_weights(weights, default_name)
+            net = load_net(self.weights_path)
+        self.net = net
+        self.device = None if device is None else torch.device(device)
+        if self.device is not None:
+            self.net.to(self.device)
+        self.batch_size = batch_size
+        self.short_side = short_side
+        self._identity: str | None = None
+
+    def _settings(self) -> dict[str, Any]:
+        return {"short_side": self.short_side}
+
+    @property
+    def identity(self) -> str:
+        """``bundled-<kind>:v<VERSION>:<weights sha256>:<settings hash>`` (hash computed once)."""
+        if self._identity is None:
+            if self.weights_path is not None:
+                digest = sha256_file(self.weights_path)[:IDENTITY_HASH_CHARS]
+            else:  # an in-memory net (training): hash its current parameters
+                # (flattened: base.tensor_hash cannot view 0-d tensors such as BN counters)
+                digest = tensor_hash(*(v.reshape(-1) for v in self.net.state_dict().values()))
+            self._identity = (f"bundled-{self.kind}:v{VERSION}:{digest}:"
+                              f"{settings_hash(self._settings())}")
+        return self._identity
+
+    def _net_on(self, device: torch.device) -> UNet:
+        target = self.device or device
+        if next(self.net.parameters()).device != target:
+            self.net.to(target)
+        return self.net
+
+
+class BundledDepth(_BundledNet):
+    """Depth and camera-frame normals from the bundled depth net (:func:`depth_net_config`).
+
+    Args:
+        weights: a ``.safetensors`` file or a folder holding :data:`DEPTH_WEIGHTS_FILE`
+            (default: the bundled asset). ``"bundled:/path"`` in the registry passes it.
+        device: where the net runs; ``None`` follows the input (results are on the input's
+            device either way).
+        fov_deg: horizontal field of view used to make the normals face the camera (the
+            prediction's ``K`` is ``None``, so callers assume :data:`DEFAULT_FOV_DEG` too).
+        batch_size: images per network call.
+        short_side: short side of the working resolution.
+        net: an already built net (training and evaluation); ``weights`` is then not read and
+            the identity hashes the net's current parameters.
+
+    The prediction: ``depth`` ``(B,1,H,W)`` > 0 in approximate metres for indoor scenes (not
+    metric, ``is_metric=False``), ``normals`` ``(B,3,H,W)`` unit and facing the camera, ``K=None``.
+
+    Raises:
+        BundledWeightsError: missing or corrupt weight file (the message names it and how to
+            regenerate it).
+    """
+
+    kind = "depth"
+
+    def __init__(self, weights: str | Path | None = None,
+                 device: torch.device | str | None = None, fov_deg: float = DEFAULT_FOV_DEG,
+                 batch_size: int = DEFAULT_BATCH_SIZE,
+                 short_side: int = WORKING_SHORT_SIDE, net: UNet | None = None) -> None:
+        if not 0.0 < float(fov_deg) < 180.0:
+            raise ValueError(f"fov_deg must be in (0, 180), got {fov_deg}")
+        self.fov_deg = float(fov_deg)
+        self._ray_cache: tuple[tuple[int, int, str], Tensor] | None = None
+        super().__init__(weights, DEPTH_WEIGHTS_FILE, device, batch_size, short_side, net)
+
+    def _settings(self) -> dict[str, Any]:
+        return {"short_side": self.short_side, "fov_deg": self.fov_deg}
+
+    def _rays(self, height: int, width: int, device: torch.device) -> Tensor:
+        """Unit viewing rays ``(1,3,H,W)`` of the assumed camera (cached for the last size)."""
+        key = (height, width, str(device))
+        if self._ray_cache is None or self._ray_cache[0] != key:
+            K = intrinsics_from_fov(self.fov_deg, height, width, device=device,
+                                    dtype=torch.float32)
+            self._ray_cache = (key, camera_rays(K, height, width))
+        return self._ray_cache[1]
+
+    @torch.no_grad()
+    def predict_working(self, image: Tensor) -> tuple[Tensor, Tensor]:
+        """Log depth and camera-facing normals at the net's output resolution (half the working
+        resolution), float32.
+
+        The normals face the camera with a margin (:data:`FACING_MARGIN`) so that bilinear
+        upsampling keeps them facing: each upsampled normal is a convex combination of net
+        normals whose rays differ from its own by less than the margin.
+        """
+        net = self._net_on(image.device)
+        size = working_size(image.shape[-2], image.shape[-1], self.short_side)
+        x = resize(image.float(), size).to(next(net.parameters()).device)
+        log_depth, normals = decode_geometry(net(normalize_input(x))["geometry"])
+        normals = face_camera(normals, self._rays(*normals.shape[-2:], normals.device),
+                              FACING_MARGIN)
+        return log_depth.to(image.device), normals.to(image.device)
+
+    def __call__(self, image: Tensor) -> DepthPrediction:
+        """``image`` ``(B,3,H,W)`` sRGB in [0, 1] -> :class:`DepthPrediction` at ``(H, W)``."""
+        image = _check_image("image", image)
+        height, width = image.shape[-2:]
+        depths, normals_out = [], []
+        for chunk in image.split(self.batch_size):
+            log_depth, normals = self.predict_working(chunk.clamp(0.0, 1.0))
+            shrinking = height < normals.shape[-2] or width < normals.shape[-1]
+            both = resize(torch.cat([log_depth, normals], dim=1), (height, width))
+            depths.append(both[:, :1].exp())
+            normals = unit_vectors(both[:, 1:])
+            if shrinking:  # a wide antialiasing filter: check facing at the output rays
+                normals = face_camera(normals, self._rays(height, width, image.device))
+            normals_out.append(normals)
+        return DepthPrediction(depth=torch.cat(depths).to(image.dtype),
+                               normals=torch.cat(normals_out).to(image.dtype), K=None,
+                               is_metric=False)
+
+
+class BundledIntrinsics(_BundledNet):
+    """Albedo and shading from the bundled intrinsics net, then the refinement with albedo fixed.
+
+    Args:
+        weights: a ``.safetensors`` file or a folder holding :data:`INTRINSICS_WEIGHTS_FILE`.
+        device: where the net runs (``None``: the input's device).
+        tinted: return 3-channel (tinted) shading; ``False`` gives luminance shading ``(B,1,H,W)``
+            and the illuminant colour ends up in the albedo.
+        refine_iterations: Jacobi sweeps of :func:`refine_shading` (0 disables the refinement).
+        smoothness: its ``lambda``.
+        batch_size: images per network call.
+        short_side: short side of the working resolution.
+        net: an already built net (training and evaluation), as for :class:`BundledDepth`.
+
+    ``__call__(image, normals)`` returns albedo ``(B,3,H,W)`` in [0, 1] and shading ``(B,3,H,W)``
+    (``(B,1,H,W)`` untinted) ``>= 0`` in linear RGB, with ``albedo * shading ~
+    srgb_to_linear(image)`` (exact up to clipping and what the refinement smooths away). With
+    ``normals=None`` the net sees flat normals (it was trained with that dropout) and the
+    refinement is unweighted.
+    """
+
+    kind = "intrinsics"
+
+    def __init__(self, weights: str | Path | None = None,
+                 device: torch.device | str | None = None, tinted: bool = True,
+                 refine_iterations: int = REFINE_ITERATIONS,
+                 smoothness: float = REFINE_SMOOTHNESS, batch_size: int = DEFAULT_BATCH_SIZE,
+                 short_side: int = WORKING_SHORT_SIDE, net: UNet | None = None) -> None:
+        if refine_iterations < 0:
+            raise ValueError(f"refine_iterations must be >= 0, got {refine_iterations}")
+        if smoothness < 0:
+            raise ValueError(f"smoothness must be >= 0, got {smoothness}")
+        self.tinted = bool(tinted)
+        self.refine_iterations = int(refine_iterations)
+        self.smoothness = float(smoothness)
+        super().__init__(weights, INTRINSICS_WEIGHTS_FILE, device, batch_size, short_side, net)
+
+    def _settings(self) -> dict[str, Any]:
+        return {"short_side": self.short_side, "tinted": self.tinted,
+                "refine_iterations": self.refine_iterations, "smoothness": self.smoothness}
+
+    @torch.no_grad()
+    def predict_working(self, image: Tensor, normals: Tensor
+                        ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """The net at the working resolution; results at its albedo resolution (1/2 of it).
+
+        Returns:
+            ``(image_srgb, normals, albedo, log_shading, tint)``, all at the resolution of the
+            albedo head (the shading head's quarter-resolution output upsampled bilinearly).
+        """
+        net = self._net_on(image.device)
+        size = working_size(image.shape[-2], image.shape[-1], self.short_side)
+        device = next(net.parameters()).device
+        x = resize(image.float(), size).to(device)
+        n = unit_vectors(resize(normals.float(), size).to(device))
+        out = net(torch.cat([normalize_input(x), n], dim=1))
+        albedo, log_shading, tint = decode_intrinsics(out["albedo"], out["shading"])
+        half = (albedo.shape[-2], albedo.shape[-1])
+        results = (resize(x, half), unit_vectors(resize(n, half)), albedo,
+                   resize(log_shading, half), resize(tint, half))
+        return tuple(r.to(image.device) for r in results)  # type: ignore[return-value]
+
+    def __call__(self, image: Tensor, normals: Tensor | None) -> tuple[Tensor, Tensor]:
+        """``image`` ``(B,3,H,W)`` sRGB, ``normals`` ``(B,3,H,W)`` or ``None`` -> (A, S)."""
+        image = _check_image("image", image)
+        batch, _, height, width = image.shape
+        if normals is None:
+            normals = torch.zeros_like(image)
+            normals[:, 2] = -1.0
+        else:
+            checks.check_tensor("normals", normals)
+            checks.check_shape("normals", normals, (batch, 3, height, width))
+            _check_finite("normals", normals)
+        albedos, shadings = [], []
+        for image_chunk, normal_chunk in zip(image.split(self.batch_size),
+                                             normals.split(self.batch_size), strict=True):
+            albedo, shading = self._decompose(image_chunk.float().clamp(0.0, 1.0),
+                                              normal_chunk.float())
+            albedos.append(albedo)
+            shadings.append(shading)
+        return torch.cat(albedos).to(image.dtype), torch.cat(shadings).to(image.dtype)
+
+    def _decompose(self, image: Tensor, normals: Tensor) -> tuple[Tensor, Tensor]:
+        full = (image.shape[-2], image.shape[-1])
+        srgb_w, normals_w, albedo_w, log_shading_w, tint_w = self.predict_working(image, normals)
+        linear_w = srgb_to_linear(srgb_w)
+        if not self.tinted:
+            albedo_w = (albedo_w * tint_w).clamp(0.0, 1.0)
+            tint_w = torch.ones_like(tint_w)
+        if self.refine_iterations > 0:
+            # At the net's resolution: shading is smooth, full-resolution detail is not needed.
+            log_shading_w = refine_shading(linear_w, albedo_w, log_shading_w, tint_w, normals_w,
+                                           self.refine_iterations, self.smoothness,
+                                           confidence=refinement_confidence(srgb_w, linear_w))
+        shading_w = log_shading_w.exp() * tint_w if self.tinted else log_shading_w.exp()
+        if full == tuple(srgb_w.shape[-2:]):
+            return albedo_w, shading_w
+        linear = srgb_to_linear(image)
+        albedo = transfer_detail(resize(albedo_w, full), linear, resize(linear_w, full))
+        return albedo, resize(shading_w, full).clamp_min(0.0)
+
+
+def bundled_manifest(assets_dir: str | Path | None = None) -> dict[str, Any]:
+    """The training manifest of the bundled weights (data, steps, seed, metrics, config).
+
+    Raises:
+        BundledWeightsError: the manifest file is missing or not JSON.
+    """
+    path = Path(assets_dir or ASSETS_DIR) / MANIFEST_FILE
+    if not path.is_file():
+        raise _not_available(path, "(manifest) is missing")
+    try:
+        manifest: dict[str, Any] = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise _not_available(path, f"(manifest) is not valid JSON ({error})") from None
+    return manifest
+
+
+__all__ = [
+    "ASSETS_DIR",
+    "DEPTH_WEIGHTS_FILE",
+    "INTRINSICS_WEIGHTS_FILE",
+    "MANIFEST_FILE",
+    "BundledDepth",
+    "BundledIntrinsics",
+    "BundledWeightsError",
+    "UNet",
+    "UNetConfig",
+    "bundled_manifest",
+    "camera_rays",
+    "decode_geometry",
+    "decode_intrinsics",
+    "depth_net_config",
+    "face_camera",
+    "intrinsic_net_config",
+    "load_net",
+    "normalize_input",
+    "refine_shading",
+    "save_net",
+    "transfer_detail",
+    "working_size",
+]

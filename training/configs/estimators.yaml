@@ -1,0 +1,67 @@
+# Bundled estimators (physlit_aug/estimators/bundled.py): depth + normals net and intrinsics net.
+#   python -m training.train_estimators --config training/configs/estimators.yaml [--steps N]
+#          [--out DIR] [--device D] [--resume]
+# Sized for about 30-45 minutes of wall time on 2 CPU cores (rendering the pool once, then
+# training for at most train.time_budget_minutes); on a CUDA GPU the steps finish in minutes.
+# Every key is checked: unknown keys are errors.
+seed: 0
+device: auto            # auto (cuda when present) | cpu | cuda | cuda:N
+threads: 2              # torch.set_num_threads on the CPU
+
+data:
+  train_seeds: [0, 256]         # room seeds [start, stop); disjoint from val and eval seeds
+  lightings_per_room: 2         # independent lightings rendered per room (same geometry)
+  render_size: [128, 160]       # (H, W) of the pre-rendered pool (float16, cached on disk)
+  render_batch: 16
+  val_seeds: [500000, 500016]   # validation rooms, rendered once (metrics logged while training)
+  shapes_fraction: 0.3          # share of each batch from procedural curved shapes
+  shapes_pool: 384              # pre-generated shape scenes (cached like the rooms)
+
+model:
+  depth_channels: [16, 32, 64, 96]
+  intrinsic_channels: [16, 32, 64, 96]
+
+train:
+  steps: 4000
+  batch_size: 12
+  crop_size: 96
+  lr: 0.002
+  weight_decay: 0.0001
+  warmup_steps: 50
+  min_lr_fraction: 0.05
+  checkpoint_every: 50
+  log_every: 10
+  eval_every: 200
+  time_budget_minutes: 35       # anneal and stop by wall time if that comes first (shared CPUs)
+  nets: both                    # both | depth | intrinsics (the others stay frozen)
+
+loss:
+  normal_weight: 1.0
+  depth_weight: 1.0
+  depth_si_lambda: 0.85         # Eigen et al. 2014 (1 = fully scale invariant)
+  gradient_weight: 0.5          # multi-scale gradient matching of the log-depth error
+  albedo_weight: 4.0
+  albedo_abs_weight: 0.5
+  shading_weight: 0.5
+  tint_weight: 1.0
+  recon_weight: 0.25
+  predicted_normals_prob: 0.5   # the intrinsics net sees the depth net's (detached) normals
+  flat_normals_prob: 0.15       # ... or no normals at all (what normals=None gives at inference)
+
+augment:
+  flip_prob: 0.5
+  zoom_range: [0.875, 1.5]      # crop side = min(H, W) * crop_size / (128 * zoom)
+  exposure_stops: [-1.5, 1.0]
+  white_balance: 0.25           # log-ratio range of the red/blue gains
+  recolor_prob: 0.5             # per-object random albedo gains (exact re-rendering)
+  gamma_range: [0.8, 1.25]
+  saturation_range: [0.6, 1.3]
+  contrast_range: [0.8, 1.2]
+  noise_std_max: 0.03
+  blur_prob: 0.3
+  blur_sigma: [0.3, 1.2]
+  jpeg_prob: 0.4
+  jpeg_quality: [30, 95]
+
+output:
+  assets_dir: physlit_aug/assets
