@@ -1,0 +1,51 @@
+# Embedded generator (physlit_aug/assets/generator.safetensors): a small StyleGAN2 trained so that
+# G(z) renders the scene of z (physlit_aug.latent.scene_latent).
+#   python training/train_generator.py --config training/configs/generator.yaml [--steps N]
+#          [--out DIR] [--device D] [--resume]
+# Sized for about 35 minutes of wall time on 2 shared CPU cores (pool rendering included);
+# on a CUDA GPU raise train.steps / batch_size. Every key is checked: unknown keys are errors.
+seed: 0
+device: auto            # auto (cuda when present) | cpu | cuda | cuda:N
+threads: 1              # torch.set_num_threads (1: two processes share 2 cores without oversubscription)
+
+data:
+  pool_size: 2048       # pre-rendered latents (z ~ N(0, I)), cached in <out>/pool.pt
+  refresh_per_step: 8   # pool entries replaced by fresh latents + renders every step
+  supersample: 2        # targets rendered at 2x and box-filtered (anti-aliased)
+  render_chunk: 16
+
+model:
+  resolution: 64
+  w_dim: 128
+  mapping_layers: 4
+  mapping_lr_multiplier: 1.0
+  channel_base: 2048    # channels min(channel_base / res, channel_max): 64 up to 32 px, 32 at 64 px
+  channel_max: 64
+
+train:
+  steps: 20000          # the wall-time budget below is the binding limit
+  batch_size: 8
+  lr: 0.002
+  beta1: 0.9
+  beta2: 0.99
+  warmup_steps: 50
+  min_lr_fraction: 0.05
+  ema_beta: 0.99
+  checkpoint_every: 250
+  log_every: 10
+  eval_every: 250
+  assets_every: 1000    # intermediate assets, overwritten at the end
+  time_budget_minutes: 31   # cosine-anneal and stop by wall time (training steps only)
+
+loss:
+  l1_weight: 1.0
+  ssim_weight: 0.5      # 1 - SSIM over 3 dyadic scales
+  gradient_weight: 1.0  # L1 of image gradients over gradient_scales dyadic scales
+  gradient_scales: 3
+
+eval:
+  num_latents: 64       # held-out latents (their own seeds) for PSNR / SSIM
+  seed: 9000000
+
+output:
+  assets_dir: physlit_aug/assets
