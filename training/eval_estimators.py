@@ -1,7 +1,7 @@
 """Evaluate scene estimators on held-out procedural rooms and on ``skimage.data`` photos.
 
     python -m training.eval_estimators [--rooms 48] [--size 192 256] [--out DIR]
-        [--depth bundled] [--intrinsics bundled] [--threads 2]
+        [--cache-dir DIR] [--depth bundled] [--intrinsics bundled] [--threads 2] [--no-retinex]
 
 Held-out rooms (seeds :data:`EVAL_SEEDS`, never used for training or validation, lightings drawn
 from a generator of their own) have exact ground truth:
@@ -52,6 +52,8 @@ PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "stereo_motorcycle")
 EPS = 1e-6
 CLIPPED = 0.999
 RENDER_CHUNK = 16
+RETINEX_ROOMS = 16
+"""The Retinex baseline (an optimisation, slow) runs on this many of the rooms."""
 
 
 # --- metrics -------------------------------------------------------------------------------------
@@ -317,15 +319,19 @@ def save_grid(rows: list[list[Tensor]], path: Path, cell: int = 128) -> None:
 def evaluate(depth_name: str = "bundled", intrinsics_name: str = "bundled", rooms: int = 48,
              size: tuple[int, int] = (192, 256), out: Path = Path("runs/eval_estimators"),
              photos: Sequence[str] = PHOTOS, with_retinex: bool = True,
+             cache_dir: Path | None = Path("runs/eval_estimators/cache"),
              log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run the evaluation and write JSON, markdown and grids into ``out``; returns the JSON."""
+    """Run the evaluation and write JSON, markdown and grids into ``out``; returns the JSON.
+
+    The rendered held-out rooms are cached in ``cache_dir`` (``None``: not cached)."""
     from physlit_aug.estimators import get_decomposer, get_depth_estimator
 
     out.mkdir(parents=True, exist_ok=True)
     depth = get_depth_estimator(depth_name)
     decomposer = get_decomposer(intrinsics_name)
-    data = render_eval_rooms(rooms, size, out / f"eval_rooms_{rooms}_{size[0]}x{size[1]}.pt",
-                             log)
+    cache = None if cache_dir is None else (
+        cache_dir / f"eval_rooms_{rooms}_{size[0]}x{size[1]}.pt")
+    data = render_eval_rooms(rooms, size, cache, log)
     image = data["image"]
 
     def run_depth(x: Tensor) -> tuple[Tensor, Tensor]:
@@ -358,14 +364,20 @@ def evaluate(depth_name: str = "bundled", intrinsics_name: str = "bundled", room
                                                luminance(data["shading"])).mean())}
     results["rooms"]["albedo = image, shading = 1"] = baseline
     if with_retinex and intrinsics_name != "retinex":
+        # The optimisation is slow: on the first RETINEX_ROOMS rooms, with ours on the same ones.
         retinex = get_decomposer("retinex")
         start = time.time()
+        n = min(RETINEX_ROOMS, rooms)
+        subset = {key: value[:n] for key, value in data.items()}
         r_albedo, r_shading = _batched(lambda x: retinex(x[:, :3], x[:, 3:]),
-                                       torch.cat([image, pred_normals], dim=1))
-        metrics = prediction_metrics(pred_depth, pred_normals, r_albedo, r_shading, data)
-        results["rooms"][f"retinex intrinsics ({depth_name} normals)"] = {
-            k: v for k, v in metrics.items()
-            if k in ("albedo_si_mse", "shading_si_mse", "reconstruction_rmse")}
+                                       torch.cat([image[:n], pred_normals[:n]], dim=1))
+        keep = ("albedo_si_mse", "shading_si_mse", "reconstruction_rmse")
+        for label, a, s in ((f"retinex intrinsics ({depth_name} normals), first {n} rooms",
+                             r_albedo, r_shading),
+                            (f"{intrinsics_name} intrinsics, same {n} rooms", albedo[:n],
+                             shading[:n])):
+            metrics = prediction_metrics(pred_depth[:n], pred_normals[:n], a, s, subset)
+            results["rooms"][label] = {k: v for k, v in metrics.items() if k in keep}
         log(f"retinex baseline: {time.time() - start:.1f} s")
     results["rooms_setup"] = {"count": rooms, "size": list(size),
                               "seeds": [EVAL_SEEDS.start, EVAL_SEEDS.start + rooms],
@@ -403,12 +415,9 @@ def evaluate(depth_name: str = "bundled", intrinsics_name: str = "bundled", room
     return results
 
 
-def _fmt(value: object, digits: int = 3) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, float):
-        return f"{value:.{digits}g}" if abs(value) < 1 else f"{value:.1f}"
-    return str(value)
+def _fmt(value: object, spec: str = ".3g") -> str:
+    """``-`` for a missing value, else ``format(value, spec)``."""
+    return "-" if value is None else format(value, spec)
 
 
 def markdown_report(results: dict[str, Any]) -> str:
@@ -420,17 +429,22 @@ def markdown_report(results: dict[str, Any]) -> str:
              "depth AbsRel (aligned) | albedo si-MSE | shading si-MSE | recon RMSE |",
              "|---|---|---|---|---|---|---|---|"]
     for label, m in results["rooms"].items():
-        lines.append(f"| {label} | {_fmt(m.get('normals_median_deg'))} | "
-                     f"{_fmt(m.get('normals_mean_deg'))} | {_fmt(m.get('normals_within_11_25'))} "
-                     f"| {_fmt(m.get('depth_absrel_aligned'))} | {_fmt(m.get('albedo_si_mse'))} "
-                     f"| {_fmt(m.get('shading_si_mse'))} | {_fmt(m.get('reconstruction_rmse'))} |")
+        lines.append(f"| {label} | {_fmt(m.get('normals_median_deg'), '.1f')} | "
+                     f"{_fmt(m.get('normals_mean_deg'), '.1f')} | "
+                     f"{_fmt(m.get('normals_within_11_25'), '.3f')} | "
+                     f"{_fmt(m.get('depth_absrel_aligned'), '.3f')} | "
+                     f"{_fmt(m.get('albedo_si_mse'), '.4f')} | "
+                     f"{_fmt(m.get('shading_si_mse'), '.4f')} | "
+                     f"{_fmt(m.get('reconstruction_rmse'), '.4f')} |")
     lines += ["", "skimage.data photos (no ground truth; plausibility):", "",
               "| photo | normals facing (<75 deg) | neighbour angle (deg, Sobel) | "
               "log A/S corr. | recon RMSE |", "|---|---|---|---|---|"]
     for name, m in results["photos"].items():
-        lines.append(f"| {name} | {_fmt(m['facing_75'])} | {_fmt(m['normals_neighbour_deg'])} "
-                     f"({_fmt(m['sobel_normals_neighbour_deg'])}) | "
-                     f"{_fmt(m['albedo_shading_log_corr'])} | {_fmt(m['reconstruction_rmse'])} |")
+        lines.append(f"| {name} | {_fmt(m['facing_75'], '.3f')} | "
+                     f"{_fmt(m['normals_neighbour_deg'], '.2f')} "
+                     f"({_fmt(m['sobel_normals_neighbour_deg'], '.2f')}) | "
+                     f"{_fmt(m['albedo_shading_log_corr'], '.2f')} | "
+                     f"{_fmt(m['reconstruction_rmse'], '.4f')} |")
     t = results["timing_256"]
     lines += ["", f"Time at {t['size']}x{t['size']} (batch {t['batch']}, {t['threads']} threads, "
               f"load average {results['machine']['load_average_1min']:.1f}): depth + normals "
@@ -447,13 +461,16 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--intrinsics", default="bundled", help="registered decomposer")
     parser.add_argument("--rooms", type=int, default=48, help="held-out rooms to render")
     parser.add_argument("--size", type=int, nargs=2, default=(192, 256), metavar=("H", "W"))
-    parser.add_argument("--out", default="runs/eval_estimators")
+    parser.add_argument("--out", default="runs/eval_estimators",
+                        help="where the JSON, markdown and PNG grids go")
+    parser.add_argument("--cache-dir", default="runs/eval_estimators/cache",
+                        help="cache of the rendered held-out rooms (large; keep it out of git)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--no-retinex", action="store_true", help="skip the Retinex baseline")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     return evaluate(args.depth, args.intrinsics, args.rooms, tuple(args.size), Path(args.out),
-                    with_retinex=not args.no_retinex)
+                    with_retinex=not args.no_retinex, cache_dir=Path(args.cache_dir))
 
 
 if __name__ == "__main__":

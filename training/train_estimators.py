@@ -78,13 +78,15 @@ from physlit_aug.estimators.bundled import (
     decode_geometry,
     decode_intrinsics,
     depth_net_config,
+    depth_net_input,
     intrinsic_net_config,
     normalize_input,
+    ray_channels,
     save_net,
     sha256_file,
 )
 from physlit_aug.physics.color import kelvin_to_rgb, linear_to_srgb, luminance, srgb_to_linear
-from physlit_aug.physics.geometry import intrinsics_from_fov
+from physlit_aug.physics.geometry import DEFAULT_FOV_DEG, intrinsics_from_fov
 from physlit_aug.physics.lights import DirectionalLights, Lighting, PointLights
 from physlit_aug.physics.sh import sh_project_directional
 from physlit_aug.physics.shading import diffuse_shading, specular_radiance
@@ -110,7 +112,7 @@ SHAPES_MAX_OBJECTS = 6
 SHAPES_MAX_DEPTH = 30.0
 """Planes met farther than this (grazing rays) count as missed: the far wall takes over."""
 SHAPES_FAR_WALL = 12.0
-SHAPES_FORMAT = 2
+SHAPES_FORMAT = 3
 """Version of :func:`shapes_batch` output in the shapes cache key (bump when it changes)."""
 TRAINABLE = {"both": ("depth", "intrinsics"), "depth": ("depth",),
              "intrinsics": ("intrinsics",)}
@@ -135,7 +137,7 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class ModelConfig:
-    depth_channels: tuple[int, ...] = (16, 32, 64, 96)
+    depth_channels: tuple[int, ...] = (16, 32, 64, 96, 128)
     intrinsic_channels: tuple[int, ...] = (16, 32, 64, 96)
 
 
@@ -185,6 +187,7 @@ class AugmentConfig:
     blur_sigma: tuple[float, float] = (0.3, 1.2)
     jpeg_prob: float = 0.4
     jpeg_quality: tuple[int, int] = (30, 95)
+    assumed_fov_prob: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -280,8 +283,10 @@ def validate_config(config: Config) -> None:
     require(t.nets in TRAINABLE, f"train.nets must be one of {sorted(TRAINABLE)}, got {t.nets!r}")
     for name in ("depth_channels", "intrinsic_channels"):
         channels = getattr(config.model, name)
-        require(2 <= len(channels) <= 4 and min(channels) >= 1,
-                f"model.{name} must be 2 to 4 positive widths, got {channels}")
+        require(2 <= len(channels) <= 5 and min(channels) >= 1,
+                f"model.{name} must be 2 to 5 positive widths, got {channels}")
+        require(t.crop_size % 2 ** len(channels) == 0,
+                f"train.crop_size must be a multiple of 2**len(model.{name})")
     require(t.steps >= 1 and t.batch_size >= 1, "train.steps and train.batch_size must be >= 1")
     require(t.crop_size % 16 == 0 and t.crop_size >= 16,
             f"train.crop_size must be a multiple of 16, got {t.crop_size}")
@@ -293,7 +298,7 @@ def validate_config(config: Config) -> None:
             f"augment.jpeg_quality {a.jpeg_quality}")
     require(lo.predicted_normals_prob + lo.flat_normals_prob <= 1.0,
             "loss.predicted_normals_prob + loss.flat_normals_prob must be <= 1")
-    for name in ("flip_prob", "recolor_prob", "blur_prob", "jpeg_prob"):
+    for name in ("flip_prob", "recolor_prob", "blur_prob", "jpeg_prob", "assumed_fov_prob"):
         require(0.0 <= getattr(a, name) <= 1.0, f"augment.{name} must be in [0, 1]")
 
 
@@ -326,6 +331,7 @@ class Pool:
     radiance: Tensor    # (N,L,3,H,W)
     shading: Tensor     # (N,L,3,H,W)
     exposure: Tensor    # (N,L) float32
+    K: Tensor           # (N,3,3) float32 intrinsics at (H, W)
 
     @property
     def rooms(self) -> int:
@@ -368,7 +374,8 @@ def render_chunk(seeds: Sequence[int], lightings: int, size: tuple[int, int], se
         shading.append(out.shading.half().cpu())
         exposure.append(out.exposure.float().cpu())
     assert first is not None
-    return {"depth": first.depth.half().cpu(), "normals": first.normals.half().cpu(),
+    return {"K": first.K.float().cpu(),
+            "depth": first.depth.half().cpu(), "normals": first.normals.half().cpu(),
             "albedo": first.albedo.half().cpu(),
             "object_id": first.object_id.clamp(0, MAX_OBJECTS - 1).to(torch.uint8).cpu(),
             "radiance": torch.stack(radiance, 1), "shading": torch.stack(shading, 1),
@@ -376,7 +383,8 @@ def render_chunk(seeds: Sequence[int], lightings: int, size: tuple[int, int], se
 
 
 def _cached_chunks(folder: Path, count: int, make: Callable[[int], dict[str, Tensor]],
-                   label: str, log: Callable[[str], None]) -> Pool:
+                   label: str, log: Callable[[str], None],
+                   fill_K: Callable[[], Tensor] | None = None) -> Pool:
     """Load or make ``count`` chunks under ``folder``; each finished chunk is saved at once, so a
     killed run keeps what it rendered."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -393,7 +401,10 @@ def _cached_chunks(folder: Path, count: int, make: Callable[[int], dict[str, Ten
         os.replace(tmp, path)
         chunks.append(chunk)
         log(f"{label}: chunk {index + 1}/{count} ({time.time() - start:.0f} s)")
-    merged = {key: torch.cat([c[key] for c in chunks]) for key in chunks[0]}
+    keys = set.intersection(*(set(c) for c in chunks))
+    merged = {key: torch.cat([c[key] for c in chunks]) for key in keys}
+    if "K" not in merged and fill_K is not None:  # chunks cached before K was stored
+        merged["K"] = fill_K()
     return Pool(**merged)
 
 
@@ -409,7 +420,7 @@ def build_pool(seeds: Sequence[int], lightings: int, size: tuple[int, int], seed
                             device)
 
     return _cached_chunks(folder, count, make, f"rooms ({len(seeds)} x {lightings} lightings)",
-                          log)
+                          log, fill_K=lambda: sample_rooms(list(seeds), size=size).K.float())
 
 
 def build_shapes_pool(total: int, size: int, seed: int, batch: int, cache_dir: Path,
@@ -425,8 +436,9 @@ def build_shapes_pool(total: int, size: int, seed: int, batch: int, cache_dir: P
         generator = torch.Generator().manual_seed(_lighting_seed(seed, -1, index))
         n = min(batch, total - index * batch)
         raw = shapes_batch(n, size, generator)
-        raw.pop("K")
+        K = raw.pop("K").float()
         out = {k: (v.half() if v.is_floating_point() else v) for k, v in raw.items()}
+        out["K"] = K
         out["radiance"], out["shading"] = out["radiance"][:, None], out["shading"][:, None]
         out["exposure"] = raw["exposure"].float()[:, None]
         return out
@@ -667,7 +679,9 @@ def pool_samples(pool: Pool, count: int, config: Config,
     height, width = pool.depth.shape[-2:]
     zoom_low, zoom_high = config.augment.zoom_range
     fields: dict[str, list[Tensor]] = {k: [] for k in ("depth", "normals", "albedo", "object_id",
-                                                       "radiance", "shading", "exposure")}
+                                                       "radiance", "shading", "exposure",
+                                                       "rays")}
+    assumed = intrinsics_from_fov(DEFAULT_FOV_DEG, height, width)
     for _ in range(count):
         room = int(torch.randint(pool.rooms, (1,), generator=generator))
         light = int(torch.randint(pool.lightings, (1,), generator=generator))
@@ -685,6 +699,12 @@ def pool_samples(pool: Pool, count: int, config: Config,
         fields["object_id"].append(_crop_resize(pool.object_id[room:room + 1].float(), top, left,
                                                 side, size, "nearest").to(torch.uint8))
         fields["exposure"].append(pool.exposure[room:room + 1, light])
+        # The rays the net is told: the true camera's, or (as at inference, where the camera is
+        # unknown) those of the default field of view.
+        use_true = float(torch.rand(1, generator=generator)) >= config.augment.assumed_fov_prob
+        K = pool.K[room:room + 1] if use_true else assumed
+        fields["rays"].append(_crop_resize(ray_channels(K.float(), height, width), top, left,
+                                           side, size, "bilinear"))
     out = {key: torch.cat(values) for key, values in fields.items()}
     out["normals"] = out["normals"] / out["normals"].norm(dim=1, keepdim=True).clamp_min(EPS)
     return out
@@ -727,6 +747,8 @@ def compose_batch(raw: dict[str, Tensor], config: Config, generator: torch.Gener
     normals, depth = raw["normals"].float(), raw["depth"].float()
     albedo, shading = raw["albedo"].float(), raw["shading"].float()
     radiance, object_id = raw["radiance"].float(), raw["object_id"].long()
+    rays = raw["rays"].float() if "rays" in raw else ray_channels(
+        raw["K"].float(), *raw["depth"].shape[-2:])
     flip = torch.rand(count, generator=generator) < aug.flip_prob
     if bool(flip.any()):
         def flipped(x: Tensor) -> Tensor:
@@ -734,8 +756,12 @@ def compose_batch(raw: dict[str, Tensor], config: Config, generator: torch.Gener
 
         normals, depth, albedo = flipped(normals), flipped(depth), flipped(albedo)
         shading, radiance, object_id = flipped(shading), flipped(radiance), flipped(object_id)
+        rays = flipped(rays)
+        # A mirrored image is the view of a mirrored camera: x of normals and rays changes sign.
         normals = torch.cat([torch.where(flip[:, None, None, None], -normals[:, :1],
                                          normals[:, :1]), normals[:, 1:]], dim=1)
+        rays = torch.cat([torch.where(flip[:, None, None, None], -rays[:, :1], rays[:, :1]),
+                          rays[:, 1:]], dim=1)
     specular = (radiance - albedo * shading).clamp_min(0.0)
     if recolor:
         gains = torch.exp(0.45 * torch.randn(count, MAX_OBJECTS, 3, generator=generator))
@@ -783,7 +809,7 @@ def compose_batch(raw: dict[str, Tensor], config: Config, generator: torch.Gener
     return {"image": torch.cat(rows), "normals": normals,
             "log_depth": depth.clamp(DEPTH_RANGE[0], DEPTH_RANGE[1]).log(),
             "albedo": albedo, "shading": shading_image, "diffuse": diffuse,
-            "unclipped": unclipped}
+            "unclipped": unclipped, "rays": rays}
 
 
 def sample_batch(rooms: Pool, shapes: Pool, config: Config,
@@ -865,7 +891,7 @@ def compute_losses(nets: Nets, batch: dict[str, Tensor], config: Config,
     zero = image.new_zeros(())
     with torch.set_grad_enabled("depth" in nets.trainable):
         log_depth, normals = decode_geometry(_upsample(
-            nets.depth(normalize_input(image))["geometry"], size))
+            nets.depth(depth_net_input(nets.depth, image, batch["rays"]))["geometry"], size))
     loss_normals = angular_loss(normals, batch["normals"])
     loss_depth = scale_invariant_log_loss(log_depth, batch["log_depth"], lo.depth_si_lambda)
     loss_gradient = gradient_matching_loss(log_depth, batch["log_depth"])
@@ -1034,6 +1060,28 @@ def write_assets(nets: Nets, assets_dir: Path, manifest: dict[str, Any]) -> None
     (assets_dir / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
 
 
+def total_steps(phases: Sequence[dict[str, Any]]) -> dict[str, int]:
+    """Steps each net was trained for, across the phases its current weights went through
+    (newest first, back to the phase where it started from scratch).
+
+    Example:
+        >>> total_steps([{"nets": "both", "steps": 5, "fresh_nets": ["depth", "intrinsics"]},
+        ...              {"nets": "depth", "steps": 3, "fresh_nets": []},
+        ...              {"nets": "both", "steps": 2, "fresh_nets": ["depth"]}])
+        {'depth': 2, 'intrinsics': 7}
+    """
+    totals = {}
+    for name in ("depth", "intrinsics"):
+        total = 0
+        for phase in reversed(phases):
+            if name in TRAINABLE[phase["nets"]]:
+                total += int(phase["steps"])
+            if name in phase.get("fresh_nets", ("depth", "intrinsics")):
+                break
+        totals[name] = total
+    return totals
+
+
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m training.train_estimators",
                                      description=__doc__.split("\n")[0])
@@ -1109,19 +1157,31 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                 TRAINABLE[config.train.nets])
     # Earlier runs whose weights this one starts from (--init-from), oldest first.
     lineage: list[dict[str, Any]] = []
+    fresh_nets = ["depth", "intrinsics"]
     if args.init_from is not None and not args.resume:
         source = torch.load(args.init_from, weights_only=True, map_location=device)
-        if source["model"] != config_dict(config)["model"]:
-            raise ConfigError("--init-from: the checkpoint's model config differs from the "
-                              "config")
-        nets.depth.load_state_dict(source["depth_net"])
-        nets.intrinsics.load_state_dict(source["intrinsic_net"])
+        model = config_dict(config)["model"]
+        loaded = []
+        for name, key, field_name in (("depth", "depth_net", "depth_channels"),
+                                      ("intrinsics", "intrinsic_net", "intrinsic_channels")):
+            net = getattr(nets, name)
+            expected = {k: tuple(v.shape) for k, v in net.state_dict().items()}
+            if {k: tuple(v.shape) for k, v in source[key].items()} != expected or \
+                    source["model"][field_name] != model[field_name]:
+                log(f"--init-from: the {name} net differs in architecture: starts fresh")
+                continue
+            net.load_state_dict(source[key])
+            loaded.append(name)
+        if not loaded:
+            raise ConfigError("--init-from: no net of the checkpoint matches the config")
         # (checkpoints written before phases were recorded trained both nets)
         source_phase = source.get("phase") or {"nets": "both", "steps": int(source["step"]),
                                                "train_seconds": round(float(
                                                    source["train_seconds"]), 1)}
+        source_phase.setdefault("fresh_nets", ["depth", "intrinsics"])
         lineage = [*source.get("lineage", []), source_phase]
-        log(f"initialised both nets from {args.init_from} ({source_phase})")
+        fresh_nets = [name for name in ("depth", "intrinsics") if name not in loaded]
+        log(f"initialised {', '.join(loaded)} from {args.init_from} ({source_phase})")
     optimizer = torch.optim.AdamW(nets.parameters(), lr=config.train.lr,
                                   weight_decay=config.train.weight_decay)
     generator = torch.Generator().manual_seed(config.seed)
@@ -1142,6 +1202,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         step = int(state["step"])
         elapsed_before = float(state["train_seconds"])
         lineage = list(state.get("lineage", []))
+        fresh_nets = list(state.get("phase", {}).get("fresh_nets", fresh_nets))
         for name in ("train", "val"):
             scalars.truncate(name, step)
         log(f"resumed from {checkpoint_path} at step {step}")
@@ -1150,7 +1211,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             scalars.truncate(name, 0)
 
     def phase() -> dict[str, Any]:
-        return {"nets": config.train.nets, "steps": step,
+        return {"nets": config.train.nets, "steps": step, "fresh_nets": fresh_nets,
                 "train_seconds": round(elapsed_before + time.time() - train_start, 1),
                 "batch_size": config.train.batch_size, "crop_size": config.train.crop_size}
 
@@ -1230,9 +1291,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                  "validation_seeds": list(config.data.val_seeds),
                  "held_out_eval_seeds": [EVAL_SEEDS.start, EVAL_SEEDS.stop]},
         "steps": step,
-        "total_steps": {name: sum(p["steps"] for p in [*lineage, phase()]
-                                  if name in TRAINABLE[p["nets"]])
-                        for name in ("depth", "intrinsics")},
+        "total_steps": total_steps([*lineage, phase()]),
         "phases": [*lineage, phase()],
         "seed": config.seed,
         "metrics": {"validation_rooms": last_val},

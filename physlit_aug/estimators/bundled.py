@@ -82,8 +82,10 @@ WORKING_SHORT_SIDE = 128
 """Short side (pixels) of the working resolution the nets run at."""
 MAX_ASPECT = 2.0
 """The long side of the working resolution is at most this times the short side."""
-SIZE_MULTIPLE = 16
-"""Working sizes are multiples of this (four stride-2 levels)."""
+SIZE_MULTIPLE = 32
+"""Working sizes are multiples of this (up to five stride-2 levels)."""
+RAY_CHANNELS = 2
+"""Extra input channels of the depth net: :func:`ray_channels`."""
 MIN_INPUT_SIZE = 8
 """Images with a side below this many pixels are refused (too little to estimate from)."""
 DEFAULT_BATCH_SIZE = 16
@@ -213,9 +215,38 @@ class UNet(nn.Module):
         return out
 
 
-def depth_net_config(channels: Sequence[int] = (16, 32, 64, 96)) -> UNetConfig:
-    """Depth + normals: sRGB in, one head of 4 channels (log depth, normal xyz) at 1/2 res."""
-    return UNetConfig(in_channels=3, channels=tuple(channels), heads={"geometry": (4, 0)})
+def depth_net_config(channels: Sequence[int] = (16, 32, 64, 96, 128)) -> UNetConfig:
+    """Depth + normals: sRGB and the 2 ray channels in (:func:`ray_channels`), one head of 4
+    channels (log depth, normal xyz) at 1/2 res."""
+    return UNetConfig(in_channels=3 + RAY_CHANNELS, channels=tuple(channels),
+                      heads={"geometry": (4, 0)})
+
+
+def ray_channels(K: Tensor, height: int, width: int) -> Tensor:
+    """Where each pixel looks: ``((u - cx) / fx, (v - cy) / fy)``, ``(B,2,H,W)``.
+
+    The depth net gets them as input (CoordConv, Liu et al. 2018, with camera meaning): the
+    camera-frame orientation of a surface depends on where in the field of view it is seen, which
+    a translation-equivariant net cannot know otherwise (and a crop would not tell it).
+
+    Example:
+        >>> ray_channels(intrinsics_from_fov(90.0, 2, 2), 2, 2)[0, 0].tolist()  # fx = 1
+        [[-0.5, 0.5], [-0.5, 0.5]]
+    """
+    v, u = torch.meshgrid(torch.arange(height, device=K.device, dtype=K.dtype),
+                          torch.arange(width, device=K.device, dtype=K.dtype), indexing="ij")
+    fx, fy = K[:, 0, 0, None, None], K[:, 1, 1, None, None]
+    cx, cy, skew = K[:, 0, 2, None, None], K[:, 1, 2, None, None], K[:, 0, 1, None, None]
+    y = (v - cy) / fy
+    return torch.stack([(u - cx - skew * y) / fx, y], dim=1)
+
+
+def depth_net_input(net: UNet, image_srgb: Tensor, rays: Tensor) -> Tensor:
+    """The depth net's input: normalised image, plus the ray channels if the net takes them."""
+    x = normalize_input(image_srgb)
+    if net.config.in_channels == 3:
+        return x
+    return torch.cat([x, rays.to(x.dtype).expand(x.shape[0], -1, -1, -1)], dim=1)
 
 
 def intrinsic_net_config(channels: Sequence[int] = (16, 32, 64, 96)) -> UNetConfig:
@@ -261,13 +292,8 @@ def camera_rays(K: Tensor, height: int, width: int) -> Tensor:
         >>> camera_rays(K, 3, 3)[0, :, 1, 1].tolist()
         [0.0, 0.0, 1.0]
     """
-    v, u = torch.meshgrid(torch.arange(height, device=K.device, dtype=K.dtype),
-                          torch.arange(width, device=K.device, dtype=K.dtype), indexing="ij")
-    fx, fy = K[:, 0, 0, None, None], K[:, 1, 1, None, None]
-    cx, cy, skew = K[:, 0, 2, None, None], K[:, 1, 2, None, None], K[:, 0, 1, None, None]
-    y = (v - cy) / fy
-    x = (u - cx - skew * y) / fx
-    return unit_vectors(torch.stack([x, y, torch.ones_like(x)], dim=1))
+    xy = ray_channels(K, height, width)
+    return unit_vectors(torch.cat([xy, torch.ones_like(xy[:, :1])], dim=1))
 
 
 def face_camera(normals: Tensor, rays: Tensor, min_cosine: float = FACING_COSINE) -> Tensor:
@@ -433,7 +459,7 @@ def working_size(height: int, width: int, short_side: int = WORKING_SHORT_SIDE) 
 
     Example:
         >>> working_size(480, 640), working_size(1000, 100), working_size(256, 256)
-        ((128, 176), (256, 128), (128, 128))
+        ((128, 160), (256, 128), (128, 128))
     """
     def snap(x: float) -> int:
         return max(SIZE_MULTIPLE, round(x / SIZE_MULTIPLE) * SIZE_MULTIPLE)
@@ -461,11 +487,13 @@ def _not_available(path: Path, problem: str) -> BundledWeightsError:
 
 
 def save_net(net: UNet, path: str | Path, extra: dict[str, str] | None = None) -> None:
-    """Write a net's weights and architecture as safetensors (no code, no pickle)."""
+    """Write a net's weights (float16) and architecture as safetensors (no code, no pickle)."""
     from safetensors.torch import save_file
 
     metadata = {"format": WEIGHTS_FORMAT, "config": net.config.to_json(), **(extra or {})}
-    state = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
+    # float16 storage halves the files; inference runs in float32 (the loader converts).
+    state = {k: (v.half() if v.is_floating_point() else v).detach().cpu().contiguous()
+             for k, v in net.state_dict().items()}
     save_file(state, str(path), metadata=metadata)
 
 
@@ -480,6 +508,7 @@ def load_net(path: str | Path) -> UNet:
         with safe_open(str(path), framework="pt", device="cpu") as handle:
             metadata = handle.metadata() or {}
             state = {key: handle.get_tensor(key) for key in handle.keys()}
+        state = {k: (v.float() if v.is_floating_point() else v) for k, v in state.items()}
     except Exception as error:  # safetensors raises several types for a damaged file
         raise _not_available(path, f"are corrupt or not a safetensors file ({error})") from None
     if metadata.get("format") != WEIGHTS_FORMAT or "config" not in metadata:
@@ -624,7 +653,9 @@ class BundledDepth(_BundledNet):
         net = self._net_on(image.device)
         size = working_size(image.shape[-2], image.shape[-1], self.short_side)
         x = resize(image.float(), size).to(next(net.parameters()).device)
-        log_depth, normals = decode_geometry(net(normalize_input(x))["geometry"])
+        K = intrinsics_from_fov(self.fov_deg, *size, device=x.device, dtype=torch.float32)
+        rays = ray_channels(K, *size)
+        log_depth, normals = decode_geometry(net(depth_net_input(net, x, rays))["geometry"])
         normals = face_camera(normals, self._rays(*normals.shape[-2:], normals.device),
                               FACING_MARGIN)
         return log_depth.to(image.device), normals.to(image.device)
@@ -781,10 +812,12 @@ __all__ = [
     "decode_geometry",
     "decode_intrinsics",
     "depth_net_config",
+    "depth_net_input",
     "face_camera",
     "intrinsic_net_config",
     "load_net",
     "normalize_input",
+    "ray_channels",
     "refine_shading",
     "save_net",
     "transfer_detail",

@@ -138,6 +138,16 @@ CIE1931_CMF_5NM = (
 )
 
 
+def _power(x: Tensor, exponent: float) -> Tensor:
+    """``x ** exponent`` for positive ``x`` as ``exp2(exponent * log2(x))``.
+
+    The same value to float rounding (relative error ~1e-7 in float32), and two to three times
+    faster than ``pow`` on CPUs, where a non-integer ``pow`` is not vectorised as well: it is most
+    of the cost of encoding an image to sRGB (benchmarks/bench_shading.py).
+    """
+    return torch.exp2(torch.log2(x) * exponent)
+
+
 def srgb_to_linear(srgb: Tensor) -> Tensor:
     """Decode sRGB values to linear light with the exact IEC 61966-2-1 piecewise curve.
 
@@ -163,9 +173,8 @@ def srgb_to_linear(srgb: Tensor) -> Tensor:
     """
     low = srgb / SRGB_LINEAR_SLOPE
     # Clamping inside the power branch keeps its (unused) gradient finite below the breakpoint.
-    high = ((srgb.clamp_min(SRGB_DECODE_BREAKPOINT) + SRGB_OFFSET) / (1.0 + SRGB_OFFSET)).pow(
-        SRGB_GAMMA
-    )
+    high = _power((srgb.clamp_min(SRGB_DECODE_BREAKPOINT) + SRGB_OFFSET) / (1.0 + SRGB_OFFSET),
+                  SRGB_GAMMA)
     return torch.where(srgb <= SRGB_DECODE_BREAKPOINT, low, high)
 
 
@@ -194,7 +203,7 @@ def linear_to_srgb(linear: Tensor) -> Tensor:
     """
     linear = linear.clamp_min(0.0)
     low = linear * SRGB_LINEAR_SLOPE
-    high = (1.0 + SRGB_OFFSET) * linear.clamp_min(SRGB_ENCODE_BREAKPOINT) ** (1.0 / SRGB_GAMMA)
+    high = (1.0 + SRGB_OFFSET) * _power(linear.clamp_min(SRGB_ENCODE_BREAKPOINT), 1.0 / SRGB_GAMMA)
     return torch.where(linear <= SRGB_ENCODE_BREAKPOINT, low, high - SRGB_OFFSET)
 
 

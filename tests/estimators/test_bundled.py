@@ -60,7 +60,7 @@ def test_unet_output_sizes_and_head_strides() -> None:
     out = net(torch.rand(2, 6, 32, 48, generator=_gen()))
     assert out["albedo"].shape == (2, 3, 16, 24)  # half resolution
     assert out["shading"].shape == (2, 4, 8, 12)  # quarter resolution
-    geometry = UNet(depth_net_config((4, 8, 8, 8))).eval()(torch.rand(1, 3, 32, 32))
+    geometry = UNet(depth_net_config((4, 8, 8, 8, 8))).eval()(torch.rand(1, 5, 32, 32))
     assert geometry["geometry"].shape == (1, 4, 16, 16)
 
 
@@ -117,23 +117,27 @@ def test_refinement_keeps_a_shading_step_at_a_crease_and_smooths_a_flat_one() ->
 def test_working_size_is_bounded_and_aligned() -> None:
     for height, width in ((8, 8), (480, 640), (4000, 3000), (100, 5000), (256, 256)):
         h, w = working_size(height, width)
-        assert h % 16 == 0 and w % 16 == 0
+        assert h % 32 == 0 and w % 32 == 0
         assert min(h, w) == 128 and max(h, w) <= 256
         assert (h >= w) == (height >= width)
 
 
 def test_save_and_load_round_trip(tmp_path: Path) -> None:
-    net = UNet(depth_net_config((4, 8, 8, 8))).eval()
+    net = UNet(depth_net_config((4, 8, 8, 8, 8))).eval()
     with torch.no_grad():
         for parameter in net.parameters():
             parameter.add_(0.1 * torch.randn(parameter.shape, generator=_gen(4)))
     path = tmp_path / "net.safetensors"
     save_net(net, path)
     loaded = load_net(path)
-    x = torch.rand(1, 3, 32, 32, generator=_gen(5))
-    with torch.no_grad():
-        assert torch.equal(loaded(x)["geometry"], net(x)["geometry"])
     assert loaded.config == net.config
+    # Stored in float16, loaded as float32: exactly the half-precision rounding of the weights.
+    for key, value in net.state_dict().items():
+        expected = value.half().float() if value.is_floating_point() else value
+        assert torch.equal(loaded.state_dict()[key], expected), key
+    x = torch.rand(1, 5, 32, 32, generator=_gen(5))
+    with torch.no_grad():
+        assert torch.allclose(loaded(x)["geometry"], net(x)["geometry"], atol=1e-2)
 
 
 # --- bad weight files ---------------------------------------------------------------------------
@@ -174,13 +178,13 @@ def test_corrupt_weights_name_the_file(tmp_path: Path) -> None:
 
 
 def test_small_images_are_refused_clearly() -> None:
-    estimator = BundledDepth(net=UNet(depth_net_config((4, 8, 8, 8))).eval())
+    estimator = BundledDepth(net=UNet(depth_net_config((4, 8, 8, 8, 8))).eval())
     with pytest.raises(ValueError, match=f"at least {MIN_INPUT_SIZE} pixels"):
         estimator(torch.rand(1, 3, 4, 40))
 
 
 def test_in_memory_net_identity_tracks_parameters() -> None:
-    net = UNet(depth_net_config((4, 8, 8, 8))).eval()
+    net = UNet(depth_net_config((4, 8, 8, 8, 8))).eval()
     first = BundledDepth(net=net).identity
     assert BundledDepth(net=net).identity == first
     assert BundledDepth(net=net, short_side=64).identity != first
@@ -248,10 +252,9 @@ def test_estimate_accepts_the_bundled_pair() -> None:
     assert scene.residual is not None and float(scene.residual.abs().mean()) < 0.1
 
 
-def test_bundled_normals_on_held_out_rooms_beat_the_baselines() -> None:
-    """Regression guard on the shipped weights: the median angular error on held-out rooms stays
-    well below flat normals' and below 30 degrees. (Issue 4's target is 12 degrees; the weights
-    shipped now, from a 35-minute run on shared CPUs, measure about 25 here: see the manifest.)"""
+def test_bundled_normals_on_held_out_rooms_meet_the_target() -> None:
+    """Regression on the shipped weights: median angular error <= 12 degrees (issue 4's target)
+    on held-out procedural rooms, and far below flat normals' error on the same pixels."""
     from physlit_aug.scenes import render_room, sample_room_lighting, sample_rooms
 
     seeds = [1_000_000 + k for k in range(0, 48, 8)]  # the evaluation range (training.eval_...)
@@ -265,5 +268,5 @@ def test_bundled_normals_on_held_out_rooms_beat_the_baselines() -> None:
     flat[:, 2] = -1.0
     flat_deg = math.degrees(float(torch.acos((flat * render.normals).sum(1).clamp(-1, 1))
                                   .median()))
-    assert median_deg <= 30.0, median_deg
-    assert median_deg < 0.8 * flat_deg, (median_deg, flat_deg)
+    assert median_deg <= 12.0, median_deg
+    assert median_deg < 0.5 * flat_deg, (median_deg, flat_deg)

@@ -27,7 +27,7 @@ TINY = {
     "data": {"train_seeds": [0, 2], "lightings_per_room": 1, "render_size": [32, 48],
              "render_batch": 2, "val_seeds": [500000, 500002], "shapes_fraction": 0.5,
              "shapes_pool": 4},
-    "model": {"depth_channels": [4, 8, 8], "intrinsic_channels": [4, 8, 8]},
+    "model": {"depth_channels": [4, 8, 8, 8, 8], "intrinsic_channels": [4, 8, 8]},
     "train": {"steps": 2, "batch_size": 4, "crop_size": 32, "warmup_steps": 1,
               "checkpoint_every": 1, "log_every": 1, "eval_every": 2,
               "time_budget_minutes": 0.0},
@@ -121,6 +121,9 @@ def test_compose_without_randomisation_is_the_exact_render() -> None:
         config, augment=dataclasses.replace(quiet, flip_prob=1.0)), _gen(3), recolor=True)
     assert torch.allclose(flipped["normals"][:, 0], -raw["normals"][:, 0].flip(-1))
     assert torch.allclose(flipped["normals"][:, 1:], raw["normals"][:, 1:].flip(-1))
+    # The rays the depth net is given are mirrored with the image (a mirrored camera).
+    assert torch.allclose(flipped["rays"][:, 0], -out["rays"][:, 0].flip(-1), atol=1e-6)
+    assert torch.allclose(flipped["rays"][:, 1], out["rays"][:, 1].flip(-1), atol=1e-6)
 
 
 def test_loss_functions_know_their_answers() -> None:
@@ -155,7 +158,7 @@ def test_tiny_run_writes_assets_and_resumes(tmp_path: Path) -> None:
     written = json.loads((assets / MANIFEST_FILE).read_text())
     for key in ("data", "steps", "seed", "metrics", "config", "files"):
         assert key in written
-    assert written["config"]["model"]["depth_channels"] == [4, 8, 8]
+    assert written["config"]["model"]["depth_channels"] == [4, 8, 8, 8, 8]
     # The weights load through the public classes.
     image = torch.rand(1, 3, 20, 24, generator=_gen(6))
     prediction = BundledDepth(assets)(image)

@@ -18,7 +18,7 @@ data:
   shapes_pool: 384              # pre-generated shape scenes (cached like the rooms)
 
 model:
-  depth_channels: [16, 32, 64, 96]
+  depth_channels: [16, 32, 64, 96, 128]
   intrinsic_channels: [16, 32, 64, 96]
 
 train:
@@ -62,6 +62,7 @@ augment:
   blur_sigma: [0.3, 1.2]
   jpeg_prob: 0.4
   jpeg_quality: [30, 95]
+  assumed_fov_prob: 0.5         # the depth net is told the default 60-deg rays, not the true ones
 
 output:
   assets_dir: physlit_aug/assets
