@@ -14,7 +14,8 @@ File format: ``name.safetensors`` (the tensors) + ``name.json``::
      "generator": {"sha256", "num_ws", "w_dim", "z_dim", "img_resolution", "img_channels"},
      "num_directions": K, "num_ws", "w_dim", "coarse_layers": [start, stop],
      "mid_layers": [start, stop], "encoder": {"hidden_features": H},
-     "training": {...}, "metrics": {...}, "source": {...}, "weights_sha256": "..."}
+     "training": {...}, "metrics": {...}, "source": {...}, "lighting_prior": {...},
+     "weights_sha256": "..."}
 
 Loading with ``generator=G`` refuses a bank whose recorded generator differs from ``G``.
 
@@ -119,6 +120,9 @@ class DirectionBank(nn.Module):
         training: JSON-serialisable training configuration, saved with the bank.
         metrics: JSON-serialisable evaluation results, saved with the bank.
         source: JSON-serialisable provenance (e.g. an imported StyLitGAN file).
+        lighting_prior: JSON-serialisable distribution of SH lighting learnt with the bank
+            (``{"kind": "gaussian_sh", "mean": [27], "cholesky": [27][27], ...}``: the SH
+            coefficients the trainer's light encoder ``g(z)`` produces), or empty.
 
     Parameters: ``coarse (K, L_c, w_dim)``, ``mid (K, L_f, w_dim)``, ``encoder.*``.
 
@@ -134,7 +138,8 @@ class DirectionBank(nn.Module):
                  init_std: float = DEFAULT_INIT_STD, generator: Mapping[str, Any] | None = None,
                  training: Mapping[str, Any] | None = None,
                  metrics: Mapping[str, Any] | None = None,
-                 source: Mapping[str, Any] | None = None) -> None:
+                 source: Mapping[str, Any] | None = None,
+                 lighting_prior: Mapping[str, Any] | None = None) -> None:
         super().__init__()
         if num_directions < 1 or num_ws < 1 or w_dim < 1 or hidden_features < 1:
             raise ValueError("num_directions, num_ws, w_dim and hidden_features must be >= 1, "
@@ -165,6 +170,7 @@ class DirectionBank(nn.Module):
         self.training_config: dict[str, Any] = dict(training or {})
         self.metrics: dict[str, Any] = dict(metrics or {})
         self.source: dict[str, Any] = dict(source or {})
+        self.lighting_prior: dict[str, Any] = dict(lighting_prior or {})
 
     # ---------------------------------------------------------------------------------------
 
@@ -268,6 +274,7 @@ class DirectionBank(nn.Module):
                 "coarse_layers": list(self.coarse_layers), "mid_layers": list(self.mid_layers),
                 "encoder": {"hidden_features": self.hidden_features},
                 "training": self.training_config, "metrics": self.metrics, "source": self.source,
+                "lighting_prior": self.lighting_prior,
                 "weights_sha256": state_dict_sha256(self.state_dict())}
 
     def save(self, path: str | os.PathLike[str]) -> Path:
@@ -302,7 +309,8 @@ class DirectionBank(nn.Module):
         meta = read_json(json_path, f"metadata of the direction bank {path.name}")
         required = {"format", "format_version", "generator", "num_directions", "num_ws", "w_dim",
                     "coarse_layers", "mid_layers", "encoder", "weights_sha256"}
-        check_keys(meta, required, {"training", "metrics", "source"}, json_path)
+        check_keys(meta, required, {"training", "metrics", "source", "lighting_prior"},
+                   json_path)
         if meta["format"] != BANK_FORMAT or meta["format_version"] != BANK_FORMAT_VERSION:
             raise CheckpointError(f"{json_path}: format {meta['format']!r} version "
                                   f"{meta['format_version']!r}; expected {BANK_FORMAT!r} version "
@@ -321,7 +329,8 @@ class DirectionBank(nn.Module):
                        mid_layers=_layer_range(meta["mid_layers"]),
                        hidden_features=int(meta["encoder"]["hidden_features"]),
                        generator=meta["generator"], training=meta.get("training"),
-                       metrics=meta.get("metrics"), source=meta.get("source"))
+                       metrics=meta.get("metrics"), source=meta.get("source"),
+                       lighting_prior=meta.get("lighting_prior"))
         except (TypeError, ValueError, KeyError) as error:
             raise CheckpointError(f"{json_path}: invalid bank metadata ({error})") from error
         state = load_tensors(path, "direction bank tensors")

@@ -33,13 +33,19 @@ The map ``z -> scene``:
 5. The procedural-noise seeds of the textures (``integer()`` draws) are not latent: each is a
    constant of its call path, so the wood grain of a given object never jumps with ``z``.
 
-Continuity, honestly: within the region of ``z`` where every discrete choice (furniture present or
-not, palette indices, wall and floor kinds, the lighting scenario, lamps on or off, camera
-retries) stays the same, every scene parameter is a smooth function of ``z`` (composition of the
-normalisation, ``Phi`` and the sampler's affine maps and clamps, which are continuous). Discrete
-choices are thresholds on single uniforms, so they are piecewise constant in ``z`` and jump on
-the hyperplanes ``a_k . x = Phi^-1(t)`` of the normalised block; a branch that opens may also
-change a few derived quantities (the camera is placed clear of the furniture present). The
+The room template: the layout sampler's discrete choices (furniture present or not, wall, floor
+and material kinds, wood species) are constants of their call path, not latent, so every latent
+room has the same furniture (bed, nightstands, bedside lamps, painting, ...; see
+``_LayoutDraws``) and a palette pick interpolates between neighbouring palette colours. A family
+of rooms with jumps in it (furniture appearing on hyperplanes of ``z``) was tried first: a small
+generator regressing it learnt blurred averages of the two sides of every jump.
+
+Continuity, honestly: every layout parameter (sizes, positions, colours, roughness, camera) is then
+a smooth function of ``z`` (composition of the normalisation, ``Phi`` and the sampler's affine maps,
+interpolations and clamps, which are continuous), except where the sampler retries a camera that
+would start inside furniture. The lighting keeps its discrete choices (the lighting scenario,
+lamps on or off, sun or not): thresholds on single uniforms, piecewise constant in the lighting
+block, jumping on the hyperplanes ``a_k . x = Phi^-1(t)``; the room never changes with them. The
 rendered image is continuous where the scene parameters are, up to pixel-level edges.
 
 References:
@@ -55,7 +61,7 @@ import functools
 import sys
 import threading
 import zlib
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import replace
 from types import FrameType
@@ -163,15 +169,39 @@ class _Stream:
     def constant_seed(self) -> int:
         return zlib.crc32(repr(self._key()).encode()) & SEED_MASK
 
+    def constant_uniform(self) -> float:
+        """A fixed number in ``[0, 1)`` for this call path (a discrete choice of the template)."""
+        return (zlib.crc32(repr(self._key()).encode()) & SEED_MASK) / (SEED_MASK + 1)
+
 
 class _LayoutDraws(layout_module._Draws):
-    """Stand-in for the layout sampler's draw object, fed by a :class:`_Stream`."""
+    """Stand-in for the layout sampler's draw object, fed by a :class:`_Stream`.
+
+    Continuous draws come from the latent; discrete ones (``chance``, ``index``) are constants of
+    their call path, so every latent room has the same furniture and material kinds (the room
+    template) and varies smoothly; ``pick`` interpolates between neighbouring palette entries.
+    """
 
     def __init__(self, stream: _Stream) -> None:
         self._stream = stream
 
     def uniform(self, low: float = 0.0, high: float = 1.0) -> float:
         return low + (high - low) * self._stream.take()
+
+    def chance(self, probability: float) -> bool:
+        return self._stream.constant_uniform() < probability
+
+    def index(self, count: int) -> int:
+        return min(int(self._stream.constant_uniform() * count), count - 1)
+
+    def pick(self, options: Sequence[tuple[float, float, float]]) -> tuple[float, float, float]:
+        t = self.uniform() * (len(options) - 1)
+        i = min(int(t), len(options) - 2) if len(options) > 1 else 0
+        if len(options) == 1:
+            return options[0]
+        f = t - i
+        a, b = options[i], options[i + 1]
+        return (a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]), a[2] + f * (b[2] - a[2]))
 
     def integer(self) -> int:
         return self._stream.constant_seed()

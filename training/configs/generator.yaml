@@ -2,15 +2,15 @@
 # G(z) renders the scene of z (physlit_aug.latent.scene_latent).
 #   python training/train_generator.py --config training/configs/generator.yaml [--steps N]
 #          [--out DIR] [--device D] [--resume]
-# Sized for about 35 minutes of wall time on 2 shared CPU cores (pool rendering included);
+# Sized for about 90 minutes of wall time on 1 CPU core (pool rendering included);
 # on a CUDA GPU raise train.steps / batch_size. Every key is checked: unknown keys are errors.
 seed: 0
 device: auto            # auto (cuda when present) | cpu | cuda | cuda:N
 threads: 1              # torch.set_num_threads (1: two processes share 2 cores without oversubscription)
 
 data:
-  pool_size: 2048       # pre-rendered latents (z ~ N(0, I)), cached in <out>/pool.pt
-  refresh_per_step: 8   # pool entries replaced by fresh latents + renders every step
+  pool_size: 3072       # pre-rendered latents (z ~ N(0, I)), cached in <out>/pool.pt
+  refresh_per_step: 4   # pool entries replaced by fresh latents + renders every step
   supersample: 2        # targets rendered at 2x and box-filtered (anti-aliased)
   render_chunk: 16
 
@@ -19,8 +19,8 @@ model:
   w_dim: 128
   mapping_layers: 4
   mapping_lr_multiplier: 1.0
-  channel_base: 2048    # channels min(channel_base / res, channel_max): 64 up to 32 px, 32 at 64 px
-  channel_max: 64
+  channel_base: 3072    # channels min(channel_base / res, channel_max): 96 up to 32 px, 48 at 64 px
+  channel_max: 96
 
 train:
   steps: 20000          # the wall-time budget below is the binding limit
@@ -34,8 +34,8 @@ train:
   checkpoint_every: 250
   log_every: 10
   eval_every: 250
-  assets_every: 1000    # intermediate assets, overwritten at the end
-  time_budget_minutes: 31   # cosine-anneal and stop by wall time (training steps only)
+  assets_every: 2000    # intermediate assets, overwritten at the end
+  time_budget_minutes: 85   # cosine-anneal and stop by wall time (training steps only)
 
 loss:
   l1_weight: 1.0

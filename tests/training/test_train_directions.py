@@ -1,0 +1,241 @@
+"""Direction learning: configs, loss terms, gradient flow, a tiny run that resumes, DDP."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from physlit_aug.latent.directions import DirectionBank
+from physlit_aug.latent.loaders import load_generator, save_generator
+from physlit_aug.latent.stylegan2 import Generator
+from training import losses
+from training import train_directions as td
+from training.config import ConfigError
+
+ROOT = Path(__file__).resolve().parents[2]
+CONFIGS = ROOT / "training" / "configs"
+
+
+def _gen(seed: int = 0) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+@pytest.fixture(scope="module")
+def generator_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    torch.manual_seed(0)
+    G = Generator(12, 0, 16, 32, 3, mapping_kwargs={"num_layers": 2},
+                  synthesis_kwargs={"channel_base": 256, "channel_max": 16})
+    path = tmp_path_factory.mktemp("gen") / "G.safetensors"
+    save_generator(G, path)
+    return path
+
+
+def _tiny(name: str, tmp_path: Path, generator: Path, **train: object) -> Path:
+    raw = yaml.safe_load((CONFIGS / f"{name}.yaml").read_text())
+    raw["generator"] = str(generator)
+    raw["method"]["num_directions"] = 3
+    raw["train"].update({"iterations": 2, "batch_size": 3, "checkpoint_every": 1,
+                         "log_every": 1, "sample_every": 100, "time_budget_minutes": 0.0,
+                         **train})
+    if "retinex_iterations" in raw.get("estimators", {}):
+        raw["estimators"]["retinex_iterations"] = 3
+    raw["output"] = {"out": str(tmp_path / name)}
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    return path
+
+
+# --- configs ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["impl1", "impl2", "stylitgan_baseline"])
+def test_shipped_configs_parse(name: str) -> None:
+    config = td.load_config(CONFIGS / f"{name}.yaml")
+    assert config.name == name
+    assert config.method.kind == {"impl1": "impl1", "impl2": "impl2"}.get(name, "baseline")
+
+
+def test_unknown_keys_and_inconsistent_configs_are_errors(tmp_path: Path) -> None:
+    raw = yaml.safe_load((CONFIGS / "impl2.yaml").read_text())
+    raw["train"]["learning_rate"] = 0.1
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['learning_rate'\] in train"):
+        td.load_config(path)
+    raw = yaml.safe_load((CONFIGS / "stylitgan_baseline.yaml").read_text())
+    raw["loss"]["photometric"] = 1.0
+    path.write_text(yaml.safe_dump(raw))
+    with pytest.raises(ConfigError, match="baseline has no physics"):
+        td.load_config(path)
+    raw = yaml.safe_load((CONFIGS / "impl1.yaml").read_text())
+    raw["method"]["light_conditioned"] = True
+    path.write_text(yaml.safe_dump(raw))
+    with pytest.raises(ConfigError, match="lambert_phong"):
+        td.load_config(path)
+    raw = yaml.safe_load((CONFIGS / "impl2.yaml").read_text())
+    raw["train"]["alpha"] = [1.0]
+    path.write_text(yaml.safe_dump(raw))
+    with pytest.raises(ConfigError, match=r"train.alpha must have 2 entries"):
+        td.load_config(path)
+
+
+def test_command_line_overrides(tmp_path: Path, generator_path: Path) -> None:
+    args = td.parse_args(["--config", "x", "--iterations", "7", "--out", str(tmp_path),
+                          "--device", "cpu", "--generator", str(generator_path)])
+    config = td.apply_overrides(td.load_config(CONFIGS / "impl2.yaml"), args)
+    assert (config.train.iterations, config.output.out, config.device, config.generator) == (
+        7, str(tmp_path), "cpu", str(generator_path))
+    with pytest.raises(ConfigError, match="--iterations"):
+        td.apply_overrides(config, td.parse_args(["--config", "x", "--iterations", "0"]))
+
+
+# --- loss terms ---------------------------------------------------------------------------------
+
+def test_loss_terms_know_their_answers() -> None:
+    flat = torch.zeros(1, 3, 6, 6)
+    flat[:, 2] = -1.0
+    # Geometric: a shading ramp on a plane costs; the same step across a crease is free.
+    ramp = torch.ones(1, 1, 6, 6)
+    ramp[..., 3:] = 2.0
+    creased = flat.clone()
+    creased[:, 0, :, 3:] = 0.8
+    creased[:, 2, :, 3:] = -0.6
+    assert losses.geometric_loss(ramp, flat) > 10 * losses.geometric_loss(ramp, creased)
+    # Photometric is relative: doubling both shadings changes nothing.
+    s = torch.rand(1, 1, 5, 5, generator=_gen()) + 0.5
+    t = torch.rand(1, 1, 5, 5, generator=_gen(1)) + 0.5
+    assert math.isclose(losses.photometric_loss(s, t), losses.photometric_loss(2 * s, 2 * t),
+                        rel_tol=0.02)
+    # Distinction at chance is ln K; confident and right is ~0.
+    assert math.isclose(losses.distinction_loss(torch.zeros(4, 5), torch.arange(4)),
+                        math.log(5), rel_tol=1e-6)
+    assert losses.distinction_loss(20 * torch.eye(4), torch.arange(4)) < 1e-6
+    # Diversity: identical effects of different directions -> 1; orthogonal -> 0.
+    e = torch.randn(1, 3, 4, 4, generator=_gen(2))
+    assert math.isclose(losses.diversity_loss(e.expand(2, -1, -1, -1), torch.tensor([0, 1])),
+                        1.0, rel_tol=1e-5)
+    a = torch.tensor([[1.0, -1.0, 0.0, 0.0], [0.0, 0.0, 1.0, -1.0]])
+    assert losses.diversity_loss(a, torch.tensor([0, 1])) < 1e-12
+    assert losses.diversity_loss(a, torch.tensor([0, 0])) == 0.0  # same direction: no pair
+    # Magnitude and saturation.
+    assert losses.magnitude_penalty(torch.full((2, 3, 4), 0.5)) == 1.0
+    assert losses.saturation_penalty(torch.rand(2, 3, 4, 4)) == 0.0
+    x = torch.rand(1, 3, 16, 16, generator=_gen(3))
+    assert losses.structural_loss(x, x) < 1e-6 < losses.structural_loss(x, x.flip(-1))
+    assert losses.perceptual_loss(x, 0.5 * x, lambda a, b: (a - b).abs().sum()) == (
+        0.5 * x).sum()
+
+
+# --- gradient flow ------------------------------------------------------------------------------
+
+def _model_and_batch(name: str, tmp_path: Path, generator_path: Path, alpha: float = 1.5
+                     ) -> tuple[td.DirectionModel, dict[str, object], td.Config, td.Estimators]:
+    config = td.load_config(_tiny(name, tmp_path, generator_path, alpha=[alpha, alpha]))
+    torch.manual_seed(0)
+    model = td.DirectionModel(load_generator(config.generator), config)
+    estimators = td.make_estimators(config, seed=0)
+    lights = td.fixed_lights(config) if config.physics.renderer == "lambert_phong" else None
+    batch = td.draw_batch(model, estimators, config, _gen(5), lights, torch.device("cpu"))
+    batch["scale_invariant"] = config.loss.photometric_scale_invariant
+    return model, batch, config, estimators
+
+
+def _estimator_parameters(estimators: td.Estimators) -> list[torch.nn.Parameter]:
+    found: list[torch.nn.Parameter] = []
+    for obj in (estimators.decomposer, estimators.relighter.depth_estimator):
+        for value in vars(obj).values():
+            if isinstance(value, torch.nn.Module):
+                found += list(value.parameters())
+    return found
+
+
+@pytest.mark.parametrize("name", ["impl2", "impl1", "stylitgan_baseline"])
+def test_every_configured_term_reaches_the_trainable_parameters(
+        name: str, tmp_path: Path, generator_path: Path) -> None:
+    # A strong edit so that the saturation term is active too.
+    model, batch, config, estimators = _model_and_batch(name, tmp_path, generator_path, 25.0)
+    weights = td.loss_weights(config)
+    parts = model(batch, weights, None)
+    configured = {t for t in td.TERMS if weights[t] > 0}
+    assert configured == set(parts) - {"total"}, "a configured term was not computed"
+    # The total is exactly the weighted sum: dropping any term changes it.
+    total = sum(weights[t] * parts[t] for t in configured)
+    assert torch.allclose(parts["total"], total)
+    params = td.trainable_parameters(model)
+    for term in configured:
+        assert float(parts[term].detach()) > 0, term
+        grads = torch.autograd.grad(parts[term], params, retain_graph=True, allow_unused=True)
+        norm = sum(float(g.abs().sum()) for g in grads if g is not None)
+        assert norm > 0, f"{term} sends no gradient to the directions/classifier/encoder"
+    parts["total"].backward()
+    assert model.bank.coarse.grad is not None and float(model.bank.coarse.grad.abs().sum()) > 0
+    # Frozen: the generator (unless configured) and every estimator parameter.
+    assert all(p.grad is None for p in model.G.parameters())
+    frozen = _estimator_parameters(estimators)
+    if config.estimators.normals == "bundled":
+        assert frozen, "the bundled estimators were not found"
+    assert all(p.grad is None for p in frozen)
+
+
+def test_generator_is_trained_only_when_configured(tmp_path: Path, generator_path: Path) -> None:
+    model, _, config, _ = _model_and_batch("stylitgan_baseline", tmp_path, generator_path)
+    assert not any(p.requires_grad for p in model.G.parameters())
+    config = dataclasses.replace(config, method=dataclasses.replace(config.method,
+                                                                    train_generator=True))
+    trained = td.DirectionModel(load_generator(config.generator), config)
+    assert all(p.requires_grad for p in trained.G.parameters())
+    assert len(td.trainable_parameters(trained)) > len(td.trainable_parameters(model))
+
+
+# --- runs ---------------------------------------------------------------------------------------
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def test_tiny_run_writes_outputs_and_resumes(tmp_path: Path, generator_path: Path) -> None:
+    config_path = _tiny("impl2", tmp_path, generator_path)
+    out = tmp_path / "impl2"
+    td.main(["--config", str(config_path), "--iterations", "2"])
+    for name in ("checkpoint.pt", "train.csv", "curves.png", "samples_alpha.png",
+                 "samples_grid.png", "directions.safetensors", "directions.json", "log.txt"):
+        assert (out / name).is_file(), name
+    assert [r["step"] for r in _rows(out / "train.csv")] == ["1", "2"]
+    metrics = td.main(["--config", str(config_path), "--iterations", "3", "--resume"])
+    assert metrics["iterations"] == 3.0
+    assert [r["step"] for r in _rows(out / "train.csv")] == ["1", "2", "3"]
+    assert "resumed from" in (out / "log.txt").read_text()
+    G = load_generator(generator_path)
+    bank = DirectionBank.load(out / "directions.safetensors", generator=G)
+    assert bank.num_directions == 3 and bank.metrics["iterations"] == 3.0
+    prior = bank.lighting_prior
+    assert prior["kind"] == "gaussian_sh" and len(prior["mean"]) == 27
+    assert bank.training_config["config"]["method"]["kind"] == "impl2"
+    meta = json.loads((out / "directions.json").read_text())
+    assert meta["generator"]["sha256"] == bank.generator_identity["sha256"]
+
+
+def test_torchrun_with_two_processes(tmp_path: Path, generator_path: Path) -> None:
+    config_path = _tiny("stylitgan_baseline", tmp_path, generator_path)
+    torchrun = Path(sys.executable).parent / "torchrun"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    result = subprocess.run(
+        [str(torchrun), "--nproc_per_node=2", "--master_port=29533", "-m",
+         "training.train_directions", "--config", str(config_path), "--iterations", "2"],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+    assert result.returncode == 0, result.stderr[-3000:]
+    out = tmp_path / "stylitgan_baseline"
+    assert "world 2" in (out / "log.txt").read_text()
+    assert (out / "directions.safetensors").is_file()
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert len(state["rng"]) == 2  # one random stream per rank, resumable

@@ -1,0 +1,54 @@
+# Implementation 2 (the seed's final system, Sec. 5): a light-conditioned bank of coarse + mid
+# W+ offsets, light encoder g(z) -> SH, bundled depth -> normals, bundled intrinsics + refinement,
+# SH + lamp + sun with Cook-Torrance specular as physics targets (the product's relight), AdamW.
+#   python -m training.train_directions --config training/configs/impl2.yaml
+# Every key is checked: unknown keys are errors.
+name: impl2
+seed: 0
+device: auto
+threads: 1
+generator: null              # null: the embedded generator (physlit_aug/assets/generator.safetensors)
+method:
+  kind: impl2
+  num_directions: 8
+  light_conditioned: true
+  coarse_layers: null        # null: W+ layers [0, 4)
+  mid_layers: null           # null: [4, 8)
+  hidden_features: 64
+  init_std: 0.05
+  light_encoder: true
+  train_generator: false
+estimators:
+  normals: bundled
+  intrinsics: bundled
+physics:
+  renderer: sh_cook_torrance
+  severity: 4
+  shadows: true
+  roughness: 0.4
+  f0: 0.04
+train:
+  iterations: 500
+  batch_size: 8
+  optimizer: adamw
+  lr: 0.01
+  weight_decay: 0.0001
+  alpha: [1.0, 2.0]
+  truncation_psi: 1.0
+  time_budget_minutes: 30
+  checkpoint_every: 50
+  log_every: 10
+  sample_every: 250
+loss:
+  albedo: 1.0
+  geometric: 0.1
+  photometric: 1.0
+  perceptual: 1.0
+  distinction: 0.2
+  diversity: 0.2
+  magnitude: 0.01
+  saturation: 1.0
+  lighting: 1.0
+  vgg_weights: null          # a local torchvision vgg16 state dict enables the VGG perceptual loss
+output:
+  out: runs/directions/impl2
