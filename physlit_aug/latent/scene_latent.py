@@ -35,10 +35,16 @@ The map ``z -> scene``:
 
 The room template: the layout sampler's discrete choices (furniture present or not, wall, floor
 and material kinds, wood species) are constants of their call path, not latent, so every latent
-room has the same furniture (bed, nightstands, bedside lamps, painting, ...; see
-``_LayoutDraws``) and a palette pick interpolates between neighbouring palette colours. A family
-of rooms with jumps in it (furniture appearing on hyperplanes of ``z``) was tried first: a small
-generator regressing it learnt blurred averages of the two sides of every jump.
+room has the same furniture (see ``_LayoutDraws``); its geometry and camera draws stay within
+:data:`GEOMETRY_SPREAD` of their range around the template's value (a constant of the call
+path), while material draws (palette colours, roughness, pattern strengths: the draws inside
+:data:`MATERIAL_FUNCTIONS` and every palette pick or jitter) take their whole range, and a
+palette pick interpolates between neighbouring palette colours. Lighting keeps its whole range.
+So ``z`` chooses materials and lighting of one room seen from nearly one viewpoint. Two wider
+families were tried first, with a small generator trained by regression on 2 CPU cores: rooms
+whose furniture appears and disappears on hyperplanes of ``z`` (it learnt blurred averages of
+both sides of every jump), then one furniture template with the full range of geometry and
+camera (after 20 minutes still a blur: moving edges are slow to learn by regression).
 
 Continuity, honestly: every layout parameter (sizes, positions, colours, roughness, camera) is then
 a smooth function of ``z`` (composition of the normalisation, ``Phi`` and the sampler's affine maps,
@@ -100,6 +106,11 @@ UNIFORM_EPS = 1e-9
 NORMALIZE_EPS = 1e-8
 DEFAULT_SIZE = (64, 64)
 SEED_MASK = 0x7FFFFFFF
+GEOMETRY_SPREAD = 0.15
+"""Geometry and camera uniforms move this fraction of their range around the room template."""
+MATERIAL_FUNCTIONS = frozenset({"_wood", "_fabric", "_wall_material", "_floor_material",
+                                "_lacquer", "_lamp_material"})
+"""Layout-sampler functions whose draws are materials (fully latent, not template-bound)."""
 
 _LAYOUT_ROOT = "_sample_room"
 _LIGHTING_ROOT = "sample_lighting_params"
@@ -147,6 +158,7 @@ class _Stream:
         self.counts: dict[tuple, int] = {}
         self.seen: list[CallPath] = []
         self._spare = len(self.table)
+        self.colour_draw = False  # set by the layout draws while a palette colour is drawn
 
     def _key(self) -> CallPath:
         path = _call_path(sys._getframe(2), self.filename, self.root, self.skip)
@@ -164,7 +176,17 @@ class _Stream:
         if index is None:  # a call path the recording pass never met: next spare coordinate
             index = self._spare
             self._spare += 1
-        return self.values[index % len(self.values)]
+        value = self.values[index % len(self.values)]
+        if self.root == _LAYOUT_ROOT and not self._is_material(key):
+            # Geometry and camera: the template's value, moved by a small latent offset.
+            centre = (zlib.crc32(repr(key).encode()) & SEED_MASK) / (SEED_MASK + 1)
+            value = min(max(centre + GEOMETRY_SPREAD * (value - 0.5), UNIFORM_EPS),
+                        1.0 - UNIFORM_EPS)
+        return value
+
+    def _is_material(self, key: CallPath) -> bool:
+        return self.colour_draw or any(
+            isinstance(part, tuple) and part[0] in MATERIAL_FUNCTIONS for part in key)
 
     def constant_seed(self) -> int:
         return zlib.crc32(repr(self._key()).encode()) & SEED_MASK
@@ -194,8 +216,19 @@ class _LayoutDraws(layout_module._Draws):
     def index(self, count: int) -> int:
         return min(int(self._stream.constant_uniform() * count), count - 1)
 
+    def jitter(self, colour: Sequence[float], amount: float = 0.04) -> tuple[float, float, float]:
+        self._stream.colour_draw = True
+        try:
+            return super().jitter(colour, amount)
+        finally:
+            self._stream.colour_draw = False
+
     def pick(self, options: Sequence[tuple[float, float, float]]) -> tuple[float, float, float]:
-        t = self.uniform() * (len(options) - 1)
+        self._stream.colour_draw = True
+        try:
+            t = self.uniform() * (len(options) - 1)
+        finally:
+            self._stream.colour_draw = False
         i = min(int(t), len(options) - 2) if len(options) > 1 else 0
         if len(options) == 1:
             return options[0]

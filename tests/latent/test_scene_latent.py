@@ -5,6 +5,7 @@ from __future__ import annotations
 import inspect
 import json
 import math
+import zlib
 from dataclasses import fields
 
 import pytest
@@ -62,9 +63,25 @@ def test_same_z_same_scene_whatever_the_batch() -> None:
     assert rooms_a.seeds == (-1, -1, -1)
 
 
+def _template(part: tuple[str, int], occurrence: int, u: float) -> float:
+    centre = (zlib.crc32(repr((part, occurrence)).encode()) & sl.SEED_MASK) / (sl.SEED_MASK + 1)
+    return min(max(centre + sl.GEOMETRY_SPREAD * (u - 0.5), sl.UNIFORM_EPS), 1 - sl.UNIFORM_EPS)
+
+
+def test_materials_vary_fully_and_geometry_stays_near_the_template() -> None:
+    rooms, _ = sl.scene_from_latent(_z(32, seed=9).double(), dtype=torch.float64)
+    size_spread = rooms.room_size.std(0) / torch.tensor([2.3, 0.6, 2.4], dtype=torch.float64)
+    # A U(0,1) uniform has std 0.29; the template's geometry moves by GEOMETRY_SPREAD of that.
+    assert float(size_spread.max()) < 0.5 * 0.29
+    assert float(size_spread.min()) > 0.2 * sl.GEOMETRY_SPREAD * 0.29
+    colour_spread = rooms.material_color_a.std(0).max()  # palette colours: fully latent
+    assert float(colour_spread) > 0.1
+    assert bool((rooms.box_active == rooms.box_active[:1]).all())  # one furniture template
+
+
 def test_room_size_is_the_closed_form_of_its_uniforms() -> None:
     # The first draws of the layout sampler: width, height, depth = U(3.2,5.5), U(2.4,3), U(3.6,6),
-    # each from u_k = Phi(a_k . x) with x the normalised layout block.
+    # each from u_k = Phi(a_k . x) with x the normalised layout block, around the template.
     table, _ = sl.coordinate_tables()
     directions, _ = sl.projection_directions()
     offset = _line_offset(layout._sample_room, "width, height, depth = d.uniform(")
@@ -73,7 +90,9 @@ def test_room_size_is_the_closed_form_of_its_uniforms() -> None:
     rooms, _ = sl.scene_from_latent(z, dtype=torch.float64)
     for b in range(3):
         x = z[b, sl.LAYOUT_SLICE] / z[b, sl.LAYOUT_SLICE].square().mean().sqrt()
-        u = [_phi(float(directions[k] @ x)) for k in slots]
+        # Geometry: the template's value (a constant of the call path) moved by the latent.
+        u = [_template(("_sample_room", offset), k, _phi(float(directions[slot] @ x)))
+             for k, slot in enumerate(slots)]
         expected = [3.2 + 2.3 * u[0], 2.4 + 0.6 * u[1], 3.6 + 2.4 * u[2]]
         torch.testing.assert_close(rooms.room_size[b], torch.tensor(expected, dtype=torch.float64),
                                    rtol=0, atol=1e-7)

@@ -1,0 +1,92 @@
+"""Direction evaluation: the physics residual and the distinction probe know their answers; a
+bank evaluates end to end."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from physlit_aug.latent.loaders import load_generator, save_generator
+from physlit_aug.latent.stylegan2 import Generator
+from physlit_aug.physics.color import linear_to_srgb
+from physlit_aug.physics.geometry import depth_to_normals, intrinsics_from_fov
+from physlit_aug.physics.lights import Lighting
+from physlit_aug.physics.shading import diffuse_shading
+from training import eval_directions as ed
+from training import train_directions as td
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _gen(seed: int = 0) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def test_sh_residual_is_zero_for_an_sh_relighting_and_not_for_paint() -> None:
+    coarse = torch.rand(1, 1, 4, 4, generator=_gen())
+    depth = 3.0 + torch.nn.functional.interpolate(coarse, size=(32, 32), mode="bicubic")
+    normals = depth_to_normals(depth, intrinsics_from_fov(60.0, 32, 32))
+    albedo = 0.2 + 0.6 * torch.rand(1, 3, 32, 32, generator=_gen(1))
+    sh = 0.05 * torch.randn(1, 9, 3, generator=_gen(2))
+    sh[:, 0] = 1.2
+    shading = diffuse_shading(normals, Lighting(sh=sh))
+    image = linear_to_srgb((albedo * shading).clamp(0, 1))
+    assert float(ed.sh_residual(image, albedo, normals)) < 2e-3
+    painted = image.clone()
+    painted[..., 8:16, 8:16] = 0.9  # not a lighting change: a new bright patch of paint
+    assert float(ed.sh_residual(painted, albedo, normals)) > 10 * float(
+        ed.sh_residual(image, albedo, normals))
+
+
+def test_centroid_accuracy_separates_distinct_effects_only() -> None:
+    K, N, D = 4, 10, 32
+    prototypes = torch.randn(K, 1, D, generator=_gen(3))
+    distinct = prototypes + 0.05 * torch.randn(K, N, D, generator=_gen(4))
+    assert ed.centroid_accuracy(distinct) == 1.0
+    same = torch.randn(1, N, D, generator=_gen(5)).expand(K, -1, -1)
+    assert ed.centroid_accuracy(same) <= 1.0 / K + 1e-6
+
+
+def test_psnr_known_value() -> None:
+    x = torch.zeros(1, 3, 4, 4)
+    assert math.isclose(float(ed.psnr(x, x + 0.1)), 20.0, rel_tol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def tiny_bank(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    folder = tmp_path_factory.mktemp("eval")
+    torch.manual_seed(0)
+    # z_dim 12 = scene_latent.Z_DIM: its latents have ground-truth scenes.
+    G = Generator(12, 0, 16, 32, 3, mapping_kwargs={"num_layers": 2},
+                  synthesis_kwargs={"channel_base": 256, "channel_max": 16})
+    gen_path = folder / "G.safetensors"
+    save_generator(G, gen_path)
+    raw = yaml.safe_load((ROOT / "training" / "configs" / "impl2.yaml").read_text())
+    raw["generator"] = str(gen_path)
+    raw["method"]["num_directions"] = 3
+    raw["train"].update({"iterations": 1, "batch_size": 3, "log_every": 1,
+                         "checkpoint_every": 1, "sample_every": 10})
+    raw["output"] = {"out": str(folder / "run")}
+    config = folder / "impl2.yaml"
+    config.write_text(yaml.safe_dump(raw))
+    td.main(["--config", str(config)])
+    return folder / "run" / "directions.safetensors", gen_path
+
+
+def test_a_bank_evaluates_end_to_end(tiny_bank: tuple[Path, Path]) -> None:
+    bank_path, gen_path = tiny_bank
+    G = load_generator(gen_path)
+    metrics = ed.evaluate_bank(bank_path, G, seeds=4, severity=3, alpha=1.0, embedded=True,
+                               log=lambda _: None)
+    for key in ("psnr_db", "ssim", "albedo_mse", "edit_strength", "strength_vs_init",
+                "direction_similarity", "distinction_accuracy", "physics_residual"):
+        assert math.isfinite(metrics[key]), key
+    assert 0.0 <= metrics["distinction_accuracy"] <= 1.0
+    assert metrics["chance_accuracy"] == pytest.approx(1 / 3)
+    assert metrics["edit_strength"] > 0 and metrics["physics_residual"] >= 0
+    report = ed.markdown({"impl2": metrics}, {"latents": 4, "severity": 3, "generator": "tiny"})
+    assert report.count("\n| impl2 |") == 1

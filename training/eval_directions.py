@@ -1,0 +1,254 @@
+"""Evaluate direction banks on held-out latents: fidelity to physics targets, material stability,
+edit strength, diversity, distinction and (embedded generator) the physics residual.
+
+    python -m training.eval_directions BANK.safetensors [BANK ...] [--seeds 200] [--alpha A]
+        [--generator PATH] [--out DIR] [--severity 4]
+
+For each held-out latent (seeds ``SEED_START..``, never drawn in training) the image ``I = G(w+)``
+is estimated (bundled depth + intrinsics) and a target lighting ``L`` is drawn from the product's
+prior at ``--severity`` (one seeded draw per latent, the same for every bank); the physics target
+``I_phys`` is the product's relight of ``I`` under ``L``. The edit of a bank is:
+
+* light-conditioned banks (Implementation 2): ``w+ + alpha Delta W+(L)``;
+* fixed-direction banks (Implementation 1, the latent baseline): the one of the ``K`` edits
+  ``w+ + alpha D_k`` closest to ``I_phys`` (an oracle choice, generous to them).
+
+Metrics (means over latents):
+
+* ``psnr_db``, ``ssim`` of the edit against ``I_phys``;
+* ``albedo_mse``: mean squared difference of the bundled-intrinsics albedo of ``I`` and of the
+  edit (the seed reports 7.2e-3);
+* ``edit_strength``: mean absolute change of linear luminance; ``strength_vs_init``: that
+  strength over the strength of random directions at the trainer's initial scale (a bank that
+  never left its initialisation scores ~1);
+* ``direction_similarity``: mean absolute cosine between the effects (``I_k - I``) of different
+  directions on the same image (0: all different);
+* ``distinction_accuracy``: nearest-centroid accuracy naming ``k`` from the effect ``I_k - I``
+  (centroids from the first half of the latents, tested on the second; chance ``1/K``);
+* ``physics_residual`` (only for the embedded generator, whose latents have ground-truth
+  scenes, :mod:`physlit_aug.latent.scene_latent`): the part of the edit that no SH relighting of
+  the true scene explains, ``max(0, r(I_edit) - r(I)) / mean|lin I_edit - lin I|`` with
+  ``r(J) = mean|lin J - A sh_fit(n, lin J / A)|`` over the true albedo ``A`` and normals ``n``.
+
+Outputs: ``eval.json`` and ``eval.md`` in ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from physlit_aug.latent import scene_latent
+from physlit_aug.latent.directions import DirectionBank
+from physlit_aug.latent.inversion import ssim_map
+from physlit_aug.latent.loaders import DEFAULT_GENERATOR_PATH, load_generator
+from physlit_aug.latent.stylegan2 import Generator
+from physlit_aug.lighting import relit_lighting
+from physlit_aug.physics.color import luminance, srgb_to_linear
+from physlit_aug.physics.sh import sh_basis, sh_fit
+from physlit_aug.physics.shading import EPS
+from training import train_directions as td
+
+SEED_START = 8_000_000
+"""First held-out latent seed (training draws come from ``torch.randn`` streams, not seeds)."""
+CHUNK = 20
+RESIDUAL_RIDGE = 1e-5
+"""Ridge of the SH fit in the physics residual (small: the fit should explain all it can)."""
+CENTROID_SIZE = 16
+"""Effects are compared at this resolution for the nearest-centroid distinction probe."""
+
+
+def psnr(x: Tensor, y: Tensor) -> Tensor:
+    """Per-image PSNR in dB of images in ``[0, 1]``."""
+    return 10.0 * torch.log10(1.0 / (x - y).square().flatten(1).mean(1).clamp_min(1e-10))
+
+
+def sh_residual(image: Tensor, albedo: Tensor, normals: Tensor) -> Tensor:
+    """``mean |lin J - A S_fit|`` per image, ``S_fit`` the least-squares SH shading of
+    ``lin J / A`` on the true normals (pixels with albedo > 0.02)."""
+    linear = srgb_to_linear(image)
+    valid = (albedo > 0.02).all(dim=1, keepdim=True)
+    observed = linear / albedo.clamp_min(0.02)
+    sh = sh_fit(normals, observed, mask=valid, ridge=RESIDUAL_RIDGE)
+    basis = sh_basis(normals.permute(0, 2, 3, 1))  # (B,H,W,9)
+    from physlit_aug.physics.sh import SH_BAND, SH_ZONAL_A
+
+    factors = torch.tensor([SH_ZONAL_A[b] / math.pi for b in SH_BAND], dtype=sh.dtype,
+                           device=sh.device)
+    shading = torch.einsum("bhwk,bkc->bchw", basis, sh * factors[None, :, None])
+    predicted = albedo * shading.clamp_min(0.0)
+    return ((linear - predicted).abs() * valid).flatten(1).sum(1) / valid.flatten(1).sum(
+        1).clamp_min(1)
+
+
+def _bank_edits(bank: DirectionBank, G: Generator, ws: Tensor, alpha: float,
+                target_sh: Tensor) -> tuple[Tensor | None, Tensor]:
+    """The light-conditioned edit (or None) and the ``K`` one-hot edits ``(K,B,3,H,W)``."""
+    def synth(w: Tensor) -> Tensor:
+        return ((G.synthesis(w, noise_mode="const") + 1.0) * 0.5).clamp(0.0, 1.0)
+
+    conditioned = bool(bank.training_config.get("config", {}).get("method", {}).get(
+        "light_conditioned", False))
+    light = synth(bank.apply(ws, target_sh, alpha)) if conditioned else None
+    per_k = torch.stack([synth(ws + alpha * bank.delta(k)) for k in range(bank.num_directions)])
+    return light, per_k
+
+
+def _init_reference(bank: DirectionBank, seed: int) -> DirectionBank:
+    """Random directions at the trainer's initial scale (same layers and K)."""
+    init_std = float(bank.training_config.get("config", {}).get("method", {}).get(
+        "init_std", 0.05))
+    torch.manual_seed(seed)
+    return DirectionBank(bank.num_directions, bank.num_ws, bank.w_dim, bank.coarse_layers,
+                         bank.mid_layers, bank.hidden_features, init_std=init_std)
+
+
+@torch.no_grad()
+def evaluate_bank(path: Path, G: Generator, seeds: int, severity: int, alpha: float | None,
+                  embedded: bool, log: Any = print) -> dict[str, float]:
+    """All metrics of one bank (see the module docstring)."""
+    bank = DirectionBank.load(path, generator=G).eval()
+    reference = _init_reference(bank, seed=1234)
+    if alpha is None:
+        low, high = bank.training_config.get("config", {}).get("train", {}).get("alpha", [1, 2])
+        alpha = 0.5 * (float(low) + float(high))
+    config = td.Config(physics=td.PhysicsConfig(severity=severity))
+    estimators = td.make_estimators(config, seed=0)  # the trainer's (impl2) targets
+    relighter, decomposer = estimators.relighter, estimators.decomposer
+    sums: dict[str, float] = {}
+    effects: list[Tensor] = []
+    count = 0
+    for start in range(0, seeds, CHUNK):
+        chunk = list(range(SEED_START + start, SEED_START + min(seeds, start + CHUNK)))
+        z = scene_latent.latent_seed_z(chunk) if embedded else torch.stack([
+            torch.randn(G.z_dim, generator=torch.Generator().manual_seed(s)) for s in chunk])
+        ws = G.mapping(z)
+        image = ((G.synthesis(ws, noise_mode="const") + 1.0) * 0.5).clamp(0.0, 1.0)
+        scene = estimators.scene(image, config.physics)
+        relighter.generator.manual_seed(start)  # the same target draws for every bank
+        params = relighter.make_params(scene)
+        context = relighter.prepare(image, scene)
+        target_sh = relit_lighting(context.base, params, context.mean_basis).sh
+        target = relighter.transform(image, scene, params, context=context)
+        light, per_k = _bank_edits(bank, G, ws, alpha, target_sh)
+        if light is None:  # oracle choice among the K directions
+            scores = torch.stack([psnr(e, target) for e in per_k])  # (K,B)
+            best = scores.argmax(0)
+            edit = per_k[best, torch.arange(len(chunk))]
+        else:
+            edit = light
+        _, ref_k = _bank_edits(reference, G, ws, alpha, target_sh)
+        albedo = decomposer(image, scene.normals)[0]
+        albedo_edit = decomposer(edit, None)[0]
+        lum = luminance(srgb_to_linear(image))
+        strength = (luminance(srgb_to_linear(edit)) - lum).abs().flatten(1).mean(1)
+        ref_strength = (luminance(srgb_to_linear(ref_k)) - lum).abs().flatten(2).mean(
+            2).mean(0)
+        effect = (per_k - image).flatten(2)  # (K,B,N)
+        unit = F.normalize(effect - effect.mean(-1, keepdim=True), dim=-1)
+        cos = torch.einsum("kbn,jbn->bkj", unit, unit).abs()
+        K = bank.num_directions
+        off = ~torch.eye(K, dtype=torch.bool)
+        values = {"psnr_db": psnr(edit, target), "ssim": ssim_map(edit, target).flatten(1).mean(1),
+                  "albedo_mse": (albedo_edit - albedo).square().flatten(1).mean(1),
+                  "edit_strength": strength, "init_strength": ref_strength,
+                  "direction_similarity": cos[:, off].mean(1)}
+        if embedded:
+            render = scene_latent.render_latent(z, size=G.img_resolution)
+            base_r = sh_residual(image, render.albedo, render.normals)
+            edit_r = sh_residual(edit, render.albedo, render.normals)
+            change = (srgb_to_linear(edit) - srgb_to_linear(image)).abs().flatten(1).mean(1)
+            values["physics_residual"] = (edit_r - base_r).clamp_min(0) / change.clamp_min(EPS)
+        for name, value in values.items():
+            sums[name] = sums.get(name, 0.0) + float(value.sum())
+        effects.append(F.interpolate(per_k.flatten(0, 1) - image.repeat(K, 1, 1, 1),
+                                     size=CENTROID_SIZE, mode="area").view(K, len(chunk), -1))
+        count += len(chunk)
+        log(f"{path.name}: {count}/{seeds} latents")
+    metrics = {name: total / count for name, total in sums.items()}
+    metrics["strength_vs_init"] = metrics["edit_strength"] / max(metrics.pop("init_strength"),
+                                                                 1e-12)
+    metrics["distinction_accuracy"] = centroid_accuracy(torch.cat(effects, dim=1))
+    metrics["chance_accuracy"] = 1.0 / bank.num_directions
+    metrics["alpha"] = float(alpha)
+    metrics["latents"] = float(count)
+    return metrics
+
+
+def centroid_accuracy(effects: Tensor) -> float:
+    """Nearest-centroid accuracy over ``(K, N, D)`` effects: centroids from the first half of the
+    ``N`` images, tested on the second half (normalised vectors, cosine similarity)."""
+    K, N, _ = effects.shape
+    unit = F.normalize(effects, dim=-1)
+    half = max(1, N // 2)
+    centroids = F.normalize(unit[:, :half].mean(1), dim=-1)  # (K,D)
+    test = unit[:, half:]
+    if test.shape[1] == 0:
+        return float("nan")
+    predicted = torch.einsum("knd,jd->knj", test, centroids).argmax(-1)
+    truth = torch.arange(K)[:, None].expand_as(predicted)
+    return float((predicted == truth).float().mean())
+
+
+def markdown(results: dict[str, dict[str, float]], setup: dict[str, Any]) -> str:
+    columns = [("psnr_db", "PSNR vs physics (dB)", ".1f"), ("ssim", "SSIM", ".3f"),
+               ("albedo_mse", "albedo MSE", ".2e"), ("edit_strength", "edit strength", ".4f"),
+               ("strength_vs_init", "x init", ".1f"),
+               ("direction_similarity", "direction |cos|", ".2f"),
+               ("distinction_accuracy", "distinction acc.", ".2f"),
+               ("physics_residual", "physics residual", ".2f")]
+    lines = [f"{setup['latents']} held-out latents (seeds from {SEED_START}), severity "
+             f"{setup['severity']}, generator {setup['generator']}:", "",
+             "| bank | " + " | ".join(c[1] for c in columns) + " |",
+             "|---|" + "---|" * len(columns)]
+    for name, m in results.items():
+        cells = [format(m[key], spec) if key in m else "-" for key, _, spec in columns]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("banks", nargs="+", help="direction bank .safetensors files")
+    parser.add_argument("--seeds", type=int, default=200, help="held-out latents")
+    parser.add_argument("--alpha", type=float, default=None,
+                        help="edit strength (default: the middle of the bank's training range)")
+    parser.add_argument("--severity", type=int, default=4)
+    parser.add_argument("--generator", default=None, help="default: the embedded generator")
+    parser.add_argument("--out", default="runs/eval_directions")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args(argv)
+    if args.seeds < 2:
+        parser.error("--seeds must be >= 2")
+    torch.set_num_threads(args.threads)
+    G = load_generator(args.generator).eval()
+    embedded = args.generator is None or Path(args.generator).resolve() == (
+        DEFAULT_GENERATOR_PATH.resolve())
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    started = time.time()
+    results = {}
+    for bank_path in args.banks:
+        path = Path(bank_path)
+        name = path.parent.name if path.stem == "directions" else path.stem
+        results[name] = evaluate_bank(path, G, args.seeds, args.severity, args.alpha, embedded)
+    setup = {"latents": args.seeds, "severity": args.severity,
+             "generator": args.generator or "embedded", "seconds": round(time.time() - started)}
+    report = {"setup": setup, "results": results}
+    (out / "eval.json").write_text(json.dumps(report, indent=2) + "\n")
+    (out / "eval.md").write_text(markdown(results, setup))
+    print(markdown(results, setup))
+    return report
+
+
+if __name__ == "__main__":
+    main()
