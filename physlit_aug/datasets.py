@@ -115,6 +115,32 @@ class RelitDataset(Dataset):
         """A :class:`RelitDataset` over the image files under ``path`` (see :class:`ImageFiles`)."""
         return cls(ImageFiles(path), **kwargs)
 
+    @staticmethod
+    def from_generator(generator: Any = None, directions: Any = None, n: int = 1000,
+                       num_variants: int = 4, seed: int = 0,
+                       alpha_range: tuple[float, float] | None = None) -> Dataset:
+        """Generated scenes with ``num_variants`` latent relightings each (the latent path).
+
+        Args:
+            generator: a :class:`~physlit_aug.latent.stylegan2.Generator` or checkpoint path
+                (None: the embedded generator).
+            directions: a direction bank or its path (None: the bundled bank), trained for that
+                generator (a bank for another one is refused).
+            n: number of scenes; item ``i`` is generated from seed ``seed + i``.
+            num_variants: K.
+            seed: seed of item 0.
+            alpha_range: edit strengths (default: the bank's training range).
+
+        Returns:
+            A :class:`~physlit_aug.latent.relight.GeneratedRelit` yielding dicts with
+            ``original``, ``variants`` (K,3,R,R), ``ws``, ``z``, ``sh`` and ``alpha``.
+        """
+        from physlit_aug.latent.relight import DEFAULT_ALPHA_RANGE, GeneratedRelit, LatentRelight
+
+        relight = LatentRelight(directions, generator, alpha_range or DEFAULT_ALPHA_RANGE,
+                                seed=seed)
+        return GeneratedRelit(relight, n=n, num_variants=num_variants, seed=seed)
+
     def set_epoch(self, epoch: int) -> None:
         """Select the random stream of an epoch (variants differ per epoch, repeat per run)."""
         self.epoch = int(epoch)

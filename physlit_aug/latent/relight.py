@@ -1,0 +1,207 @@
+"""Relighting in W+ with a trained direction bank: the latent mode of the product.
+
+``LatentRelight(directions, generator)`` edits latents ``ws`` (or in-domain images, inverted to
+W+ first) by ``ws + alpha Delta W+(L)`` with a target SH lighting ``L`` drawn from the bank's
+learnt lighting prior (:func:`sample_prior_sh`) and ``alpha`` drawn from ``alpha_range``;
+``GeneratedRelit`` is a map-style dataset of generated scenes, each with ``K`` relit variants.
+
+The lighting prior is what the trainer's light encoder ``g(z)`` produces over ``z ~ N(0, I)``:
+a Gaussian over the 27 SH coefficients, stored in the bank's metadata
+(``bank.lighting_prior``: ``mean`` and ``cholesky``).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+from torch.utils.data import Dataset
+
+from physlit_aug import checks
+from physlit_aug.latent.directions import DirectionBank
+from physlit_aug.latent.inversion import DEFAULT_STEPS, invert
+from physlit_aug.latent.loaders import load_generator
+from physlit_aug.latent.stylegan2 import Generator
+from physlit_aug.physics.sh import SH_COEFFICIENTS
+
+DEFAULT_ALPHA_RANGE = (1.0, 2.0)
+"""Edit strengths drawn uniformly (the range the bundled bank was trained on)."""
+DEFAULT_DIRECTIONS_PATH = Path(__file__).resolve().parent.parent / "assets" / (
+    "directions.safetensors")
+"""The bundled bank, trained by ``training/configs/impl2.yaml`` on the embedded generator."""
+
+
+def sample_prior_sh(prior: Mapping[str, Any], count: int, generator: torch.Generator,
+                    dtype: torch.dtype = torch.float32) -> Tensor:
+    """Draw ``count`` SH lightings ``(count, 9, 3)`` from a bank's Gaussian lighting prior.
+
+    Example:
+        >>> prior = {"kind": "gaussian_sh", "mean": [0.0] * 27,
+        ...          "cholesky": torch.eye(27).tolist()}
+        >>> sample_prior_sh(prior, 2, torch.Generator().manual_seed(0)).shape
+        torch.Size([2, 9, 3])
+    """
+    if prior.get("kind") != "gaussian_sh" or "mean" not in prior or "cholesky" not in prior:
+        raise ValueError("the direction bank carries no lighting prior (train it with "
+                         "method.light_encoder: true, e.g. training/configs/impl2.yaml)")
+    mean = torch.tensor(prior["mean"], dtype=torch.float64)
+    cholesky = torch.tensor(prior["cholesky"], dtype=torch.float64)
+    features = SH_COEFFICIENTS * 3
+    if mean.shape != (features,) or cholesky.shape != (features, features):
+        raise ValueError(f"lighting prior must have mean ({features},) and cholesky "
+                         f"({features}, {features}), got {tuple(mean.shape)} and "
+                         f"{tuple(cholesky.shape)}")
+    noise = torch.randn(count, features, generator=generator, dtype=torch.float64)
+    return (mean + noise @ cholesky.T).view(count, SH_COEFFICIENTS, 3).to(dtype)
+
+
+def load_bank(directions: str | os.PathLike[str] | DirectionBank | None,
+              generator: Generator) -> DirectionBank:
+    """A bank object, or the bank file at ``directions`` checked against ``generator`` (None:
+    the bundled bank)."""
+    if isinstance(directions, DirectionBank):
+        return directions
+    path = Path(directions) if directions is not None else DEFAULT_DIRECTIONS_PATH
+    if directions is None and not path.exists():
+        raise FileNotFoundError(f"the bundled direction bank {path} is not installed; train it "
+                                "with `python -m training.train_directions --config "
+                                "training/configs/impl2.yaml` and copy directions.safetensors "
+                                "(+ .json) into physlit_aug/assets/")
+    return DirectionBank.load(path, generator=generator)
+
+
+@dataclass(frozen=True)
+class LatentParams:
+    """A latent relighting draw: target SH ``(B,9,3)`` and strengths ``alpha (B,)``."""
+
+    sh: Tensor
+    alpha: Tensor
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.alpha.shape[0])
+
+
+class LatentRelight(nn.Module):
+    """Relight generated scenes by moving their W+ latents along a trained direction bank.
+
+    Args:
+        directions: a :class:`DirectionBank`, the path of a bank file, or None (bundled bank).
+        generator: the generator the bank was trained for (None: the embedded generator); a
+            bank made for another generator is refused.
+        alpha_range: ``(low, high)`` of the uniformly drawn edit strength.
+        seed: seeds the draws (None: nondeterministic).
+        invert_steps: optimisation steps when images without latents are given.
+
+    Call ``t(ws=ws)`` with ``ws (B, num_ws, w_dim)`` or ``t(image)`` with in-domain images
+    ``(B,3,H,W)`` in ``[0, 1]`` (inverted to W+ first: slow); ``params=`` replays a draw
+    (``t.last_params``). Returns relit images ``(B,3,R,R)`` in ``[0, 1]``.
+    """
+
+    def __init__(self, directions: str | os.PathLike[str] | DirectionBank | None = None,
+                 generator: Generator | str | os.PathLike[str] | None = None,
+                 alpha_range: tuple[float, float] = DEFAULT_ALPHA_RANGE, seed: int | None = None,
+                 invert_steps: int = DEFAULT_STEPS) -> None:
+        super().__init__()
+        G = generator if isinstance(generator, Generator) else load_generator(generator)
+        self.G = G.eval().requires_grad_(False)
+        self.bank = load_bank(directions, self.G).eval().requires_grad_(False)
+        low, high = (float(a) for a in alpha_range)
+        if not 0.0 <= low <= high:
+            raise ValueError(f"alpha_range must be (low, high) with 0 <= low <= high, got "
+                             f"{alpha_range}")
+        self.alpha_range = (low, high)
+        self.invert_steps = int(invert_steps)
+        self._generator = torch.Generator()
+        if seed is None:
+            self._generator.seed()
+        else:
+            self._generator.manual_seed(int(seed))
+        self.last_params: LatentParams | None = None
+
+    def make_params(self, batch: int) -> LatentParams:
+        """Draw target lightings from the bank's prior and strengths from ``alpha_range``."""
+        sh = sample_prior_sh(self.bank.lighting_prior, batch, self._generator)
+        low, high = self.alpha_range
+        alpha = low + (high - low) * torch.rand(batch, generator=self._generator)
+        return LatentParams(sh=sh, alpha=alpha)
+
+    @torch.no_grad()
+    def forward(self, image: Tensor | None = None, ws: Tensor | None = None,
+                params: LatentParams | None = None) -> Tensor:
+        if ws is None:
+            if image is None:
+                raise TypeError("give ws (B, num_ws, w_dim) or an image to invert")
+            with torch.enable_grad():
+                ws = invert(image, self.G, steps=self.invert_steps)
+        ws = checks.check_tensor("ws", ws)
+        checks.check_floating("ws", ws)
+        checks.check_shape("ws", ws, ("B", self.G.num_ws, self.G.w_dim))
+        checks.check_finite("ws", ws)
+        if params is None:
+            params = self.make_params(ws.shape[0])
+        if params.batch_size != ws.shape[0]:
+            raise ValueError(f"params has batch size {params.batch_size}, ws has {ws.shape[0]}")
+        self.last_params = params
+        device = ws.device
+        edited = self.bank.to(device).apply(ws, params.sh.to(device), params.alpha.to(device))
+        return ((self.G.synthesis(edited, noise_mode="const") + 1.0) * 0.5).clamp(0.0, 1.0)
+
+
+class GeneratedRelit(Dataset):
+    """Generated scenes with ``num_variants`` latent relightings each.
+
+    Item ``i`` draws ``z`` from seed ``seed + i`` and returns ``{"original": (3,R,R),
+    "variants": (K,3,R,R), "ws": (num_ws, w_dim), "z": (z_dim,), "sh": (K,9,3), "alpha": (K,)}``,
+    the same on every call and in every DataLoader worker.
+
+    Args:
+        relight: the :class:`LatentRelight` (generator + bank + prior).
+        n: number of scenes.
+        num_variants: K.
+        seed: seed of item 0 (item ``i`` uses ``seed + i``).
+    """
+
+    def __init__(self, relight: LatentRelight, n: int, num_variants: int = 4,
+                 seed: int = 0) -> None:
+        if n < 1 or num_variants < 1:
+            raise ValueError(f"n and num_variants must be >= 1, got {n}, {num_variants}")
+        self.relight = relight
+        self.n = int(n)
+        self.num_variants = int(num_variants)
+        self.seed = int(seed)
+
+    def __len__(self) -> int:
+        return self.n
+
+    @torch.no_grad()
+    def __getitem__(self, index: int) -> dict[str, Tensor]:
+        if not 0 <= index < self.n:
+            raise IndexError(f"index {index} out of range for {self.n} scenes")
+        G = self.relight.G
+        gen = torch.Generator().manual_seed(self.seed + index)
+        z = torch.randn(1, G.z_dim, generator=gen)
+        ws = G.mapping(z)
+        original = ((G.synthesis(ws, noise_mode="const") + 1.0) * 0.5).clamp(0.0, 1.0)
+        sh = sample_prior_sh(self.relight.bank.lighting_prior, self.num_variants, gen)
+        low, high = self.relight.alpha_range
+        alpha = low + (high - low) * torch.rand(self.num_variants, generator=gen)
+        variants = self.relight(ws=ws.expand(self.num_variants, -1, -1),
+                                params=LatentParams(sh=sh, alpha=alpha))
+        return {"original": original[0], "variants": variants, "ws": ws[0], "z": z[0],
+                "sh": sh, "alpha": alpha}
+
+
+__all__ = [
+    "DEFAULT_DIRECTIONS_PATH",
+    "GeneratedRelit",
+    "LatentParams",
+    "LatentRelight",
+    "load_bank",
+    "sample_prior_sh",
+]
