@@ -120,9 +120,12 @@ def main() -> None:
         return transform.transform(image, scene, params, base=base)
 
     array = (image[0].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
+    pixels = photos[0]["image"]
     timings = {
         "PhysicsRelight, cached scene (draw + fit-free relight + shadows)": per_image_ms(
             relight_cached, 1),
+        "PhysicsRelight(uint8 image, scene=scene) (the call users make)": per_image_ms(
+            lambda: transform(pixels, scene=scene), 1),
         "A.Illumination": per_image_ms(lambda: A.Illumination(p=1.0)(image=array), 1),
         "A.RandomShadow": per_image_ms(lambda: A.RandomShadow(p=1.0)(image=array), 1),
         "A.PlanckianJitter": per_image_ms(lambda: A.PlanckianJitter(p=1.0)(image=array), 1),

@@ -100,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     relight.add_argument("--seed", type=int, default=0)
     relight.add_argument("--depth", default=None,
                          help="depth estimator: 'bundled' (default), 'midas:DIR', 'hf:DIR'")
-    relight.add_argument("--intrinsics", default=None, help="decomposer name (default: retinex)")
+    relight.add_argument("--intrinsics", default=None, help="decomposer name (default: bundled)")
     relight.add_argument("--fov", type=float, default=None, help="horizontal field of view, deg")
     relight.add_argument("--no-shadows", action="store_true")
     relight.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -52,7 +52,8 @@ def item_seed(seed: int, index: int, epoch: int) -> int:
 def _stack_params(params: Sequence[RelightParams]) -> RelightParams:
     first = params[0]
     return RelightParams(**{name: torch.cat([getattr(p, name) for p in params])
-                            for name in first.__dataclass_fields__})
+                            for name in first.__dataclass_fields__
+                            if getattr(first, name) is not None})
 
 
 class ImageFiles(Dataset):

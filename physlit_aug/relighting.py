@@ -7,7 +7,9 @@ dtype. The maths lives in :mod:`physlit_aug.physics`.
 
 from __future__ import annotations
 
-from dataclasses import replace
+import copy
+import math
+from dataclasses import fields, replace
 
 import torch
 from torch import Tensor
@@ -17,7 +19,7 @@ from physlit_aug.physics import shading
 from physlit_aug.physics.color import srgb_to_linear
 from physlit_aug.physics.lights import DirectionalLights, Lighting, PointLights
 from physlit_aug.physics.scene import SceneEstimate
-from physlit_aug.physics.sh import sh_fit
+from physlit_aug.physics.sh import SH_BAND, SH_COEFFICIENTS, SH_ZONAL_A, sh_basis
 
 ALBEDO_FIT_FLOOR = 0.03
 
@@ -154,12 +156,33 @@ def relight(image: Tensor, lighting: Lighting, scene: SceneEstimate | None = Non
     return batch_to_image(out, unbatched, dtype)
 
 
+def sh_basis_maps(normals: Tensor) -> Tensor:
+    """The 9 SH basis functions at every pixel's normal, channel-first: ``(B,9,H*W)``.
+
+    Equals ``sh_basis(normals.flatten(2).transpose(1, 2)).transpose(1, 2)``
+    (:func:`physlit_aug.physics.sh.sh_basis`, DESIGN order), written one coefficient plane at a
+    time, which on the CPU is several times faster than interleaving the 9 values per pixel. It
+    is the design matrix of :func:`fit_lighting` and what the mean basis and the ratio shading
+    are computed from.
+
+    Shape:
+        ``(B,3,H,W) -> (B,9,H*W)``.
+
+    Example:
+        >>> n = torch.zeros(1, 3, 1, 2); n[:, 2] = -1
+        >>> [round(v, 6) for v in sh_basis_maps(n)[0, :3, 0].tolist()]  # Y00, Y1-1 (y), Y10 (z)
+        [0.282095, 0.0, -0.488603]
+    """
+    return sh_basis(normals.flatten(2), dim=1)
+
+
 def fit_lighting(image: Tensor, scene: SceneEstimate, ridge: float = 1e-3) -> Lighting:
     """Least-squares SH lighting that explains ``image`` given ``scene`` (albedo and normals).
 
     The diffuse part of the linear image divided by albedo is the observed shading ``S``; SH
     coefficients are fitted so that ``E(n) / pi ~ S`` over pixels with albedo above
-    :data:`ALBEDO_FIT_FLOOR` (and inside ``scene.mask``).
+    :data:`ALBEDO_FIT_FLOOR` (and inside ``scene.mask``), by the regularised normal equations of
+    :func:`physlit_aug.physics.sh.sh_fit`.
 
     Returns:
         :class:`Lighting` with ``sh`` only, batch ``B``.
@@ -167,14 +190,92 @@ def fit_lighting(image: Tensor, scene: SceneEstimate, ridge: float = 1e-3) -> Li
     batch, _, _ = image_to_batch("image", image)
     b, _, height, width = batch.shape
     scene = match_scene(scene, b, height, width, batch.device, batch.dtype)
-    diffuse = srgb_to_linear(batch)
-    if scene.specular is not None:
-        diffuse = (diffuse - scene.specular).clamp_min(0.0)
-    valid = (scene.albedo > ALBEDO_FIT_FLOOR).all(dim=1, keepdim=True)
-    if scene.mask is not None:
-        valid = valid & scene.mask
-    observed = diffuse / scene.albedo.clamp_min(ALBEDO_FIT_FLOOR)
-    return Lighting(sh=sh_fit(scene.normals, observed, mask=valid, ridge=ridge))
+    return fit_linear_lighting(srgb_to_linear(batch), scene, ridge)
+
+
+def row_strips(height: int, row_pixels: int, max_pixels: int | None) -> list[slice]:
+    """Consecutive row ranges covering ``height`` rows, each with at most ``max_pixels`` pixels
+    (``row_pixels`` per row, the batch included; at least one row); one range for None.
+
+    Example:
+        >>> row_strips(5, 10, 20)
+        [slice(0, 2, None), slice(2, 4, None), slice(4, 5, None)]
+    """
+    if max_pixels is None:
+        return [slice(0, height)]
+    rows = max(1, max_pixels // max(1, row_pixels))
+    return [slice(start, min(start + rows, height)) for start in range(0, height, rows)]
+
+
+def scene_rows(scene: SceneEstimate, rows: slice) -> SceneEstimate:
+    """The rows ``rows`` of every map of ``scene``, with ``K`` shifted (``cy - start``) so that
+    every pixel keeps its camera ray; unchecked (the parts of a validated scene are valid).
+
+    Everything the shading computes is per pixel, so shading the strips of a scene one by one
+    gives the shading of the whole (this bounds the memory of huge images).
+    """
+    part = copy.copy(scene)
+    for field in fields(scene):
+        value = getattr(scene, field.name)
+        if value is not None and field.name != "K":
+            object.__setattr__(part, field.name, value[:, :, rows])
+    K = scene.K.clone()
+    K[:, 1, 2] -= rows.start or 0
+    object.__setattr__(part, "K", K)
+    return part
+
+
+def fit_linear_lighting(image_linear: Tensor, scene: SceneEstimate, ridge: float = 1e-3,
+                        basis: Tensor | None = None, max_pixels: int | None = None,
+                        srgb: bool = False) -> Lighting:
+    """:func:`fit_lighting` of a linear ``(B,3,H,W)`` image on a matching scene, unchecked.
+
+    For callers that validated already (:class:`~physlit_aug.transforms.PhysicsRelight`). The
+    normal equations are those of :func:`physlit_aug.physics.sh.sh_fit` (mean data term plus
+    ``ridge``), built from the channel-first basis; the result agrees with it to float rounding.
+
+    Args:
+        image_linear: the image in linear RGB (sRGB with ``srgb=True``).
+        scene: its scene estimate (same batch, size, device and dtype).
+        ridge: Tikhonov weight.
+        basis: ``sh_basis_maps(scene.normals)`` if already computed (not with ``max_pixels``).
+        max_pixels: accumulate the normal equations over strips of rows with at most this many
+            pixels (bounds the memory of huge images); None: in one pass.
+        srgb: the image is sRGB and is linearised strip by strip (a whole linear copy of a huge
+            image, and the temporaries of converting it, never exist).
+    """
+    if basis is not None and max_pixels is not None:
+        raise ValueError("fit_linear_lighting: give basis or max_pixels, not both")
+    batch, _, height, width = image_linear.shape
+    gram = rhs = count = None
+    for rows in row_strips(height, batch * width, max_pixels):
+        part = scene if max_pixels is None else scene_rows(scene, rows)
+        diffuse = image_linear[:, :, rows]
+        if srgb:
+            diffuse = srgb_to_linear(diffuse)
+        if part.specular is not None:
+            diffuse = (diffuse - part.specular).clamp_min(0.0)
+        valid = (part.albedo > ALBEDO_FIT_FLOOR).all(dim=1, keepdim=True)
+        if part.mask is not None:
+            valid = valid & part.mask
+        observed = (diffuse / part.albedo.clamp_min(ALBEDO_FIT_FLOOR)).flatten(2)  # (B,3,N)
+        design = sh_basis_maps(part.normals) if basis is None else basis  # (B,9,N)
+        # Every map is finite (validated scene and image), so weights of 0 drop pixels exactly.
+        weights = valid.flatten(2).to(design.dtype)  # (B,1,N)
+        weighted = design * weights
+        terms = (torch.bmm(weighted, design.transpose(1, 2)),
+                 torch.bmm(weighted, observed.transpose(1, 2)), weights.sum(dim=2, keepdim=True))
+        if gram is None or rhs is None or count is None:
+            gram, rhs, count = terms
+        else:
+            gram, rhs, count = gram + terms[0], rhs + terms[1], count + terms[2]
+    assert gram is not None and rhs is not None and count is not None
+    count = count.clamp_min(1.0)  # (B,1,1)
+    eye = torch.eye(SH_COEFFICIENTS, dtype=gram.dtype, device=gram.device)
+    coefficients = torch.linalg.solve(gram / count + ridge * eye, rhs / count)  # (B,9,3)
+    zonal = torch.tensor([math.pi / SH_ZONAL_A[band] for band in SH_BAND], dtype=gram.dtype,
+                         device=gram.device)
+    return Lighting(sh=coefficients * zonal[:, None])
 
 
 def with_shading(scene: SceneEstimate, shading_map: Tensor) -> SceneEstimate:

@@ -6,6 +6,13 @@ quotient of two renders of the lighting model, and return the image in the type 
 Sampling and applying are separate halves (``make_params`` / ``transform``), the draw of the last
 call is kept in ``last_params``, and ``t(x, params=t.last_params)`` replays it exactly.
 
+Speed: everything that does not depend on the draw (the fitted lighting, the mean SH basis, the
+cached shading buffers, the shadow depth buffer) is a :class:`RelightContext`, built by
+:meth:`PhysicsRelight.prepare`. The transform keeps the context of the last scene it was given
+(``t(x, scene=s)``, ``t.transform(x, s, params)``), so a second call with the same scene object
+and an equal image only draws and re-shades; images above :data:`CONTEXT_CACHE_MAX_PIXELS` are
+not kept (see the memory bound in :class:`PhysicsRelight`).
+
 Randomness: one ``torch.Generator`` per transform and process. Seeded with ``seed=`` it repeats
 run after run; inside a DataLoader worker the seed is combined with the worker's own seed (which
 the DataLoader derives from its base seed), so workers draw different streams that still repeat
@@ -14,6 +21,7 @@ when the DataLoader is seeded (``torch.manual_seed`` or ``DataLoader(generator=.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 from dataclasses import dataclass
@@ -32,31 +40,88 @@ from physlit_aug.estimators.base import (
 from physlit_aug.image_types import from_batch, to_batch
 from physlit_aug.lighting import (
     RelightParams,
+    ShadowGeometry,
     ambient_floor,
+    base_for_draw,
     mean_sh_basis,
     ratio_scene,
     relight_visibility,
     relit_lighting,
     sample_relight_params,
     severity_level,
+    shadow_geometry,
 )
 from physlit_aug.physics.cached import PreparedRelight, prepare_relight, relight_prepared
 from physlit_aug.physics.color import linear_to_srgb, srgb_to_linear
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
-from physlit_aug.relighting import fit_lighting, match_scene
+from physlit_aug.relighting import (
+    fit_linear_lighting,
+    image_to_batch,
+    match_lighting,
+    match_scene,
+    row_strips,
+    scene_rows,
+    sh_basis_maps,
+)
+
+CONTEXT_CACHE_MAX_PIXELS = 1 << 21
+"""Largest batch (``B*H*W`` pixels) whose shading buffers a :class:`RelightContext` holds (about
+110 bytes per pixel; 2**21 pixels is one 1448 x 1448 image, 230 MB) and that a transform keeps
+between calls. Larger batches are shaded in strips of rows of at most :data:`STRIP_PIXELS`
+pixels, each prepared and shaded in turn, so their memory stays bounded."""
+
+STRIP_PIXELS = 1 << 18
+"""Pixels per strip when a batch above :data:`CONTEXT_CACHE_MAX_PIXELS` is shaded in strips."""
+
+MEMORY_BYTES_PER_PIXEL = 64
+MEMORY_FLOOR_BYTES = 600_000_000
+"""Stated bound of the memory one call with ``scene=`` holds beyond its input and scene: at most
+``max(MEMORY_FLOOR_BYTES, MEMORY_BYTES_PER_PIXEL * B*H*W)`` bytes (see :class:`PhysicsRelight`;
+tested on a 4096 x 4096 image)."""
 
 
 @dataclass(frozen=True)
 class RelightContext:
     """Draw-independent state of relighting one batch: the floored fitted lighting, the mean SH
-    basis used for metering, and the cached shading buffers (:class:`PreparedRelight`)."""
+    basis used for metering, the cached shading buffers (:class:`PreparedRelight`; None above
+    :data:`CONTEXT_CACHE_MAX_PIXELS`, where strips are prepared as they are shaded), the camera
+    points (where lamps are placed; None likewise) and the shadow depth buffer (None without
+    shadows)."""
 
     image: Tensor
     scene: SceneEstimate
     base: Lighting
     mean_basis: Tensor
-    prepared: PreparedRelight
+    prepared: PreparedRelight | None
+    points: Tensor | None = None
+    shadow: ShadowGeometry | None = None
+
+
+@dataclass(frozen=True)
+class _CachedContext:
+    """The context of the last scene a transform was given, with what it was built from."""
+
+    scene: SceneEstimate
+    base: Lighting | None
+    image: Tensor  # a copy: the caller may reuse its buffer in place
+    context: RelightContext
+
+    def matches(self, image: Tensor, scene: SceneEstimate, base: Lighting | None) -> bool:
+        return (self.scene is scene and self.base is base and self.image.shape == image.shape
+                and self.image.dtype == image.dtype and self.image.device == image.device
+                and torch.equal(self.image, image))
+
+
+def _bank_prior(directions: Any) -> dict[str, Any]:
+    """The lighting prior of a direction bank (object or file), checked to be present."""
+    from physlit_aug.latent.directions import DirectionBank
+
+    bank = directions if isinstance(directions, DirectionBank) else DirectionBank.load(directions)
+    if not bank.lighting_prior:
+        raise ValueError("the direction bank carries no lighting prior (train it with "
+                         "method.light_encoder: true, e.g. training/configs/impl2.yaml)")
+    return dict(bank.lighting_prior)
 
 
 def combined_seed(seed: int, worker_seed: int | None) -> int:
@@ -81,6 +146,32 @@ class PhysicsRelight(nn.Module):
         fov_deg: horizontal field of view assumed when the camera is unknown.
         shadows: cast screen-space shadows from the added lamp and sun.
         max_side: working resolution of the estimators.
+        mode: ``"physics"`` (relight any image through its estimated scene) or ``"latent"``
+            (move W+ latents of a generator along a trained direction bank; see ``forward``).
+        directions: a direction bank or its file (``training/train_directions.py``). In physics
+            mode its lighting prior (the SH environments its light encoder learnt) proposes
+            each draw's environment, metered to the image's own brightness; severity still sets
+            exposure, colour temperature, lamp and sun. In latent mode it is the bank to apply
+            (None: the bundled one).
+        generator: latent mode: the bank's generator (None: the embedded one).
+        alpha_range: latent mode: range of the edit strength.
+
+    Images smaller than 16 pixels on a side are refused when the scene is estimated (also with
+    ``depth=``; see :mod:`physlit_aug.estimators.api`); with ``scene=`` any size from 1 x 1 works.
+
+    Speed: with ``scene=`` (a cached :class:`SceneEstimate`) the draw-independent work is done
+    once per scene object and image and kept (:class:`RelightContext`, module docs); later calls
+    cost a draw and one shading pass. ``clear_cache()`` drops what is kept.
+
+    Memory bound (CPU, float32): with ``scene=`` given, one call holds at most
+    ``max(0.6 GB, 64 bytes per pixel)`` on top of the input and the scene
+    (:data:`MEMORY_BYTES_PER_PIXEL`; 1.07 GB for a 4096 x 4096 image, measured 0.94 GB; tested).
+    Batches above :data:`CONTEXT_CACHE_MAX_PIXELS` are shaded in strips (measured: 0.3 GB at
+    2048 x 2048, about 90 MB + 50 bytes per pixel), smaller ones whole (at most 0.52 GB, at
+    1448 x 1448), and shadows are always traced at 128 pixels. With ``depth=`` (or nothing)
+    given, estimation adds its own bound (:mod:`physlit_aug.estimators.api`); measured for one
+    4096 x 4096 image with ``depth=``: 1.8 GB in all, about 115 bytes per pixel. Memory grows
+    linearly with the batch.
 
     Example:
         >>> t = PhysicsRelight(severity=2, seed=0)
@@ -92,9 +183,13 @@ class PhysicsRelight(nn.Module):
 
     def __init__(self, severity: int = 3, p: float = 1.0, seed: int | None = None,
                  depth: Any = None, intrinsics: Any = None, fov_deg: float | None = None,
-                 shadows: bool = True, max_side: int = 512) -> None:
+                 shadows: bool = True, max_side: int = 512, *, mode: str = "physics",
+                 directions: Any = None, generator: Any = None,
+                 alpha_range: tuple[float, float] | None = None) -> None:
         super().__init__()
         severity_level(severity)
+        if mode not in ("physics", "latent"):
+            raise ValueError(f"mode must be 'physics' or 'latent', got {mode!r}")
         if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0.0 <= p <= 1.0:
             raise ValueError(f"p must be a number in [0, 1], got {p!r}")
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
@@ -109,11 +204,22 @@ class PhysicsRelight(nn.Module):
         self.fov_deg = fov_deg
         self.shadows = shadows
         self.max_side = max_side
-        self.last_params: RelightParams | None = None
+        self.last_params: Any = None  # RelightParams (physics) or LatentParams (latent mode)
         self._depth_estimator: DepthEstimator | None = None
         self._decomposer: IntrinsicDecomposer | None = None
         self._generator: torch.Generator | None = None
         self._generator_key: tuple[int, int | None] | None = None
+        self._context_cache: _CachedContext | None = None
+        self.mode = mode
+        self.lighting_prior: dict[str, Any] | None = None
+        self.latent: nn.Module | None = None
+        if mode == "latent":
+            from physlit_aug.latent.relight import DEFAULT_ALPHA_RANGE, LatentRelight
+
+            self.latent = LatentRelight(directions, generator, alpha_range or DEFAULT_ALPHA_RANGE,
+                                        seed=self.seed)
+        elif directions is not None:
+            self.lighting_prior = _bank_prior(directions)
 
     def extra_repr(self) -> str:
         return f"severity={self.severity}, p={self.p}, seed={self.seed}, shadows={self.shadows}"
@@ -162,20 +268,105 @@ class PhysicsRelight(nn.Module):
         return estimate(image, depth=depth_source, intrinsics=self.decomposer,
                         fov_deg=self.fov_deg, max_side=self.max_side)
 
-    def make_params(self, scene: SceneEstimate) -> RelightParams:
-        """Draw parameters for a batch (the 'sample' half)."""
-        return sample_relight_params(scene, self.severity, self.generator, self.p)
+    def make_params(self, scene: SceneEstimate, points: Tensor | None = None) -> RelightParams:
+        """Draw parameters for a batch (the 'sample' half); ``points`` are the scene's camera
+        points if already computed (``RelightContext.points``)."""
+        params = sample_relight_params(scene, self.severity, self.generator, self.p,
+                                       points=points)
+        if self.lighting_prior is not None:  # environments from the direction bank's prior
+            from physlit_aug.latent.relight import sample_prior_sh
+
+            environment = sample_prior_sh(self.lighting_prior, params.batch_size, self.generator,
+                                          dtype=scene.normals.dtype)
+            params = dataclasses.replace(params, environment=environment.to(scene.normals.device))
+        return params
+
+    def __getstate__(self) -> dict[str, Any]:
+        # What is kept for the last scene stays in this process (DataLoader workers and copies
+        # start empty).
+        state = super().__getstate__()
+        return {**state, "_context_cache": None}
+
+    def clear_cache(self) -> None:
+        """Drop the context kept for the last scene (see the class docs)."""
+        self._context_cache = None
 
     def prepare(self, image: Tensor, scene: SceneEstimate,
                 base: Lighting | None = None) -> RelightContext:
-        """Everything about a batch that does not depend on the draw (reuse it across draws)."""
+        """Everything about a batch that does not depend on the draw (reuse it across draws).
+
+        The context of the last call is kept: calling again with the same ``scene`` object, the
+        same ``base`` object (or None) and an equal ``image`` returns it without recomputing.
+        """
+        return self._prepare(image, scene, base, key=scene)
+
+    def _prepare(self, image: Tensor, scene: SceneEstimate, base: Lighting | None,
+                 key: SceneEstimate | None, checked: bool = False) -> RelightContext:
+        """:meth:`prepare`, keeping the result under ``key`` (the caller's scene object, before
+        any device or dtype conversion); ``key=None`` neither looks up nor keeps. ``checked``:
+        the image was validated and the scene matched to it already (:meth:`forward`)."""
+        cached = self._context_cache
+        if key is not None and cached is not None and cached.matches(image, key, base):
+            return cached.context
+        # Released before the next context is built, not after (peak memory).
+        self._context_cache = cached = None
+        context = self._build_context(image, scene, base, checked)
+        batch, _, height, width = image.shape
+        if key is not None and batch * height * width <= CONTEXT_CACHE_MAX_PIXELS:
+            self._context_cache = _CachedContext(scene=key, base=base, image=image.clone(),
+                                                 context=context)
+        return context
+
+    def _build_context(self, image: Tensor, scene: SceneEstimate, base: Lighting | None,
+                       checked: bool = False) -> RelightContext:
+        batch_image = image if checked else image_to_batch("image", image)[0]
+        b, _, height, width = batch_image.shape
+        if not checked:
+            scene = match_scene(scene, b, height, width, batch_image.device, batch_image.dtype)
+        shadow = shadow_geometry(scene) if self.shadows else None
+        if b * height * width > CONTEXT_CACHE_MAX_PIXELS:
+            # Huge batch: global terms strip by strip, shading buffers only while shading.
+            if base is None:
+                base = fit_linear_lighting(batch_image, scene, max_pixels=STRIP_PIXELS,
+                                           srgb=True)
+            else:
+                base = match_lighting(base, b, batch_image.device, batch_image.dtype)
+            mean_basis = mean_sh_basis(scene, max_pixels=STRIP_PIXELS)
+            return RelightContext(image=batch_image, scene=scene,
+                                  base=ambient_floor(base, mean_basis), mean_basis=mean_basis,
+                                  prepared=None, shadow=shadow)
+        linear = srgb_to_linear(batch_image)
+        # One SH basis serves the fit, the metering and the ratio shading.
+        basis = sh_basis_maps(scene.normals)
         if base is None:
-            base = fit_lighting(image, scene)
-        mean_basis = mean_sh_basis(scene)
+            base = fit_linear_lighting(linear, scene, basis=basis)
+        else:
+            base = match_lighting(base, b, batch_image.device, batch_image.dtype)
+        mean_basis = mean_sh_basis(scene, basis=basis)
         base = ambient_floor(base, mean_basis)
-        prepared = prepare_relight(srgb_to_linear(image), ratio_scene(scene, base))
-        return RelightContext(image=image, scene=scene, base=base, mean_basis=mean_basis,
-                              prepared=prepared)
+        ratio = ratio_scene(scene, base, basis=basis)
+        del basis  # before the shading buffers are built (peak memory)
+        prepared = prepare_relight(linear, ratio)
+        return RelightContext(image=batch_image, scene=scene, base=base,
+                              mean_basis=mean_basis, prepared=prepared,
+                              points=prepared.points.view(b, 3, height, width), shadow=shadow)
+
+    @staticmethod
+    def _relight_strips(context: RelightContext, lighting: Lighting,
+                        visibility: Tensor | None) -> Tensor:
+        """The relit sRGB image of a huge batch, strip by strip (see
+        :data:`CONTEXT_CACHE_MAX_PIXELS`); the same per-pixel maths as the cached path."""
+        image, scene = context.image, context.scene
+        batch, _, height, width = image.shape
+        out = torch.empty_like(image)
+        for rows in row_strips(height, batch * width, STRIP_PIXELS):
+            part = scene_rows(scene, rows)
+            ratio = ratio_scene(part, context.base, basis=sh_basis_maps(part.normals))
+            prepared = prepare_relight(srgb_to_linear(image[:, :, rows]), ratio)
+            relit = relight_prepared(prepared, lighting,
+                                     None if visibility is None else visibility[:, :, rows])
+            out[:, :, rows] = linear_to_srgb(relit.clamp_(0.0, 1.0))
+        return out
 
     def transform(self, image: Tensor, scene: SceneEstimate, params: RelightParams,
                   base: Lighting | None = None,
@@ -184,26 +375,42 @@ class PhysicsRelight(nn.Module):
         named like torchvision v2's ``transform``, since ``nn.Module.apply`` is taken).
 
         ``base`` is the images' own fitted lighting (computed when not given); ``context`` (from
-        :meth:`prepare` on the same image and scene) skips all draw-independent work.
+        :meth:`prepare` on the same image and scene) skips all draw-independent work, as does a
+        repeated call with the same scene (see :meth:`prepare`).
         """
         if params.batch_size != image.shape[0]:
             raise ValueError(f"params has batch size {params.batch_size}, image has "
                              f"{image.shape[0]}")
         params = params.to(image.device)
+        if not bool(params.applied.any()):
+            return image.clone()
         if context is None:
             context = self.prepare(image, scene, base)
-        lighting = relit_lighting(context.base, params, context.mean_basis)
-        visibility = relight_visibility(scene, params) if self.shadows else None
-        relit = relight_prepared(context.prepared, lighting, visibility)
-        out = linear_to_srgb(relit.clamp(0.0, 1.0))
-        applied = params.applied.view(-1, 1, 1, 1)
-        return torch.where(applied, out, image)
+        lighting = relit_lighting(base_for_draw(context.base, params, context.mean_basis), params,
+                                  context.mean_basis)
+        visibility = None
+        # Visibility multiplies only lights that are on; with none on it is skipped (exactly 1).
+        if self.shadows and bool((params.lamp_on | params.sun_on).any()):
+            visibility = relight_visibility(context.scene, params, geometry=context.shadow)
+        if context.prepared is None:
+            out = self._relight_strips(context, lighting, visibility)
+        else:
+            relit = relight_prepared(context.prepared, lighting, visibility)
+            out = linear_to_srgb(relit.clamp_(0.0, 1.0))
+        if bool(params.applied.all()):
+            return out
+        return torch.where(params.applied.view(-1, 1, 1, 1), out, image)
 
     @torch.no_grad()
-    def forward(self, image: Any, params: RelightParams | None = None,
+    def forward(self, image: Any = None, params: Any = None,
                 scene: SceneEstimate | None = None,
-                depth: Tensor | DepthEstimator | None = None) -> Any:
+                depth: Tensor | DepthEstimator | None = None, ws: Tensor | None = None) -> Any:
         """Relight ``image`` (tensor, PIL image or numpy array); returns the same kind.
+
+        In ``mode="latent"`` the input is ``ws=`` (W+ latents of the bank's generator) or a float
+        ``(B,3,H,W)`` in-domain image (inverted to W+ first), and the output a float
+        ``(B,3,R,R)`` image at the generator's resolution; ``params`` replays
+        :class:`~physlit_aug.latent.relight.LatentParams`.
 
         Args:
             image: ``(3,H,W)``/``(B,3,H,W)`` tensor (float in [0, 1] or uint8; 1 or 4 channels
@@ -213,17 +420,28 @@ class PhysicsRelight(nn.Module):
             scene: the image's scene estimate, skipping estimation.
             depth: depth for this call (``(B,1,H,W)``), overriding the transform's estimator.
         """
+        if self.latent is not None:
+            out = self.latent(image, ws=ws, params=params)
+            self.last_params = self.latent.last_params
+            return out
+        if ws is not None:
+            raise ValueError("ws= is for mode='latent'; this transform relights by physics")
         rgb, alpha, fmt = to_batch("image", image)
-        if scene is None:
-            scene = self.estimate_scene(rgb, depth)
-        else:
-            scene = match_scene(scene, rgb.shape[0], rgb.shape[2], rgb.shape[3], rgb.device,
-                                rgb.dtype)
-        if params is None:
-            params = self.make_params(scene)
-        elif not isinstance(params, RelightParams):
+        if params is not None and not isinstance(params, RelightParams):
             raise TypeError(f"params must be RelightParams (e.g. t.last_params), got "
                             f"{type(params).__name__}")
+        key = scene  # what the context is kept under: the caller's scene object (or nothing)
+        if scene is None:
+            scene = self.estimate_scene(rgb, depth)
+        scene = match_scene(scene, rgb.shape[0], rgb.shape[2], rgb.shape[3], rgb.device,
+                            rgb.dtype)
+        if params is not None and params.batch_size != rgb.shape[0]:
+            raise ValueError(f"params has batch size {params.batch_size}, image has "
+                             f"{rgb.shape[0]}")
+        context = self._prepare(rgb, scene, None, key=key, checked=True)
+        if params is None:
+            params = self.make_params(scene, points=context.points)
         self.last_params = params
-        out = self.transform(rgb, scene, params)
+        out = self.transform(rgb, scene, params, context=context)
+        del rgb, context  # not needed for the conversion back (peak memory of huge images)
         return from_batch(out, alpha, fmt)

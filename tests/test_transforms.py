@@ -11,6 +11,7 @@ from PIL import Image
 
 from physlit_aug.estimators.retinex import RetinexDecomposer
 from physlit_aug.lighting import identity_params
+from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.transforms import PhysicsRelight, combined_seed
 
 FAST = RetinexDecomposer(iterations=3, levels=1)
@@ -180,3 +181,128 @@ def test_cuda_in_cuda_out() -> None:
     image = _image(batch=2).cuda()
     out = _transform()(image, depth=_depth(2).cuda())
     assert out.device.type == "cuda" and out.shape == image.shape
+
+
+
+def _given_scene(batch: int, size: int, dtype: torch.dtype = torch.float32) -> SceneEstimate:
+    """A tilted floor-like scene with a box-shaped bump (shadows), in closed form."""
+    from physlit_aug.physics.geometry import depth_to_normals, intrinsics_from_fov
+
+    depth = _depth(batch, size).to(dtype)[:, :, :, :]
+    depth[:, :, size // 3 : size // 2, size // 3 : size // 2] *= 0.8
+    K = intrinsics_from_fov(60.0, size, size, batch_size=batch, dtype=dtype)
+    gen = torch.Generator().manual_seed(0)
+    albedo = (0.2 + 0.6 * torch.rand(batch, 3, size, size, generator=gen)).to(dtype)
+    return SceneEstimate(depth=depth, normals=depth_to_normals(depth, K), albedo=albedo,
+                         shading=torch.full((batch, 1, size, size), 0.6, dtype=dtype), K=K)
+
+
+def test_the_context_is_kept_for_the_same_scene_and_image_only(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    t = _transform(severity=5)
+    built: list[int] = []
+    build = t._build_context
+    monkeypatch.setattr(t, "_build_context", lambda *a: built.append(1) or build(*a))
+    scene, image = _given_scene(2, 24), _image(batch=2)
+    first = t(image, scene=scene)
+    replay = t(image, params=t.last_params, scene=scene)
+    assert len(built) == 1 and torch.equal(replay, first)
+    # A fresh transform (nothing kept) renders the same draw identically.
+    assert torch.equal(_transform(severity=5)(image, scene=scene), first)
+    image.mul_(0.5)  # the caller reuses its buffer: the kept context must not be used
+    changed = t(image, params=t.last_params, scene=scene)
+    assert len(built) == 2 and not torch.equal(changed, first)
+    t(image, params=t.last_params, scene=SceneEstimate(**scene.tensors()))  # another object
+    assert len(built) == 3
+    t.clear_cache()
+    t(image, params=t.last_params, scene=scene)
+    assert len(built) == 4
+    import pickle
+
+    other = _transform()
+    other(image, scene=scene)
+    assert other._context_cache is not None
+    assert pickle.loads(pickle.dumps(other))._context_cache is None  # workers start empty
+
+
+def test_huge_batches_are_shaded_in_strips_like_the_whole(monkeypatch: pytest.MonkeyPatch) -> None:
+    from physlit_aug import transforms
+
+    scene = _given_scene(2, 24, torch.float64)
+    image = _image(batch=2).double()
+    t = _transform(severity=5)
+    whole = [t(image, scene=scene) for _ in range(4)]
+    params = t.last_params
+    assert params is not None and bool(params.lamp_on.any() or params.sun_on.any())
+    monkeypatch.setattr(transforms, "CONTEXT_CACHE_MAX_PIXELS", 100)
+    monkeypatch.setattr(transforms, "STRIP_PIXELS", 5 * 2 * 24)  # strips of 5 rows
+    t = _transform(severity=5)
+    strips = [t(image, scene=scene) for _ in range(4)]
+    assert t._context_cache is None  # too big to keep
+    for a, b in zip(whole, strips, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-9, rtol=0)
+
+
+# One 4096 x 4096 uint8 image with a given scene, both lights on (the most work), in a fresh
+# process so that its peak resident memory belongs to this call alone. The growth is counted from
+# the resident memory just before the call to the peak after it (torch's CPU allocations are not
+# seen by tracemalloc).
+_MEMORY_SCRIPT = """
+import json, resource, sys
+import torch
+torch.set_num_threads(1)
+import physlit_aug as pa
+from physlit_aug.physics.geometry import intrinsics_from_fov
+
+def resident_bytes():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * resource.getpagesize()
+
+size = int(sys.argv[1])
+image = torch.randint(0, 256, (3, size, size), dtype=torch.uint8,
+                      generator=torch.Generator().manual_seed(0))
+depth = torch.linspace(2.0, 4.0, size).view(1, 1, size, 1).expand(1, 1, size, size).contiguous()
+normals = torch.zeros(1, 3, size, size)
+normals[:, 1] = -0.6
+normals[:, 2] = -0.8
+scene = pa.SceneEstimate(depth=depth, normals=normals, albedo=torch.full((1, 3, size, size), 0.5),
+                         shading=torch.full((1, 1, size, size), 0.7),
+                         K=intrinsics_from_fov(60.0, size, size))
+small = pa.SceneEstimate(**{k: v[..., :32, :32] if v.ndim == 4 else v
+                            for k, v in scene.tensors().items()})
+# A seed whose first draw has both lights on (the draws do not depend on the scene's size).
+seed = next(s for s in range(100)
+            if (lambda p: bool(p.lamp_on[0] and p.sun_on[0]))(
+                pa.PhysicsRelight(severity=5, seed=s).make_params(small)))
+pa.PhysicsRelight(severity=5, seed=seed)(image[:, :32, :32], scene=small)  # warm-up
+t = pa.PhysicsRelight(severity=5, seed=seed)
+before = resident_bytes()
+out = t(image, scene=scene)
+assert bool(t.last_params.lamp_on[0] and t.last_params.sun_on[0])
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+assert out.shape == image.shape and out.dtype == torch.uint8
+print(json.dumps({"growth_bytes": peak - before, "pixels": size * size,
+                  "changed": bool((out != image).any())}))
+"""
+
+
+def test_a_4096_image_with_a_given_scene_stays_within_the_stated_memory_bound() -> None:
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from physlit_aug import transforms
+
+    size = 4096
+    doc = " ".join((PhysicsRelight.__doc__ or "").split())
+    floor_gb = transforms.MEMORY_FLOOR_BYTES / 1e9
+    assert f"max({floor_gb:g} GB, {transforms.MEMORY_BYTES_PER_PIXEL} bytes per pixel)" in doc
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run([sys.executable, "-c", _MEMORY_SCRIPT, str(size)], env=env,
+                            capture_output=True, text=True, timeout=600, check=False)
+    assert result.returncode == 0, result.stderr[-2000:]
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report["changed"]
+    bound = max(transforms.MEMORY_FLOOR_BYTES, transforms.MEMORY_BYTES_PER_PIXEL * size * size)
+    assert 0 < report["growth_bytes"] < bound, report

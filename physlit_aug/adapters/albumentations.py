@@ -87,13 +87,15 @@ def params_from_dict(values: dict[str, Any], dtype: torch.dtype = torch.float32,
         True
     """
     names = {f.name for f in fields(RelightParams)}
-    if set(values) != names:
-        raise ValueError(f"relight_params must have the keys {sorted(names)}; missing "
-                         f"{sorted(names - set(values))}, unknown {sorted(set(values) - names)}")
+    required = names - {"environment"}  # present only for draws from a lighting prior
+    if not required <= set(values) <= names:
+        raise ValueError(f"relight_params must have the keys {sorted(required)} (and optionally "
+                         f"'environment'); missing {sorted(required - set(values))}, unknown "
+                         f"{sorted(set(values) - names)}")
     return RelightParams(**{
         name: torch.tensor(values[name], dtype=torch.bool if name in _BOOL_FIELDS else dtype,
                            device=device)
-        for name in names})
+        for name in names if name in values})
 
 
 def depth_tensor(depth: np.ndarray) -> Tensor:

@@ -52,8 +52,10 @@ from physlit_aug.relighting import image_to_batch
 DEFAULT_DEPTH_ESTIMATOR = "bundled"
 """Depth estimator used when ``depth`` is not given (a registered name)."""
 
-DEFAULT_DECOMPOSER = "retinex"
-"""Intrinsic decomposer used when ``intrinsics`` is not given (a registered name)."""
+DEFAULT_DECOMPOSER = "bundled"
+"""Intrinsic decomposer used when ``intrinsics`` is not given (a registered name): the bundled
+network (albedo si-MSE 0.014 against Retinex's 0.073 on the same 16 held-out rooms,
+``benchmarks/results/estimators_eval.md``). ``"retinex"`` needs no weights."""
 
 DEFAULT_MAX_SIDE = 512
 """Longer side of the working resolution (see the module docstring for the memory bound)."""

@@ -12,6 +12,7 @@ can be replayed exactly (``PhysicsRelight(params=...)``).
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, fields, replace
 
@@ -28,6 +29,7 @@ from physlit_aug.physics.sh import SH_BAND, SH_C00, SH_ZONAL_A, sh_basis, sh_rot
 from physlit_aug.physics.shading import diffuse_shading
 from physlit_aug.physics.shadows import screen_space_visibility
 from physlit_aug.physics.vectors import length
+from physlit_aug.relighting import row_strips, scene_rows, sh_basis_maps
 
 NEUTRAL_KELVIN = 6504.0
 NEUTRAL_MIRED = 1e6 / NEUTRAL_KELVIN
@@ -57,7 +59,9 @@ class RelightParams:
     ``elevation_deg``, ``stops``, ``mired_shift``, ``ambient_stops`` (B,), ``lamp_on`` (B,) bool,
     ``lamp_position`` (B,3) camera frame, ``lamp_intensity`` (B,3) radiant intensity, ``sun_on``
     (B,) bool, ``sun_direction`` (B,3) unit toward the sun, ``sun_irradiance`` (B,3),
-    ``shadow_strength`` (B,) in [0, 1].
+    ``shadow_strength`` (B,) in [0, 1]; optional ``environment`` (B,9,3): an SH environment that
+    replaces the image's own before the rest applies (drawn from a direction bank's lighting
+    prior, see :func:`metered_environment`; None: the image's own, rotated).
     """
 
     applied: Tensor
@@ -73,34 +77,39 @@ class RelightParams:
     sun_direction: Tensor
     sun_irradiance: Tensor
     shadow_strength: Tensor
+    environment: Tensor | None = None
 
     @property
     def batch_size(self) -> int:
         return int(self.applied.shape[0])
 
+    def _present(self) -> list[str]:
+        return [f.name for f in fields(self) if getattr(self, f.name) is not None]
+
     def to(self, device: torch.device | str) -> RelightParams:
-        return RelightParams(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+        return RelightParams(**{name: getattr(self, name).to(device) for name in self._present()})
 
     def select(self, index: int) -> RelightParams:
         """The parameters of one sample, batch size 1."""
-        return RelightParams(**{f.name: getattr(self, f.name)[index : index + 1]
-                                for f in fields(self)})
+        return RelightParams(**{name: getattr(self, name)[index : index + 1]
+                                for name in self._present()})
 
     def as_dict(self) -> dict[str, list[object]]:
         """Plain Python values (for manifests and logs); :meth:`from_dict` inverts it."""
-        return {f.name: getattr(self, f.name).tolist() for f in fields(self)}
+        return {name: getattr(self, name).tolist() for name in self._present()}
 
     @classmethod
     def from_dict(cls, values: dict[str, list[object]],
                   dtype: torch.dtype = torch.float32) -> RelightParams:
         """Rebuild parameters from :meth:`as_dict` output (booleans stay booleans)."""
         names = {f.name for f in fields(cls)}
-        if set(values) != names:
-            raise ValueError(f"RelightParams.from_dict: expected keys {sorted(names)}, got "
-                             f"{sorted(values)}")
+        optional = {"environment"}
+        if not names - optional <= set(values) <= names:
+            raise ValueError(f"RelightParams.from_dict: expected keys {sorted(names)} "
+                             f"({sorted(optional)} optional), got {sorted(values)}")
         return cls(**{name: torch.tensor(values[name], dtype=torch.bool
                                          if name in _BOOL_FIELDS else dtype)
-                      for name in names})
+                      for name in names if name in values})
 
 
 def identity_params(batch: int, device: torch.device | str | None = None,
@@ -128,6 +137,29 @@ def _signed(generator: torch.Generator, batch: int, bound: float) -> Tensor:
 
 def _uniform(generator: torch.Generator, batch: int, low: float, high: float) -> Tensor:
     return low + (high - low) * torch.rand(batch, generator=generator)
+
+
+_NEUTRAL_RGB: dict[tuple[torch.dtype, torch.device], Tensor] = {}
+
+
+def white_balanced_rgb(temperature_k: Tensor) -> Tensor:
+    """``kelvin_to_rgb(temperature_k, white_balance_k=NEUTRAL_KELVIN)``, ``(..., 3)``.
+
+    The colour of the neutral black body is computed once per dtype and device: von Kries
+    balancing divides by it and the luminance is normalised again, so its scale does not matter
+    and the result equals :func:`~physlit_aug.physics.color.kelvin_to_rgb` to float rounding.
+
+    Example:
+        >>> white_balanced_rgb(torch.tensor([NEUTRAL_KELVIN])).round(decimals=5)
+        tensor([[1., 1., 1.]])
+    """
+    key = (temperature_k.dtype, temperature_k.device)
+    neutral = _NEUTRAL_RGB.get(key)
+    if neutral is None:
+        neutral = kelvin_to_rgb(torch.tensor(NEUTRAL_KELVIN, dtype=key[0], device=key[1]))
+        _NEUTRAL_RGB[key] = neutral
+    rgb = kelvin_to_rgb(temperature_k) / neutral
+    return rgb / luminance(rgb, dim=-1)
 
 
 def reference_irradiance(scene: SceneEstimate) -> Tensor:
@@ -200,14 +232,15 @@ def sample_relight_params(scene: SceneEstimate, severity: int, generator: torch.
     sparse = points[:, :, ::4, ::4]
     distance = length(sparse - lamp_position[:, :, None, None], keepdim=False).flatten(1)
     median_distance2 = distance.median(dim=1).values ** 2
-    lamp_colour = kelvin_to_rgb(lamp_kelvin.to(dtype), white_balance_k=NEUTRAL_KELVIN).to(device)
+    # One black-body evaluation for both lights' colours (each integrates Planck's law).
+    colours = white_balanced_rgb(torch.cat([lamp_kelvin, sun_kelvin]).to(dtype)).to(device)
+    lamp_colour, sun_colour = colours[:batch], colours[batch:]
     lamp_power = lamp_share.to(device, dtype) * e_ref * median_distance2
     lamp_intensity = lamp_power[:, None] * lamp_colour
     # Sun: elevation above the horizon (camera up is -y), any azimuth (0 = behind the camera).
     cos_e = torch.cos(sun_elevation)
     sun_direction = torch.stack([cos_e * torch.sin(sun_azimuth), -torch.sin(sun_elevation),
                                  -cos_e * torch.cos(sun_azimuth)], dim=-1).to(device, dtype)
-    sun_colour = kelvin_to_rgb(sun_kelvin.to(dtype), white_balance_k=NEUTRAL_KELVIN).to(device)
     sun_irradiance = (sun_share.to(device, dtype) * e_ref)[:, None] * sun_colour
     return RelightParams(
         applied=applied.to(device), azimuth_deg=azimuth.to(device, dtype),
@@ -233,25 +266,56 @@ def rotation_matrix(azimuth_deg: Tensor, elevation_deg: Tensor) -> Tensor:
     return rx @ ry
 
 
-def mean_sh_basis(scene: SceneEstimate) -> Tensor:
+def mean_sh_basis(scene: SceneEstimate, basis: Tensor | None = None,
+                  max_pixels: int | None = None) -> Tensor:
     """Mean over each image's valid pixels of the SH basis at its normals, ``(B,9)``.
 
     The mean diffuse shading of any SH lighting ``L`` over the image is then
     ``sum_lm (A_l / pi) L_lm mean(Y_lm)``: exposure can be metered without rendering.
+
+    Args:
+        scene: the images' scene estimates.
+        basis: ``sh_basis_maps(scene.normals)`` ``(B,9,H*W)`` if already computed.
+        max_pixels: sum over strips of rows with at most this many pixels (bounds the memory of
+            huge images; not with ``basis``); None: in one pass.
     """
-    normals = scene.normals.flatten(2).transpose(1, 2)
-    basis = sh_basis(normals)  # (B,HW,9)
-    if scene.mask is None:
-        return basis.mean(dim=1)
-    weights = scene.mask.flatten(2).transpose(1, 2).to(basis.dtype)
-    return (basis * weights).sum(dim=1) / weights.sum(dim=1).clamp_min(1.0)
+    if basis is not None and max_pixels is not None:
+        raise ValueError("mean_sh_basis: give basis or max_pixels, not both")
+    batch, _, height, width = scene.normals.shape
+    total = count = None
+    for rows in row_strips(height, batch * width, max_pixels):
+        part = scene if max_pixels is None else scene_rows(scene, rows)
+        values = sh_basis_maps(part.normals) if basis is None else basis  # (B,9,N)
+        if part.mask is None:
+            terms = values.sum(dim=2), torch.full_like(values[:, :1, 0], values.shape[2])
+        else:
+            weights = part.mask.flatten(2).to(values.dtype)  # (B,1,N)
+            terms = (values * weights).sum(dim=2), weights.sum(dim=2)
+        if total is None or count is None:
+            total, count = terms
+        else:
+            total, count = total + terms[0], count + terms[1]
+    assert total is not None and count is not None
+    return total / count.clamp_min(1.0)
+
+
+_ZONAL: dict[tuple[torch.dtype, torch.device], Tensor] = {}
+_SPHERE_BASIS: dict[tuple[torch.dtype, torch.device], Tensor] = {}
+
+
+def _zonal(like: Tensor) -> Tensor:
+    """``A_l / pi`` per coefficient ``(9,)`` (shading from radiance), cached per dtype/device."""
+    key = (like.dtype, like.device)
+    if key not in _ZONAL:
+        _ZONAL[key] = torch.tensor([SH_ZONAL_A[band] / math.pi for band in SH_BAND],
+                                   dtype=like.dtype, device=like.device)
+    return _ZONAL[key]
 
 
 def _mean_shading(sh: Tensor, mean_basis: Tensor) -> Tensor:
     """Mean shading ``(B,3)`` of SH lighting ``sh`` (B,9,3) given :func:`mean_sh_basis`."""
-    zonal = torch.tensor([SH_ZONAL_A[band] / math.pi for band in SH_BAND], dtype=sh.dtype,
-                         device=sh.device)
-    return torch.einsum("bk,bkc->bc", mean_basis.to(sh.dtype) * zonal, sh)
+    weights = (mean_basis.to(sh.dtype) * _zonal(sh))[:, None, :]  # (B,1,9)
+    return torch.matmul(weights, sh)[:, 0]
 
 
 def _sphere_directions(count: int = 128) -> Tensor:
@@ -268,10 +332,10 @@ _SPHERE = _sphere_directions()
 
 def _min_shading(sh: Tensor) -> Tensor:
     """Smallest luminance of the shading ``E(n)/pi`` over all normal directions, ``(B,)``."""
-    zonal = torch.tensor([SH_ZONAL_A[band] / math.pi for band in SH_BAND], dtype=sh.dtype,
-                         device=sh.device)
-    basis = sh_basis(_SPHERE.to(device=sh.device, dtype=sh.dtype)) * zonal  # (D,9)
-    shading = torch.einsum("dk,bkc->bdc", basis, sh)
+    key = (sh.dtype, sh.device)
+    if key not in _SPHERE_BASIS:  # (D,9), shading weights at the lattice directions
+        _SPHERE_BASIS[key] = sh_basis(_SPHERE.to(device=sh.device, dtype=sh.dtype)) * _zonal(sh)
+    shading = torch.matmul(_SPHERE_BASIS[key], sh)  # (B,D,3)
     return luminance(shading, dim=-1)[..., 0].amin(dim=1)
 
 
@@ -292,6 +356,28 @@ def ambient_floor(lighting: Lighting, mean_basis: Tensor,
     lift = lift / (1.0 - fraction) / SH_C00
     sh = torch.cat([lighting.sh[:, :1] + lift[:, None, None], lighting.sh[:, 1:]], dim=1)
     return replace(lighting, sh=sh)
+
+
+def metered_environment(environment: Tensor, base: Lighting, mean_basis: Tensor) -> Lighting:
+    """An SH environment ``(B,9,3)`` scaled to the mean brightness ``base`` gives the view (an
+    auto-exposing camera) and floored like the image's own (:func:`ambient_floor`).
+
+    Used where a lighting prior (a direction bank's) proposes whole environments: the image's
+    exposure is kept, the direction and colour of the light come from the prior.
+    """
+    environment = environment.to(base.sh)
+    before = luminance(_mean_shading(base.sh, mean_basis), dim=-1)[:, 0]
+    after = luminance(_mean_shading(environment, mean_basis), dim=-1)[:, 0]
+    scaled = environment * (before / after.clamp_min(1e-8))[:, None, None]
+    return ambient_floor(Lighting(sh=scaled), mean_basis)
+
+
+def base_for_draw(base: Lighting, params: RelightParams, mean_basis: Tensor) -> Lighting:
+    """The lighting a draw starts from: the image's own, or ``params.environment`` metered to
+    it (:func:`metered_environment`) where the draw carries one."""
+    if params.environment is None:
+        return base
+    return metered_environment(params.environment, base, mean_basis)
 
 
 def relit_lighting(base: Lighting, params: RelightParams,
@@ -322,7 +408,7 @@ def relit_lighting(base: Lighting, params: RelightParams,
     scale = torch.exp2(params.stops)[:, None, None]
     ambient = torch.exp2(params.ambient_stops)
     kelvin = mired_to_kelvin(NEUTRAL_MIRED + params.mired_shift)
-    tint = kelvin_to_rgb(kelvin.to(dtype), white_balance_k=NEUTRAL_KELVIN).to(base.sh.device)
+    tint = white_balanced_rgb(kelvin.to(dtype)).to(base.sh.device)
     sh = sh * scale * tint[:, None, :]
     sh = torch.cat([sh[:, :1] * ambient[:, None, None], sh[:, 1:]], dim=1)
     lamp = params.lamp_on.to(dtype)[:, None] * params.lamp_intensity * scale[:, :, 0]
@@ -335,7 +421,17 @@ def relit_lighting(base: Lighting, params: RelightParams,
     )
 
 
-def ratio_scene(scene: SceneEstimate, base: Lighting) -> SceneEstimate:
+def _with_shading(scene: SceneEstimate, shading: Tensor) -> SceneEstimate:
+    """``scene`` with ``shading`` replaced, skipping the dataclass's validation (which costs more
+    than the whole shading pass): every field comes from a validated scene, and ``shading`` is a
+    clamped render of its normals, finite and of the right shape by construction."""
+    updated = copy.copy(scene)
+    object.__setattr__(updated, "shading", shading)
+    return updated
+
+
+def ratio_scene(scene: SceneEstimate, base: Lighting, basis: Tensor | None = None
+                ) -> SceneEstimate:
     """``scene`` with its shading replaced by the shading of its fitted lighting ``base``.
 
     Relighting by the ratio ``S'(L') / S(L)`` of two renders of the same smooth lighting model (the
@@ -343,28 +439,51 @@ def ratio_scene(scene: SceneEstimate, base: Lighting) -> SceneEstimate:
     explains: parameters that change nothing give back the input exactly, and detail the model
     cannot represent (contact shadows, interreflections, estimation errors) is carried over instead
     of being re-shaded wrongly.
+
+    Args:
+        scene: the images' scene estimates.
+        base: their lighting (an SH environment; discrete lights are rendered too).
+        basis: ``sh_basis_maps(scene.normals)`` ``(B,9,H*W)`` if already computed; an SH-only
+            ``base`` is then shaded by one small matrix product against it.
     """
-    points = depth_to_points(scene.depth, scene.K)
-    shading = diffuse_shading(scene.normals, base, points)
-    return replace(scene, shading=shading)
+    has_lights = base.num_point_lights + base.num_directional_lights > 0
+    if basis is None or has_lights:
+        points = depth_to_points(scene.depth, scene.K)
+        shading = diffuse_shading(scene.normals, base, points)
+    else:
+        coefficients = (base.sh.to(basis.dtype) * _zonal(basis)[:, None]).transpose(1, 2)
+        shading = torch.bmm(coefficients, basis).clamp_min_(0.0).view_as(scene.albedo)
+    return _with_shading(scene, shading)
 
 
-def relight_visibility(scene: SceneEstimate, params: RelightParams,
-                       steps: int = SHADOW_STEPS, max_side: int = SHADOW_MAX_SIDE) -> Tensor:
-    """Per-light visibility ``(B,2,H,W)`` (lamp, sun) with the draw's shadow strength.
+@dataclass(frozen=True)
+class ShadowGeometry:
+    """The depth buffer shadows are traced against, at the shadow working resolution.
 
-    Shadows come from :func:`physlit_aug.physics.shadows.screen_space_visibility`, traced at a
-    working resolution whose longer side is at most ``max_side`` (shadow edges from a depth map
-    are soft anyway) and upsampled bilinearly. A light that is off gets visibility 1 (it
-    contributes nothing) and costs nothing.
+    ``depth`` ``(B,1,h,w)``, ``K`` ``(B,3,3)`` and ``points`` ``(B,3,h,w)`` at that resolution;
+    ``extent`` ``(B,1,1,1)`` the largest depth (how far rays toward the sun march); ``size`` the
+    full ``(H, W)`` the visibility is returned at.
     """
-    batch = scene.batch_size
+
+    depth: Tensor
+    K: Tensor
+    points: Tensor
+    extent: Tensor
+    size: tuple[int, int]
+
+    @property
+    def scaled(self) -> bool:
+        """Whether shadows are traced below the full resolution."""
+        return tuple(self.depth.shape[-2:]) != self.size
+
+
+def shadow_geometry(scene: SceneEstimate, max_side: int = SHADOW_MAX_SIDE) -> ShadowGeometry:
+    """The draw-independent part of :func:`relight_visibility` (compute it once per scene).
+
+    The depth map is resampled (nearest) so that its longer side is at most ``max_side``, with
+    the intrinsics scaled to match (pixel centres at integer coordinates).
+    """
     height, width = scene.size
-    on = torch.stack([params.lamp_on, params.sun_on], dim=1)  # (B,2)
-    visibility = torch.ones(batch, 2, height, width, dtype=scene.depth.dtype,
-                            device=scene.device)
-    if not bool(on.any()):
-        return visibility
     depth, K = scene.depth, scene.K
     scale = min(1.0, max_side / max(height, width))
     if scale < 1.0:
@@ -376,26 +495,53 @@ def relight_visibility(scene: SceneEstimate, params: RelightParams,
         # pixel centres at integer coordinates: c' = (c + 0.5) s - 0.5
         K[:, 0, 2] = (scene.K[:, 0, 2] + 0.5) * (size[1] / width) - 0.5
         K[:, 1, 2] = (scene.K[:, 1, 2] + 0.5) * (size[0] / height) - 0.5
-    points = depth_to_points(depth, K)
-    traced = []
-    if bool(params.lamp_on.any()):
-        to_lamp = params.lamp_position[:, :, None, None] - points
-        lamp_distance = length(to_lamp).clamp_min(1e-6)
-        traced.append(screen_space_visibility(points, depth, K, to_lamp / lamp_distance,
-                                              lamp_distance, steps=steps))
-    else:
-        traced.append(torch.ones_like(depth))
-    if bool(params.sun_on.any()):
-        scene_size = depth.flatten(1).max(dim=1).values.view(-1, 1, 1, 1)
-        traced.append(screen_space_visibility(points, depth, K,
-                                              params.sun_direction[:, :, None, None], scene_size,
-                                              steps=steps))
-    else:
-        traced.append(torch.ones_like(depth))
-    binary = torch.cat(traced, dim=1)
-    if scale < 1.0:
-        binary = F.interpolate(binary, size=(height, width), mode="bilinear", align_corners=False)
-    strength = params.shadow_strength.view(-1, 1, 1, 1)
-    visibility = 1.0 - strength * (1.0 - binary)
-    on = on[:, :, None, None]
-    return torch.where(on, visibility, torch.ones_like(visibility))
+    extent = depth.flatten(1).max(dim=1).values.view(-1, 1, 1, 1)
+    return ShadowGeometry(depth=depth, K=K, points=depth_to_points(depth, K), extent=extent,
+                          size=(height, width))
+
+
+def relight_visibility(scene: SceneEstimate, params: RelightParams,
+                       steps: int = SHADOW_STEPS, max_side: int = SHADOW_MAX_SIDE,
+                       geometry: ShadowGeometry | None = None) -> Tensor:
+    """Per-light visibility ``(B,2,H,W)`` (lamp, sun) with the draw's shadow strength.
+
+    Shadows come from :func:`physlit_aug.physics.shadows.screen_space_visibility`, traced at a
+    working resolution whose longer side is at most ``max_side`` (shadow edges from a depth map
+    are soft anyway) and upsampled bilinearly. A light that is off gets visibility 1 (it
+    contributes nothing) and costs nothing: only the (image, light) pairs that are on are traced,
+    all in one batch.
+
+    Args:
+        scene: the images' scene estimates.
+        params: the draw (lamp position, sun direction, which lights are on, shadow strength).
+        steps: ray-marching samples per ray.
+        max_side: longer side of the shadow working resolution.
+        geometry: :func:`shadow_geometry` of ``scene`` at ``max_side``, if already computed.
+    """
+    batch = scene.batch_size
+    height, width = scene.size
+    on = torch.stack([params.lamp_on, params.sun_on], dim=1)  # (B,2)
+    visibility = torch.ones(batch, 2, height, width, dtype=scene.depth.dtype,
+                            device=scene.device)
+    if not bool(on.any()):
+        return visibility
+    if geometry is None:
+        geometry = shadow_geometry(scene, max_side)
+    pairs = on.nonzero()  # (P,2): image, light (0 lamp, 1 sun)
+    image, light = pairs[:, 0], pairs[:, 1]
+    points = geometry.points[image]
+    to_lamp = params.lamp_position[image][:, :, None, None] - points
+    lamp_distance = length(to_lamp).clamp_min(1e-6)
+    is_lamp = (light == 0).view(-1, 1, 1, 1)
+    to_light = torch.where(is_lamp, to_lamp / lamp_distance,
+                           params.sun_direction[image][:, :, None, None])
+    reach = torch.where(is_lamp, lamp_distance, geometry.extent[image])
+    traced = screen_space_visibility(points, geometry.depth[image], geometry.K[image], to_light,
+                                     reach, steps=steps)
+    if geometry.scaled:
+        traced = F.interpolate(traced, size=(height, width), mode="bilinear",
+                               align_corners=False)
+    # 1 - strength (1 - traced), in place: (traced - 1) = -(1 - traced) exactly.
+    strength = params.shadow_strength[image].view(-1, 1, 1, 1)
+    visibility[image, light] = traced.sub_(1.0).mul_(strength).add_(1.0)[:, 0]
+    return visibility

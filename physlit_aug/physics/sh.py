@@ -62,17 +62,18 @@ def _per_coefficient(values: tuple[float, ...], like: Tensor) -> Tensor:
     return torch.tensor([values[band] for band in SH_BAND], dtype=like.dtype, device=like.device)
 
 
-def sh_basis(directions: Tensor) -> Tensor:
+def sh_basis(directions: Tensor, dim: int = -1) -> Tensor:
     """Evaluate the 9 real SH basis functions of bands 0-2 at unit directions.
 
     Args:
-        directions: ``(..., 3)`` unit vectors ``(x, y, z)``.
+        directions: ``(..., 3)`` unit vectors ``(x, y, z)`` (the components along ``dim``).
+        dim: the dimension holding the components; the 9 values replace it.
 
     Returns:
         ``(..., 9)`` basis values in the DESIGN order, dtype and device of ``directions``.
 
     Shape:
-        ``(..., 3) -> (..., 9)``.
+        ``(..., 3) -> (..., 9)`` (``dim=1``: ``(B,3,N) -> (B,9,N)``, channel-first maps).
 
     Reference:
         P.-P. Sloan, "Stupid spherical harmonics (SH) tricks", GDC 2008.
@@ -81,7 +82,7 @@ def sh_basis(directions: Tensor) -> Tensor:
         >>> [round(v, 6) for v in sh_basis(torch.tensor([0.0, 0.0, 1.0])).tolist()[:3]]
         [0.282095, 0.0, 0.488603]
     """
-    x, y, z = directions.unbind(dim=-1)
+    x, y, z = directions.unbind(dim=dim)
     return torch.stack(
         [
             torch.full_like(x, SH_C00),
@@ -94,7 +95,7 @@ def sh_basis(directions: Tensor) -> Tensor:
             SH_C2 * x * z,
             SH_C22 * (x * x - y * y),
         ],
-        dim=-1,
+        dim=dim,
     )
 
 

@@ -23,17 +23,9 @@ DEFAULT_THICKNESS = 0.2
 DEFAULT_BIAS = 0.02
 # A sample counts as behind the depth buffer only beyond this relative depth margin.
 DEPTH_MARGIN = 0.002
-
-
-def _project(points: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
-    """Pixel coordinates ``(u, v)`` of camera points ``(B,3,...)``, each ``(B,...)``."""
-    z = points[:, 2].clamp_min(EPS)
-    shape = (-1,) + (1,) * (points.ndim - 2)
-    fx, fy = K[:, 0, 0].view(shape), K[:, 1, 1].view(shape)
-    cx, cy, skew = K[:, 0, 2].view(shape), K[:, 1, 2].view(shape), K[:, 0, 1].view(shape)
-    u = fx * points[:, 0] / z + skew * points[:, 1] / z + cx
-    v = fy * points[:, 1] / z + cy
-    return u, v
+# Steps are marched together while they hold at most this many samples: few and small maps are
+# overhead-bound, large ones bandwidth-bound (one step at a time is fastest there).
+CHUNK_SAMPLES = 1 << 14
 
 
 def screen_space_visibility(points: Tensor, depth: Tensor, K: Tensor, to_light: Tensor,
@@ -67,21 +59,60 @@ def screen_space_visibility(points: Tensor, depth: Tensor, K: Tensor, to_light: 
         1.0
     """
     batch, _, height, width = depth.shape
+    dtype, device = depth.dtype, depth.device
+
+    # ~30 passes per step over small maps, so the overheads matter: steps are evaluated
+    # together along dim 1 (up to CHUNK_SAMPLES samples at a time), constants are 0-d tensors of
+    # the working dtype (a Python number is converted on every pass), coordinates are separate
+    # contiguous maps, and tests that cannot change the result are skipped. The arithmetic of
+    # each sample is that of marching one step at a time.
+    def constant(value: float) -> Tensor:
+        return torch.tensor(value, dtype=dtype, device=device)
+
     start = bias * points[:, 2:3]
-    occluded = torch.zeros(batch, 1, height, width, dtype=torch.bool, device=depth.device)
     span = (max_distance - start).clamp_min(0.0)
-    scale_u = 2.0 / max(width - 1, 1)
-    scale_v = 2.0 / max(height - 1, 1)
-    for i in range(steps):
-        t = start + span * ((i + 1) / steps)
-        sample = points + t * to_light
-        u, v = _project(sample, K)
-        grid = torch.stack([u * scale_u - 1.0, v * scale_v - 1.0], dim=-1)
-        seen = F.grid_sample(depth, grid, mode="nearest", padding_mode="border",
-                             align_corners=True)
-        inside = (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)
-        z = sample[:, 2:3]
-        in_front = seen < z * (1.0 - DEPTH_MARGIN)
-        reachable = seen > z - thickness * seen
-        occluded |= in_front & reachable & inside[:, None] & (z > EPS)
-    return (~occluded).to(depth.dtype)
+    x0, y0, z0 = (points[:, i : i + 1].contiguous() for i in range(3))
+    lx, ly, lz = (to_light[:, i : i + 1].contiguous() for i in range(3))
+    fx, fy = K[:, 0, 0].view(-1, 1, 1, 1), K[:, 1, 1].view(-1, 1, 1, 1)
+    cx, cy = K[:, 0, 2].view(-1, 1, 1, 1), K[:, 1, 2].view(-1, 1, 1, 1)
+    skew = K[:, 0, 1].view(-1, 1, 1, 1)
+    # A zero skew term adds exactly nothing.
+    has_skew = bool((skew != 0).any())
+    eps, zero = constant(EPS), constant(0.0)
+    # Behind (or at) the camera a sample's z*(1 - margin) <= EPS < every buffer depth: the
+    # in-front test already fails, so the explicit z > EPS test is needed only for depth <= EPS.
+    near_camera = bool((depth <= eps).any())
+    scale_u, scale_v = constant(2.0 / max(width - 1, 1)), constant(2.0 / max(height - 1, 1))
+    last_u, last_v, one = constant(width - 1), constant(height - 1), constant(1.0)
+    front, thick = constant(1.0 - DEPTH_MARGIN), constant(thickness)
+    occluded = torch.zeros(batch, 1, height, width, dtype=torch.bool, device=device)
+    chunk = max(1, min(steps, CHUNK_SAMPLES // max(1, batch * height * width)))
+    for first in range(0, steps, chunk):
+        count = min(chunk, steps - first)
+        # Sample i sits at t = start + span (i + 1) / steps along the ray.
+        fractions = torch.tensor([(i + 1) / steps for i in range(first, first + count)],
+                                 dtype=dtype, device=device).view(1, count, 1, 1)
+        t = start + span * fractions  # (B,S,H,W)
+        x, y, z = x0 + t * lx, y0 + t * ly, z0 + t * lz
+        near = z.clamp_min(eps)
+        u = fx * x / near
+        if has_skew:
+            u = u + skew * y / near
+        u = u + cx
+        v = fy * y / near + cy
+        grid = torch.empty(batch, count, height, width, 2, dtype=dtype, device=device)
+        torch.sub(u * scale_u, one, out=grid[..., 0])
+        torch.sub(v * scale_v, one, out=grid[..., 1])
+        seen = F.grid_sample(depth, grid.view(batch, count * height, width, 2), mode="nearest",
+                             padding_mode="border", align_corners=True)
+        seen = seen.view(batch, count, height, width)
+        # Comparisons are the slow passes on a CPU: the strict tests are folded into one
+        # minimum (for finite floats a > b exactly when a - b > 0), the frame test into another.
+        strict = torch.minimum(z * front - seen,  # the buffer is in front of the sample...
+                               seen - (z - thick * seen))  # ...but close enough to block it
+        if near_camera:
+            strict = torch.minimum(strict, z - eps)
+        frame = torch.minimum(torch.minimum(u, last_u - u), torch.minimum(v, last_v - v))
+        hit = (strict > zero) & (frame >= zero)
+        occluded |= hit.any(dim=1, keepdim=True) if count > 1 else hit
+    return (~occluded).to(dtype)

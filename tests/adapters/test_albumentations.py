@@ -240,7 +240,10 @@ def test_serialisation_round_trip() -> None:
 def test_params_from_dict_round_trips_and_checks_keys() -> None:
     params = identity_params(2)
     rebuilt = params_from_dict(params.as_dict())
+    assert params.environment is None and rebuilt.environment is None
     for name, value in vars(params).items():
+        if value is None:
+            continue
         assert getattr(rebuilt, name).dtype == value.dtype
         assert torch.equal(getattr(rebuilt, name), value)
     values = params.as_dict()

@@ -98,7 +98,9 @@ def test_sphere_normals_and_decomposition() -> None:
     depth, K, normals_true, hit = sphere_scene()
     albedo_true = checker_albedo(64, 64)
     image = render(normals_true, albedo_true)
-    scene = estimate(image, depth=depth, K=K)
+    # Retinex, pinned: a piecewise-constant albedo under smooth shading is its model exactly (the
+    # bundled default is trained on rooms and does worse than albedo = image on this sphere).
+    scene = estimate(image, depth=depth, K=K, intrinsics="retinex")
     # Interior of the sphere (away from the silhouette) and the wall.
     interior = torch.nn.functional.max_pool2d((~hit).float(), 5, 1, 2)[:, 0] == 0
     errors = angle_deg(scene.normals, normals_true)
@@ -217,7 +219,7 @@ def test_estimator_normals_are_used_and_user_K_wins() -> None:
 
 
 def test_the_default_depth_names_the_alternatives(monkeypatch: pytest.MonkeyPatch) -> None:
-    assert api.DEFAULT_DEPTH_ESTIMATOR == "bundled" and api.DEFAULT_DECOMPOSER == "retinex"
+    assert api.DEFAULT_DEPTH_ESTIMATOR == "bundled" and api.DEFAULT_DECOMPOSER == "bundled"
     registry = dict(base._DEPTH_ESTIMATORS)
     registry["unshipped"] = "physlit_aug.estimators.unshipped_module:Net"
     monkeypatch.setattr(base, "_DEPTH_ESTIMATORS", registry)

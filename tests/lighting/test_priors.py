@@ -150,3 +150,71 @@ def test_params_dict_round_trip() -> None:
     assert again.lamp_on.dtype == torch.bool
     with pytest.raises(ValueError, match="expected keys"):
         RelightParams.from_dict({"stops": [1.0]})
+
+
+def test_fast_fit_and_metering_equal_the_reference_and_strips_equal_the_whole() -> None:
+    from physlit_aug.lighting import mean_sh_basis
+    from physlit_aug.physics.sh import sh_basis, sh_fit
+    from physlit_aug.relighting import ALBEDO_FIT_FLOOR, fit_linear_lighting, sh_basis_maps
+
+    seen, image = _observed(_sphere_scene(size=24, dtype=torch.float64),
+                            _lighting(dtype=torch.float64))
+    seen = replace(seen, mask=torch.rand(1, 1, 24, 24, generator=torch.Generator()
+                                         .manual_seed(0)) > 0.2)
+    basis = sh_basis_maps(seen.normals)
+    reference_basis = sh_basis(seen.normals.flatten(2).transpose(1, 2)).transpose(1, 2)
+    torch.testing.assert_close(basis, reference_basis, atol=1e-12, rtol=0)
+    linear = srgb_to_linear(image)
+    valid = (seen.albedo > ALBEDO_FIT_FLOOR).all(dim=1, keepdim=True) & seen.mask
+    reference = sh_fit(seen.normals, linear / seen.albedo.clamp_min(ALBEDO_FIT_FLOOR), mask=valid)
+    fitted = fit_linear_lighting(linear, seen)
+    torch.testing.assert_close(fitted.sh, reference, atol=1e-9, rtol=0)
+    strips = fit_linear_lighting(image, seen, max_pixels=5 * 24, srgb=True)  # 5 rows a strip
+    torch.testing.assert_close(strips.sh, reference, atol=1e-9, rtol=0)
+    weights = seen.mask.flatten(2).double()
+    expected_mean = (reference_basis * weights).sum(dim=2) / weights.sum(dim=2)
+    torch.testing.assert_close(mean_sh_basis(seen), expected_mean, atol=1e-12, rtol=0)
+    torch.testing.assert_close(mean_sh_basis(seen, max_pixels=7 * 24), expected_mean,
+                               atol=1e-12, rtol=0)
+    with pytest.raises(ValueError, match="basis or max_pixels"):
+        mean_sh_basis(seen, basis=basis, max_pixels=100)
+
+
+def test_ratio_scene_from_the_basis_equals_the_render() -> None:
+    from physlit_aug.physics.shading import diffuse_shading
+    from physlit_aug.relighting import sh_basis_maps
+
+    scene = _sphere_scene(size=16, dtype=torch.float64)
+    base = pa.Lighting(sh=_lighting(dtype=torch.float64).sh)
+    fast = ratio_scene(scene, base, basis=sh_basis_maps(scene.normals))
+    torch.testing.assert_close(fast.shading, diffuse_shading(scene.normals, base), atol=1e-12,
+                               rtol=0)
+    assert fast.depth is scene.depth and fast.albedo is scene.albedo
+
+
+def test_visibility_traces_only_the_lights_that_are_on() -> None:
+    from physlit_aug.lighting import shadow_geometry
+
+    scene, _, _ = _scene_and_image(batch=3)
+    params = sample_relight_params(scene, 5, torch.Generator().manual_seed(1))
+    params = replace(params, lamp_on=torch.tensor([True, False, True]),
+                     sun_on=torch.tensor([False, True, True]),
+                     shadow_strength=torch.tensor([1.0, 0.6, 0.8]))
+    visibility = relight_visibility(scene, params, geometry=shadow_geometry(scene))
+    torch.testing.assert_close(visibility, relight_visibility(scene, params), atol=0, rtol=0)
+    assert bool((visibility[0, 1] == 1).all()) and bool((visibility[1, 0] == 1).all())
+    # Each traced map equals the one traced for that image alone.
+    for index in range(3):
+        alone = relight_visibility(scene.select(index), params.select(index))
+        torch.testing.assert_close(visibility[index : index + 1], alone, atol=0, rtol=0)
+    assert float(visibility.min()) < 1.0  # something is shadowed at severity 5 strength
+
+
+def test_white_balanced_colours_equal_kelvin_to_rgb() -> None:
+    from physlit_aug.lighting.priors import NEUTRAL_KELVIN, white_balanced_rgb
+    from physlit_aug.physics.color import kelvin_to_rgb
+
+    kelvin = torch.linspace(1500.0, 15000.0, 40, dtype=torch.float64)
+    torch.testing.assert_close(white_balanced_rgb(kelvin),
+                               kelvin_to_rgb(kelvin, white_balance_k=NEUTRAL_KELVIN),
+                               atol=1e-12, rtol=0)
