@@ -228,8 +228,8 @@ def test_bundled_generator_renders_held_out_scenes() -> None:
         return float((10 * torch.log10(1 / (x - target).square().flatten(1).mean(1))).mean())
 
     # The mean of these very renders is the trivial baseline (a generator that learnt only the
-    # mean image, as a first design did, scores +0.1 dB). The bundled one scores +1.4 dB here;
-    # the +2 dB asked for is not reached yet (see generator_manifest.json).
+    # mean image, as a first design did, scores +0.1 dB). The bundled one scores 20.0 dB here,
+    # +4.8 dB over it (SSIM 0.67 vs 0.56); see generator_manifest.json.
     mean_image = target.mean(0, keepdim=True).expand_as(target)
-    assert psnr(generated) > psnr(mean_image) + 1.0
+    assert psnr(generated) > psnr(mean_image) + 3.0
     assert float(ssim_map(generated, target).mean()) > float(ssim_map(mean_image, target).mean())

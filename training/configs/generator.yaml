@@ -2,7 +2,7 @@
 # G(z) renders the scene of z (physlit_aug.latent.scene_latent).
 #   python training/train_generator.py --config training/configs/generator.yaml [--steps N]
 #          [--out DIR] [--device D] [--resume]
-# Sized for about 80 minutes of wall time on 1 CPU core (pool rendering included);
+# Sized for about 70 minutes of wall time on 1 CPU core (pool rendering included);
 # on a CUDA GPU raise train.steps / batch_size. Every key is checked: unknown keys are errors.
 seed: 0
 device: auto            # auto (cuda when present) | cpu | cuda | cuda:N
@@ -35,7 +35,7 @@ train:
   log_every: 10
   eval_every: 250
   assets_every: 2000    # intermediate assets, overwritten at the end
-  time_budget_minutes: 75   # cosine-anneal and stop by wall time (training steps only)
+  time_budget_minutes: 64   # cosine-anneal and stop by wall time (training steps only)
 
 loss:
   l1_weight: 1.0

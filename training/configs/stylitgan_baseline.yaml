@@ -26,7 +26,7 @@ train:
   lr: 0.01
   alpha: [1.0, 2.0]
   truncation_psi: 1.0
-  time_budget_minutes: 30
+  time_budget_minutes: 21   # wall-time cap (this CPU: 3 runs share 2 cores)
   checkpoint_every: 50
   log_every: 10
   sample_every: 250
