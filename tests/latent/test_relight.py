@@ -11,6 +11,7 @@ from torch.utils.data import DataLoader
 from physlit_aug.latent.directions import DirectionBank
 from physlit_aug.latent.loaders import CheckpointError
 from physlit_aug.latent.relight import (
+    DEFAULT_DIRECTIONS_PATH,
     GeneratedRelit,
     LatentParams,
     LatentRelight,
@@ -107,7 +108,8 @@ def test_generated_relit_items_repeat_across_workers(tmp_path: Path) -> None:
     assert all(torch.equal(item[k], again[k]) for k in item)
     assert not torch.equal(data[0]["original"], item["original"])
     batches = list(DataLoader(data, batch_size=2, num_workers=2))
-    assert torch.equal(batches[0]["variants"][1], item["variants"])
+    # Workers run single-threaded: equal up to float rounding of a different reduction order.
+    torch.testing.assert_close(batches[0]["variants"][1], item["variants"], atol=1e-5, rtol=0)
     with pytest.raises(IndexError):
         data[4]
 
@@ -122,3 +124,17 @@ def test_relit_dataset_from_generator(tmp_path: Path) -> None:
     assert data[2]["variants"].shape == (2, 3, 16, 16)
     assert torch.equal(data[0]["original"], ((G(torch.randn(
         1, 12, generator=torch.Generator().manual_seed(7))) + 1) * 0.5).clamp(0, 1)[0])
+
+
+@pytest.mark.skipif(not DEFAULT_DIRECTIONS_PATH.exists(), reason="bundled bank not installed")
+def test_bundled_bank_belongs_to_the_embedded_generator() -> None:
+    from physlit_aug.latent.loaders import load_generator
+
+    G = load_generator()
+    t = LatentRelight(seed=0)  # bundled bank + embedded generator
+    assert t.bank.lighting_prior["kind"] == "gaussian_sh"
+    assert t.bank.training_config["config"]["method"]["kind"] == "impl2"
+    ws = G.mapping(torch.randn(2, G.z_dim, generator=torch.Generator().manual_seed(0)))
+    out = t(ws=ws)
+    original = ((G.synthesis(ws) + 1) * 0.5).clamp(0, 1)
+    assert out.shape == original.shape and float((out - original).abs().mean()) > 0.01
