@@ -110,7 +110,7 @@ def prepare_relight(image_linear: Tensor, scene: SceneEstimate) -> PreparedRelig
         glossy = dict(n_dot_v=n_dot_v, alpha2=alpha2, f0=_flat(scene.f0),
                       view_term=torch.where(n_dot_v > 0.0, g1_v / (4.0 * cos_v),
                                             torch.zeros_like(cos_v)))
-    basis = sh_basis(normals.transpose(1, 2)).transpose(1, 2).contiguous()
+    basis = sh_basis(normals, dim=1)  # (B,9,HW), channel-first
     return PreparedRelight(height=height, width=width, basis=basis, normals=normals,
                            points=points_flat, n_dot_x=n_dot_x, x_norm2=x_norm2,
                            inv_x_norm=inv_x_norm, effective_albedo=_flat(effective_albedo),
