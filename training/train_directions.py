@@ -66,6 +66,7 @@ from physlit_aug.estimators.base import get_decomposer
 from physlit_aug.latent.directions import DirectionBank, generator_identity
 from physlit_aug.latent.loaders import load_generator, save_generator
 from physlit_aug.latent.stylegan2 import Generator
+from physlit_aug.lighting import RelightParams
 from physlit_aug.physics.color import linear_to_srgb, srgb_to_linear
 from physlit_aug.physics.geometry import sobel_normals
 from physlit_aug.physics.scene import SceneEstimate
@@ -94,6 +95,7 @@ class MethodConfig:
     kind: str = "impl2"
     num_directions: int = 8
     light_conditioned: bool = True
+    direction_targets: bool = False   # each single direction owns a fixed relative lighting change
     coarse_layers: tuple[int, int] | None = None
     mid_layers: tuple[int, int] | None = None
     hidden_features: int = 64
@@ -207,6 +209,8 @@ def validate_config(config: Config) -> None:
         require(not physical and not m.light_conditioned,
                 f"the purely latent baseline has no physics: loss {physical} must be 0 and "
                 "method.light_conditioned false")
+    require(not (m.direction_targets and p.renderer != "sh_cook_torrance"),
+            "method.direction_targets needs physics.renderer sh_cook_torrance")
     require(not (weights["lighting"] > 0 and not m.light_encoder),
             "loss.lighting > 0 needs method.light_encoder: true")
     require(config.device == "auto" or config.device == "cpu"
@@ -354,6 +358,27 @@ def fixed_lights(config: Config) -> Tensor:
     return torch.stack([tilt.sin() * azimuth.cos(), tilt.sin() * azimuth.sin(), -tilt.cos()], 1)
 
 
+def direction_params(config: Config) -> RelightParams:
+    """``method.direction_targets``: one fixed lighting change per direction (batch ``K``), relative
+    to each image's own lighting: environment rotation, exposure and colour temperature at the
+    bounds of ``physics.severity`` (no lamp or sun: those depend on the scene), a function of
+    ``seed`` only. Direction ``k``'s target is the product's relight of the image by change
+    ``k``."""
+    from physlit_aug.lighting import identity_params, severity_level
+
+    k = config.method.num_directions
+    level = severity_level(config.physics.severity)
+    gen = torch.Generator().manual_seed(config.seed + 78)
+    params = identity_params(k)
+    azimuth = (torch.arange(k) + 0.5) * (2.0 * level.rotation_deg / k) - level.rotation_deg
+    sign = torch.where(torch.rand(k, generator=gen) < 0.5, -1.0, 1.0)
+    return dataclasses.replace(
+        params, azimuth_deg=azimuth.float(),
+        elevation_deg=sign * level.elevation_deg * (0.5 + 0.5 * torch.rand(k, generator=gen)),
+        stops=level.stops * (2.0 * torch.rand(k, generator=gen) - 1.0),
+        mired_shift=level.mireds * (2.0 * torch.rand(k, generator=gen) - 1.0))
+
+
 def lambert_phong(scene: SceneEstimate, light: Tensor, physics: PhysicsConfig
                   ) -> tuple[Tensor, Tensor]:
     """The seed's prototype renderer: ``S = k_a + I_L max(0, n.l)`` and the image
@@ -385,7 +410,7 @@ def draw_batch(model: DirectionModel, estimators: Estimators, config: Config,
     batch: dict[str, Any] = {"z": z, "ws": ws, "image": image, "scene": scene, "k": k,
                              "alpha": alpha.to(device), "linear": srgb_to_linear(image)}
     relighter = estimators.relighter
-    if m.light_conditioned or m.light_encoder:
+    if m.light_conditioned or m.light_encoder or m.direction_targets:
         context = relighter.prepare(image, scene)
         batch["own_sh"] = context.base.sh
     if m.light_conditioned:
@@ -397,6 +422,14 @@ def draw_batch(model: DirectionModel, estimators: Estimators, config: Config,
         batch["target_sh"] = lighting.sh
         batch["target"] = target
         batch["target_shading"] = srgb_to_linear(target) / scene.albedo.clamp_min(ALBEDO_FLOOR)
+    if m.direction_targets:  # each sample's direction has its own fixed lighting change
+        fixed = direction_params(config)
+        chosen = RelightParams(**{name: getattr(fixed, name)[k.cpu()] for name in
+                                  fixed.__dataclass_fields__ if getattr(fixed, name) is not None})
+        target_k = relighter.transform(image, scene, chosen.to(device), context=context)
+        batch["k_target"] = target_k
+        batch["k_target_shading"] = srgb_to_linear(target_k) / scene.albedo.clamp_min(
+            ALBEDO_FLOOR)
     if lights is not None:  # Implementation 1: the fixed light of each sample's direction
         shading, radiance = lambert_phong(scene, lights.to(device)[k], config.physics)
         batch["k_target_shading"] = shading

@@ -12,6 +12,7 @@ method:
   kind: impl2
   num_directions: 8
   light_conditioned: true
+  direction_targets: true    # each single direction owns a fixed relative lighting change
   coarse_layers: null        # null: W+ layers [0, 4)
   mid_layers: null           # null: [4, 8)
   hidden_features: 64
