@@ -9,6 +9,7 @@ linear sRGB. Photographic exposure is in stops: one stop doubles the light.
 
 from __future__ import annotations
 
+import functools
 from typing import overload
 
 import torch
@@ -302,15 +303,24 @@ def blackbody_xyz(temperature_k: Tensor | float) -> Tensor:
     """
     temperature = _as_temperature(temperature_k)
     work = _working_dtype(temperature.dtype)
-    table = torch.tensor(CIE1931_CMF_5NM, dtype=work, device=temperature.device)
-    wavelength_um = table[:, 0] * 1e-3
-    cmf = table[:, 1:]
-    step_um = wavelength_um[1] - wavelength_um[0]
-    trapezoid = torch.full_like(wavelength_um, 1.0)
-    trapezoid[0] = trapezoid[-1] = 0.5
+    wavelength_um, weights = _cmf_quadrature(work, temperature.device)
     spectrum = planck_spectral_radiance(wavelength_um, temperature.to(work)[..., None])
-    xyz = spectrum @ (cmf * (trapezoid * step_um)[:, None])
+    xyz = spectrum @ weights
     return (xyz / xyz[..., 1:2]).to(temperature.dtype)
+
+
+@functools.lru_cache(maxsize=8)
+def _cmf_quadrature(dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor]:
+    """Wavelengths (micrometres) of the CIE table and its colour matching functions times the
+    trapezoid weights, ``(N,)`` and ``(N,3)``; built once per dtype and device (as normal tensors
+    even when first asked for under ``torch.inference_mode``, so autograd can use them later)."""
+    with torch.inference_mode(False), torch.no_grad():
+        table = torch.tensor(CIE1931_CMF_5NM, dtype=dtype, device=device)
+        wavelength_um = table[:, 0] * 1e-3
+        step_um = wavelength_um[1] - wavelength_um[0]
+        trapezoid = torch.full_like(wavelength_um, 1.0)
+        trapezoid[0] = trapezoid[-1] = 0.5
+        return wavelength_um, table[:, 1:] * (trapezoid * step_um)[:, None]
 
 
 def xyz_to_linear_srgb(xyz: Tensor) -> Tensor:
