@@ -15,6 +15,7 @@ from physlit_aug.latent.stylegan2 import Generator
 from physlit_aug.lighting import RelightParams, mean_sh_basis, metered_environment
 from physlit_aug.physics.color import luminance
 from physlit_aug.physics.sh import SH_C00
+from physlit_aug.physics.shading import diffuse_shading
 
 
 def _generator() -> Generator:
@@ -70,10 +71,9 @@ def test_metered_environment_keeps_the_view_brightness() -> None:
     bright[:, 2] = -2.0
     metered = metered_environment(bright, base, basis)
 
-    def mean_luminance(sh: torch.Tensor) -> torch.Tensor:
-        shading = torch.einsum("bk,bkc->bc", basis, sh * torch.tensor(
-            [torch.pi, *[2 * torch.pi / 3] * 3, *[torch.pi / 4] * 5])[None, :, None] / torch.pi)
-        return luminance(shading, dim=-1)
+    def mean_luminance(sh: torch.Tensor) -> torch.Tensor:  # independent: the full shading
+        shading = diffuse_shading(scene.normals, pa.Lighting(sh=sh))
+        return luminance(shading).mean(dim=(-2, -1))
 
     assert torch.allclose(mean_luminance(metered.sh), mean_luminance(base.sh), rtol=0.02)
 

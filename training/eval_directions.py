@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -54,8 +53,9 @@ from physlit_aug.latent.loaders import DEFAULT_GENERATOR_PATH, load_generator
 from physlit_aug.latent.stylegan2 import Generator
 from physlit_aug.lighting import relit_lighting
 from physlit_aug.physics.color import luminance, srgb_to_linear
-from physlit_aug.physics.sh import sh_basis, sh_fit
-from physlit_aug.physics.shading import EPS
+from physlit_aug.physics.lights import Lighting
+from physlit_aug.physics.sh import sh_fit
+from physlit_aug.physics.shading import EPS, diffuse_shading
 from training import train_directions as td
 
 SEED_START = 8_000_000
@@ -79,12 +79,7 @@ def sh_residual(image: Tensor, albedo: Tensor, normals: Tensor) -> Tensor:
     valid = (albedo > 0.02).all(dim=1, keepdim=True)
     observed = linear / albedo.clamp_min(0.02)
     sh = sh_fit(normals, observed, mask=valid, ridge=RESIDUAL_RIDGE)
-    basis = sh_basis(normals.permute(0, 2, 3, 1))  # (B,H,W,9)
-    from physlit_aug.physics.sh import SH_BAND, SH_ZONAL_A
-
-    factors = torch.tensor([SH_ZONAL_A[b] / math.pi for b in SH_BAND], dtype=sh.dtype,
-                           device=sh.device)
-    shading = torch.einsum("bhwk,bkc->bchw", basis, sh * factors[None, :, None])
+    shading = diffuse_shading(normals, Lighting(sh=sh))
     predicted = albedo * shading.clamp_min(0.0)
     return ((linear - predicted).abs() * valid).flatten(1).sum(1) / valid.flatten(1).sum(
         1).clamp_min(1)
@@ -107,9 +102,10 @@ def _init_reference(bank: DirectionBank, seed: int) -> DirectionBank:
     """Random directions at the trainer's initial scale (same layers and K)."""
     init_std = float(bank.training_config.get("config", {}).get("method", {}).get(
         "init_std", 0.05))
-    torch.manual_seed(seed)
-    return DirectionBank(bank.num_directions, bank.num_ws, bank.w_dim, bank.coarse_layers,
-                         bank.mid_layers, bank.hidden_features, init_std=init_std)
+    with torch.random.fork_rng(devices=[]):  # leave the caller's global RNG untouched
+        torch.manual_seed(seed)
+        return DirectionBank(bank.num_directions, bank.num_ws, bank.w_dim, bank.coarse_layers,
+                             bank.mid_layers, bank.hidden_features, init_std=init_std)
 
 
 @torch.no_grad()

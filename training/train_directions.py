@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import math
 import os
 import platform
@@ -66,13 +67,14 @@ from physlit_aug.estimators.base import get_decomposer
 from physlit_aug.latent.directions import DirectionBank, generator_identity
 from physlit_aug.latent.loaders import load_generator, save_generator
 from physlit_aug.latent.stylegan2 import Generator
-from physlit_aug.lighting import RelightParams
+from physlit_aug.lighting import RelightParams, relit_lighting
 from physlit_aug.physics.color import linear_to_srgb, srgb_to_linear
 from physlit_aug.physics.geometry import sobel_normals
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.transforms import PhysicsRelight
 from training import losses
 from training.config import ConfigError, as_dict, parse_section, read_yaml
+from training.scalars import ScalarLog
 
 KINDS = ("impl1", "impl2", "baseline")
 RENDERERS = ("sh_cook_torrance", "lambert_phong")
@@ -358,6 +360,7 @@ def fixed_lights(config: Config) -> Tensor:
     return torch.stack([tilt.sin() * azimuth.cos(), tilt.sin() * azimuth.sin(), -tilt.cos()], 1)
 
 
+@functools.lru_cache(maxsize=4)
 def direction_params(config: Config) -> RelightParams:
     """``method.direction_targets``: one fixed lighting change per direction (batch ``K``), relative
     to each image's own lighting: environment rotation, exposure and colour temperature at the
@@ -415,8 +418,6 @@ def draw_batch(model: DirectionModel, estimators: Estimators, config: Config,
         batch["own_sh"] = context.base.sh
     if m.light_conditioned:
         params = relighter.make_params(scene)
-        from physlit_aug.lighting import relit_lighting
-
         lighting = relit_lighting(context.base, params, context.mean_basis)
         target = relighter.transform(image, scene, params, context=context)
         batch["target_sh"] = lighting.sh
@@ -589,50 +590,6 @@ def plot_curves(csv_path: Path, png_path: Path) -> None:
     plt.close(fig)
 
 
-class CsvScalars:
-    """``train.csv`` (always) and TensorBoard scalars (when installed); truncated on resume."""
-
-    def __init__(self, folder: Path, columns: Sequence[str], resume_step: int | None,
-                 enabled: bool) -> None:
-        import csv
-
-        self.enabled = enabled
-        self.path = folder / "train.csv"
-        self.columns = list(columns)
-        self.writer: Any = None
-        if not enabled:
-            return
-        rows: list[dict[str, str]] = []
-        if resume_step is not None and self.path.is_file():
-            with open(self.path, newline="") as handle:
-                rows = [r for r in csv.DictReader(handle) if int(r["step"]) <= resume_step]
-        with open(self.path, "w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=self.columns)
-            writer.writeheader()
-            writer.writerows(rows)
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.writer = SummaryWriter(str(folder / "tb"))
-        except ImportError:
-            self.writer = None
-
-    def write(self, step: int, values: dict[str, float]) -> None:
-        import csv
-
-        if not self.enabled:
-            return
-        row = {c: "" for c in self.columns}
-        row.update({"step": str(step)})
-        row.update({k: f"{v:.6g}" for k, v in values.items() if k in row})
-        with open(self.path, "a", newline="") as handle:
-            csv.DictWriter(handle, fieldnames=self.columns).writerow(row)
-        if self.writer is not None:
-            for key, value in values.items():
-                self.writer.add_scalar(f"train/{key}", value, step)
-            self.writer.flush()
-
-
 # --- the run ------------------------------------------------------------------------------------
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
@@ -758,8 +715,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         f"{device}, world {world}, generator {config.generator or 'embedded'} "
         f"(num_ws {G.num_ws}, w_dim {G.w_dim}, {G.img_resolution}px), terms "
         f"{[t for t in TERMS if weights[t] > 0]}")
-    scalars = CsvScalars(out, ["step", "seconds", "lr", "total", *TERMS], step if step else None,
-                         main_process)
+    scalars = ScalarLog(out, log) if main_process else None
+    if scalars is not None:  # drop rows a killed run wrote after its last checkpoint (or all)
+        scalars.truncate("train", step)
 
     def checkpoint() -> None:
         rngs = [gen.get_state()]
@@ -796,7 +754,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         if step % config.train.log_every == 0 or step == 1:
             values = {name: float(value.detach()) for name, value in parts.items()}
             history.append({"step": float(step), **values})
-            scalars.write(step, {"seconds": train_seconds, "lr": config.train.lr, **values})
+            if scalars is not None:
+                scalars.write("train", step, {"seconds": train_seconds, "lr": config.train.lr,
+                                              **values})
             log(f"iteration {step} ({train_seconds:.0f} s): " + ", ".join(
                 f"{k} {v:.4f}" for k, v in values.items()))
         if step % config.train.checkpoint_every == 0:

@@ -48,7 +48,6 @@ References:
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import hashlib
 import json
@@ -57,7 +56,6 @@ import os
 import platform
 import sys
 import time
-import typing
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,7 +63,6 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
-import yaml
 from torch import Tensor
 
 from physlit_aug.estimators.bundled import (
@@ -98,7 +95,9 @@ from physlit_aug.scenes import (
     sample_room_lighting,
     sample_rooms,
 )
+from training.config import ConfigError, parse_section, read_yaml
 from training.eval_estimators import EVAL_SEEDS, prediction_metrics
+from training.scalars import ScalarLog
 
 EPS = 1e-6
 DEPTH_RANGE = (1e-2, 1e2)
@@ -208,58 +207,6 @@ class Config:
     output: OutputConfig = field(default_factory=OutputConfig)
 
 
-class ConfigError(ValueError):
-    """A config file with an unknown key, a wrong type or an invalid value."""
-
-
-def _convert(where: str, hint: Any, value: Any) -> Any:
-    """Check ``value`` against a type hint (the few kinds the config uses) and convert it."""
-    if dataclasses.is_dataclass(hint):
-        if not isinstance(value, dict):
-            raise ConfigError(f"{where} must be a mapping, got {type(value).__name__}")
-        return _build(hint, value, where)  # type: ignore[arg-type]
-    origin = typing.get_origin(hint)
-    if origin is tuple:
-        args = typing.get_args(hint)
-        if not isinstance(value, list | tuple):
-            raise ConfigError(f"{where} must be a list, got {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(f"{where}[{i}]", args[0], v) for i, v in enumerate(value))
-        if len(value) != len(args):
-            raise ConfigError(f"{where} must have {len(args)} entries, got {value!r}")
-        return tuple(_convert(f"{where}[{i}]", a, v)
-                     for i, (a, v) in enumerate(zip(args, value, strict=True)))
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where} must be true or false, got {value!r}")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where} must be an integer, got {value!r}")
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{where} must be a number, got {value!r}")
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where} must be a string, got {value!r}")
-        return value
-    raise ConfigError(f"{where}: unsupported type {hint}")  # pragma: no cover
-
-
-def _build(cls: type, raw: dict[str, Any], where: str) -> Any:
-    hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    unknown = sorted(set(raw) - set(names))
-    if unknown:
-        raise ConfigError(f"unknown key(s) {unknown} in {where or 'the config'}; "
-                          f"allowed: {names}")
-    values = {name: _convert(f"{where}.{name}".lstrip("."), hints[name], raw[name])
-              for name in names if name in raw}
-    return cls(**values)
-
-
 def validate_config(config: Config) -> None:
     """Value checks across fields (ranges, disjoint seeds); raises :class:`ConfigError`."""
     d, t, a, lo = config.data, config.train, config.augment, config.loss
@@ -304,11 +251,7 @@ def validate_config(config: Config) -> None:
 
 def load_config(path: str | Path) -> Config:
     """Read and validate a YAML config; unknown keys, wrong types and bad values are errors."""
-    with open(path) as handle:
-        raw = yaml.safe_load(handle) or {}
-    if not isinstance(raw, dict):
-        raise ConfigError(f"{path}: the config must be a mapping")
-    config: Config = _build(Config, raw, "")
+    config = parse_section(Config, read_yaml(path))
     validate_config(config)
     return config
 
@@ -996,50 +939,6 @@ def lr_factor(step: int, done: float, config: TrainConfig) -> float:
     fraction = min(1.0, max(0.0, (done - start) / (1.0 - start)))
     low = config.min_lr_fraction
     return low + (1.0 - low) * 0.5 * (1.0 + math.cos(math.pi * fraction))
-
-
-class ScalarLog:
-    """CSV files (always) and TensorBoard scalars (when tensorboard is installed)."""
-
-    def __init__(self, folder: Path, log: Callable[[str], None]) -> None:
-        self.folder = folder
-        self.writer: Any = None
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.writer = SummaryWriter(str(folder / "tb"))
-            log(f"logging: CSV in {folder} and TensorBoard in {folder / 'tb'}")
-        except ImportError:
-            log(f"logging: CSV in {folder} (tensorboard is not installed: no TensorBoard "
-                "scalars; pip install tensorboard to get them)")
-
-    def write(self, name: str, step: int, values: dict[str, float]) -> None:
-        path = self.folder / f"{name}.csv"
-        row = {"step": step, **values}
-        new = not path.is_file()
-        with open(path, "a", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(row))
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
-        if self.writer is not None:
-            for key, value in values.items():
-                self.writer.add_scalar(f"{name}/{key}", value, step)
-            self.writer.flush()
-
-    def truncate(self, name: str, step: int) -> None:
-        """Drop rows after ``step`` (written by a run killed after its last checkpoint)."""
-        path = self.folder / f"{name}.csv"
-        if not path.is_file():
-            return
-        with open(path, newline="") as handle:
-            rows = list(csv.DictReader(handle))
-        if not rows:
-            return
-        with open(path, "w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(r for r in rows if int(r["step"]) <= step)
 
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:

@@ -48,7 +48,6 @@ import math
 import platform
 import sys
 import time
-import typing
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,13 +58,13 @@ if __package__ in (None, ""):  # run as a script: make the repository importable
 
 import torch
 import torch.nn.functional as F
-import yaml
 from torch import Tensor
 
 from physlit_aug.latent import scene_latent
 from physlit_aug.latent.inversion import multiscale_ssim_loss, ssim_map
 from physlit_aug.latent.loaders import save_generator, write_json_atomic
 from physlit_aug.latent.stylegan2 import Generator, to_unit_range
+from training.config import ConfigError, parse_section, read_yaml
 
 MANIFEST_NAME = "generator_manifest.json"
 SAMPLES_NAME = "generator_samples.png"
@@ -151,42 +150,6 @@ class Config:
     output: OutputConfig = field(default_factory=OutputConfig)
 
 
-class ConfigError(ValueError):
-    """A config with an unknown key, a value of the wrong type or out of range."""
-
-
-def _parse(where: str, hint: Any, value: Any) -> Any:
-    if dataclasses.is_dataclass(hint):
-        if not isinstance(value, dict):
-            raise ConfigError(f"{where or 'the config'} must be a mapping, got {value!r}")
-        return _parse_section(typing.cast(type, hint), value, where)
-    if hint is bool or hint is int:
-        if isinstance(value, bool) != (hint is bool) or not isinstance(value, int):
-            raise ConfigError(f"{where} must be {'true/false' if hint is bool else 'an integer'}"
-                              f", got {value!r}")
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{where} must be a number, got {value!r}")
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where} must be a string, got {value!r}")
-        return value
-    raise ConfigError(f"{where}: unsupported type {hint}")  # pragma: no cover
-
-
-def _parse_section(cls: type, raw: dict[str, Any], where: str) -> Any:
-    hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    unknown = sorted(set(raw) - set(names))
-    if unknown:
-        raise ConfigError(f"unknown key(s) {unknown} in {where or 'the config'}; allowed: "
-                          f"{names}")
-    return cls(**{name: _parse(f"{where}.{name}".lstrip("."), hints[name], raw[name])
-                  for name in names if name in raw})
-
-
 def validate_config(config: Config) -> None:
     """Range checks; raises :class:`ConfigError` naming the key."""
     d, m, t, lo, e = config.data, config.model, config.train, config.loss, config.eval
@@ -225,11 +188,7 @@ def validate_config(config: Config) -> None:
 
 def load_config(path: str | Path) -> Config:
     """Read and validate a YAML config (unknown keys, wrong types and bad values are errors)."""
-    with open(path) as handle:
-        raw = yaml.safe_load(handle) or {}
-    if not isinstance(raw, dict):
-        raise ConfigError(f"{path}: the config must be a mapping")
-    config = typing.cast(Config, _parse_section(Config, raw, ""))
+    config = parse_section(Config, read_yaml(path))
     validate_config(config)
     return config
 
