@@ -327,14 +327,17 @@ SEVERITY_NOTES = """\
 Each magnitude (rotation, elevation, stops, mireds, ambient) is drawn uniformly in
 `[0.5, 1] x` the bound with a random sign, so levels are distinct on average and varied within a
 level. Rotation turns the image's fitted lighting environment about the camera's vertical, then
-horizontal axis, and the camera re-meters afterwards. Exposure multiplies all light by
-`2^stops`. The colour temperature moves away from D65 by the given mireds (`1e6 / K`), applied as
-the ratio of black-body white points (Planck's law). Ambient changes only the uniform (band-0)
-part of the environment. With probability *lamp p* a point lamp (inverse-square falloff) is
-placed inside the room in front of a visible surface, and with probability *sun p* a distant sun
-is added; *shadow strength* is how dark their shadows are (1 = black behind an occluder), and the
-*share* columns size the new light against the image's own mean irradiance (at the scene's median
-distance for the lamp), drawn in `[0.5, 1] x` the share.
+horizontal axis. Ambient changes only the uniform (band-0) part of the environment. With
+probability *lamp p* a point lamp (inverse-square falloff) is placed inside the room in front of
+a visible surface, at least 0.3 x the median scene distance from every surface, and with
+probability *sun p* a distant sun is added; *shadow strength* is how dark their shadows are
+(1 = black behind an occluder), and the *share* columns size the new light against the image's
+own mean irradiance (at the scene's median distance for the lamp), drawn in `[0.5, 1] x` the
+share. The colour temperature moves away from D65 by the given mireds (`1e6 / K`), applied as the
+ratio of black-body white points (Planck's law). The camera then auto-exposes: the whole new
+lighting is scaled so that the view's mean diffuse shading is `2^stops` times the original's, so
+*stops* is the exposure change and a lamp or sun makes its part of the room brighter and the rest
+darker, not the whole image brighter.
 """
 
 

@@ -39,11 +39,14 @@ from physlit_aug.estimators.base import (
 )
 from physlit_aug.image_types import from_batch, to_batch
 from physlit_aug.lighting import (
+    MeterGrid,
     RelightParams,
     ShadowGeometry,
     ambient_floor,
+    auto_expose,
     base_for_draw,
     mean_sh_basis,
+    meter_grid,
     ratio_scene,
     relight_visibility,
     relit_lighting,
@@ -86,8 +89,8 @@ class RelightContext:
     """Draw-independent state of relighting one batch: the floored fitted lighting, the mean SH
     basis used for metering, the cached shading buffers (:class:`PreparedRelight`; None above
     :data:`CONTEXT_CACHE_MAX_PIXELS`, where strips are prepared as they are shaded), the camera
-    points (where lamps are placed; None likewise) and the shadow depth buffer (None without
-    shadows)."""
+    points (where lamps are placed; None likewise), the shadow depth buffer (None without
+    shadows) and the grid auto-exposure meters lamps and suns on."""
 
     image: Tensor
     scene: SceneEstimate
@@ -96,6 +99,7 @@ class RelightContext:
     prepared: PreparedRelight | None
     points: Tensor | None = None
     shadow: ShadowGeometry | None = None
+    meter: MeterGrid | None = None
 
 
 @dataclass(frozen=True)
@@ -146,6 +150,9 @@ class PhysicsRelight(nn.Module):
         fov_deg: horizontal field of view assumed when the camera is unknown.
         shadows: cast screen-space shadows from the added lamp and sun.
         max_side: working resolution of the estimators.
+        auto_exposure: scale each new lighting so the image's mean luminance changes by exactly
+            the draw's ``stops`` (a camera metering the scene, :func:`~physlit_aug.lighting.
+            auto_expose`); False: an added lamp or sun also brightens the whole image.
         mode: ``"physics"`` (relight any image through its estimated scene) or ``"latent"``
             (move W+ latents of a generator along a trained direction bank; see ``forward``).
         directions: a direction bank or its file (``training/train_directions.py``). In physics
@@ -183,7 +190,8 @@ class PhysicsRelight(nn.Module):
 
     def __init__(self, severity: int = 3, p: float = 1.0, seed: int | None = None,
                  depth: Any = None, intrinsics: Any = None, fov_deg: float | None = None,
-                 shadows: bool = True, max_side: int = 512, *, mode: str = "physics",
+                 shadows: bool = True, max_side: int = 512, auto_exposure: bool = True, *,
+                 mode: str = "physics",
                  directions: Any = None, generator: Any = None,
                  alpha_range: tuple[float, float] | None = None) -> None:
         super().__init__()
@@ -204,6 +212,7 @@ class PhysicsRelight(nn.Module):
         self.fov_deg = fov_deg
         self.shadows = shadows
         self.max_side = max_side
+        self.auto_exposure = bool(auto_exposure)
         self.last_params: Any = None  # RelightParams (physics) or LatentParams (latent mode)
         self._depth_estimator: DepthEstimator | None = None
         self._decomposer: IntrinsicDecomposer | None = None
@@ -222,7 +231,8 @@ class PhysicsRelight(nn.Module):
             self.lighting_prior = _bank_prior(directions)
 
     def extra_repr(self) -> str:
-        return f"severity={self.severity}, p={self.p}, seed={self.seed}, shadows={self.shadows}"
+        return (f"severity={self.severity}, p={self.p}, seed={self.seed}, shadows={self.shadows}, "
+                f"auto_exposure={self.auto_exposure}")
 
     @property
     def generator(self) -> torch.Generator:
@@ -332,9 +342,10 @@ class PhysicsRelight(nn.Module):
             else:
                 base = match_lighting(base, b, batch_image.device, batch_image.dtype)
             mean_basis = mean_sh_basis(scene, max_pixels=STRIP_PIXELS)
-            return RelightContext(image=batch_image, scene=scene,
-                                  base=ambient_floor(base, mean_basis), mean_basis=mean_basis,
-                                  prepared=None, shadow=shadow)
+            base = ambient_floor(base, mean_basis)
+            return RelightContext(image=batch_image, scene=scene, base=base,
+                                  mean_basis=mean_basis, prepared=None, shadow=shadow,
+                                  meter=meter_grid(scene, batch_image, base, srgb=True))
         linear = srgb_to_linear(batch_image)
         # One SH basis serves the fit, the metering and the ratio shading.
         basis = sh_basis_maps(scene.normals)
@@ -347,9 +358,10 @@ class PhysicsRelight(nn.Module):
         ratio = ratio_scene(scene, base, basis=basis)
         del basis  # before the shading buffers are built (peak memory)
         prepared = prepare_relight(linear, ratio)
+        points = prepared.points.view(b, 3, height, width)
         return RelightContext(image=batch_image, scene=scene, base=base,
-                              mean_basis=mean_basis, prepared=prepared,
-                              points=prepared.points.view(b, 3, height, width), shadow=shadow)
+                              mean_basis=mean_basis, prepared=prepared, points=points,
+                              shadow=shadow, meter=meter_grid(scene, linear, base))
 
     @staticmethod
     def _relight_strips(context: RelightContext, lighting: Lighting,
@@ -386,8 +398,13 @@ class PhysicsRelight(nn.Module):
             return image.clone()
         if context is None:
             context = self.prepare(image, scene, base)
-        lighting = relit_lighting(base_for_draw(context.base, params, context.mean_basis), params,
-                                  context.mean_basis)
+        base = base_for_draw(context.base, params, context.mean_basis)
+        lighting = relit_lighting(base, params, context.mean_basis)
+        if self.auto_exposure:
+            meter = context.meter
+            if meter is None:
+                meter = meter_grid(context.scene, context.image, context.base, srgb=True)
+            lighting = auto_expose(lighting, base, params, meter)
         visibility = None
         # Visibility multiplies only lights that are on; with none on it is skipped (exactly 1).
         if self.shadows and bool((params.lamp_on | params.sun_on).any()):

@@ -6,8 +6,10 @@ edit strength, diversity, distinction and (embedded generator) the physics resid
 
 For each held-out latent (seeds ``SEED_START..``, never drawn in training) the image ``I = G(w+)``
 is estimated (bundled depth + intrinsics) and a target lighting ``L`` is drawn from the product's
-prior at ``--severity`` (one seeded draw per latent, the same for every bank); the physics target
-``I_phys`` is the product's relight of ``I`` under ``L``. The edit of a bank is:
+prior at ``--severity`` (one seeded draw per latent, the same for every bank), keeping the
+image's exposure (stops 0: the embedded generator renders auto-exposed rooms; ``--vary-exposure``
+draws stops too); the physics target ``I_phys`` is the product's relight of ``I`` under ``L``.
+The edit of a bank is:
 
 * light-conditioned banks (Implementation 2): ``w+ + alpha Delta W+(L)``;
 * fixed-direction banks (Implementation 1, the latent baseline): the one of the ``K`` edits
@@ -110,14 +112,15 @@ def _init_reference(bank: DirectionBank, seed: int) -> DirectionBank:
 
 @torch.no_grad()
 def evaluate_bank(path: Path, G: Generator, seeds: int, severity: int, alpha: float | None,
-                  embedded: bool, log: Any = print) -> dict[str, float]:
+                  embedded: bool, log: Any = print, keep_exposure: bool = True
+                  ) -> dict[str, float]:
     """All metrics of one bank (see the module docstring)."""
     bank = DirectionBank.load(path, generator=G).eval()
     reference = _init_reference(bank, seed=1234)
     if alpha is None:
         low, high = bank.training_config.get("config", {}).get("train", {}).get("alpha", [1, 2])
         alpha = 0.5 * (float(low) + float(high))
-    config = td.Config(physics=td.PhysicsConfig(severity=severity))
+    config = td.Config(physics=td.PhysicsConfig(severity=severity, keep_exposure=keep_exposure))
     estimators = td.make_estimators(config, seed=0)  # the trainer's (impl2) targets
     relighter, decomposer = estimators.relighter, estimators.decomposer
     sums: dict[str, float] = {}
@@ -131,7 +134,7 @@ def evaluate_bank(path: Path, G: Generator, seeds: int, severity: int, alpha: fl
         image = ((G.synthesis(ws, noise_mode="const") + 1.0) * 0.5).clamp(0.0, 1.0)
         scene = estimators.scene(image, config.physics)
         relighter.generator.manual_seed(start)  # the same target draws for every bank
-        params = relighter.make_params(scene)
+        params = td.target_params(relighter, scene, config.physics)
         context = relighter.prepare(image, scene)
         target_sh = relit_lighting(context.base, params, context.mean_basis).sh
         target = relighter.transform(image, scene, params, context=context)
@@ -176,6 +179,8 @@ def evaluate_bank(path: Path, G: Generator, seeds: int, severity: int, alpha: fl
     metrics["distinction_accuracy"] = centroid_accuracy(torch.cat(effects, dim=1))
     metrics["chance_accuracy"] = 1.0 / bank.num_directions
     metrics["alpha"] = float(alpha)
+    if "val_photometric_reduction" in bank.metrics:
+        metrics["photometric_reduction"] = float(bank.metrics["val_photometric_reduction"])
     metrics["latents"] = float(count)
     return metrics
 
@@ -201,9 +206,12 @@ def markdown(results: dict[str, dict[str, float]], setup: dict[str, Any]) -> str
                ("strength_vs_init", "x init", ".1f"),
                ("direction_similarity", "direction |cos|", ".2f"),
                ("distinction_accuracy", "distinction acc.", ".2f"),
-               ("physics_residual", "physics residual", ".2f")]
+               ("physics_residual", "physics residual", ".2f"),
+               ("photometric_reduction", "photometric reduction", ".0%")]
     lines = [f"{setup['latents']} held-out latents (seeds from {SEED_START}), severity "
-             f"{setup['severity']}, generator {setup['generator']}:", "",
+             f"{setup['severity']}, exposure {setup.get('exposure', 'varied')}, generator "
+             f"{setup['generator']}; photometric reduction: the trainer's, on its fixed "
+             "validation batches (initial vs final):", "",
              "| bank | " + " | ".join(c[1] for c in columns) + " |",
              "|---|" + "---|" * len(columns)]
     for name, m in results.items():
@@ -219,6 +227,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--alpha", type=float, default=None,
                         help="edit strength (default: the middle of the bank's training range)")
     parser.add_argument("--severity", type=int, default=4)
+    parser.add_argument("--vary-exposure", action="store_true",
+                        help="targets change the exposure too (stops drawn at --severity)")
     parser.add_argument("--generator", default=None, help="default: the embedded generator")
     parser.add_argument("--out", default="runs/eval_directions")
     parser.add_argument("--threads", type=int, default=1)
@@ -236,8 +246,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     for bank_path in args.banks:
         path = Path(bank_path)
         name = path.parent.name if path.stem == "directions" else path.stem
-        results[name] = evaluate_bank(path, G, args.seeds, args.severity, args.alpha, embedded)
+        results[name] = evaluate_bank(path, G, args.seeds, args.severity, args.alpha, embedded,
+                                      keep_exposure=not args.vary_exposure)
     setup = {"latents": args.seeds, "severity": args.severity,
+             "exposure": "varied" if args.vary_exposure else "kept",
              "generator": args.generator or "embedded", "seconds": round(time.time() - started)}
     report = {"setup": setup, "results": results}
     (out / "eval.json").write_text(json.dumps(report, indent=2) + "\n")

@@ -16,7 +16,15 @@ then two differentiable edits are generated:
   ``w+ + alpha Delta W+(L)`` with the bank's light-conditioned weights.
 * **direction branch** (all methods): one direction ``k`` per sample, ``w+ + alpha D_k``. In
   Implementation 1 each direction owns a fixed directional light ``L_k`` and its target is the
-  Lambert/Phong render with Sobel normals and Retinex albedo (the seed, Sec. 4.3).
+  Lambert/Phong render with Sobel normals and Retinex albedo (the seed, Sec. 4.3); with
+  ``method.direction_targets`` (Implementation 2) direction ``k`` owns a fixed relative lighting
+  change and its target is the product's relight by it.
+
+Strength: ``alpha`` is drawn from ``train.alpha`` and an edit of strength ``alpha`` is paired with
+``alpha / alpha_ref`` of its lighting change (``alpha_ref`` the middle of ``train.alpha``;
+:func:`physlit_aug.lighting.scale_change`): rotation, stops, mireds and lamp/sun intensity in
+proportion, so ``w+ + alpha_ref Delta W+(L)`` aims at ``L`` itself and weaker or stronger edits at
+proportionally smaller or larger changes, never at one target for every strength.
 
 Losses (``training/losses.py``; a term with weight 0 is not computed): albedo consistency,
 geometric, photometric, perceptual (VGG with ``loss.vgg_weights``, otherwise MS-SSIM + gradient;
@@ -67,7 +75,7 @@ from physlit_aug.estimators.base import get_decomposer
 from physlit_aug.latent.directions import DirectionBank, generator_identity
 from physlit_aug.latent.loaders import load_generator, save_generator
 from physlit_aug.latent.stylegan2 import Generator
-from physlit_aug.lighting import RelightParams, relit_lighting
+from physlit_aug.lighting import RelightParams, relit_lighting, scale_change
 from physlit_aug.physics.color import linear_to_srgb, srgb_to_linear
 from physlit_aug.physics.geometry import sobel_normals
 from physlit_aug.physics.scene import SceneEstimate
@@ -87,6 +95,8 @@ DIFFERENCE_GAIN = 4.0
 """Amplification of difference maps in the sample grids."""
 PRIOR_SAMPLES = 1024
 """Latents whose light-encoder outputs define the saved lighting prior."""
+VALIDATION_SEED = 4_000_000
+"""Generator seed of the fixed validation latents (disjoint from training draws)."""
 CURVE_TERMS = ("total", "photometric", "distinction", "albedo", "perceptual")
 
 
@@ -126,6 +136,7 @@ class PhysicsConfig:
     phong_ks: float = 0.15
     phong_exponent: float = 16.0
     elevation_deg: tuple[float, float] = (15.0, 60.0)
+    keep_exposure: bool = False       # targets without exposure change (stops 0)
 
 
 @dataclass(frozen=True)
@@ -141,6 +152,8 @@ class TrainConfig:
     checkpoint_every: int = 50
     log_every: int = 10
     sample_every: int = 250
+    validation_batches: int = 4       # fixed held-out batches scored at the start, every
+                                      # sample_every iterations and at the end (0: none)
 
 
 @dataclass(frozen=True)
@@ -203,6 +216,7 @@ def validate_config(config: Config) -> None:
     require(0 <= t.alpha[0] <= t.alpha[1] and t.alpha[1] > 0, "train.alpha must be [low, high]")
     require(min(t.checkpoint_every, t.log_every, t.sample_every) >= 1,
             "train.checkpoint_every, log_every and sample_every must be >= 1")
+    require(t.validation_batches >= 0, "train.validation_batches must be >= 0")
     require(t.time_budget_minutes >= 0, "train.time_budget_minutes must be >= 0")
     weights = {term: getattr(lo, term) for term in TERMS}
     require(all(w >= 0 for w in weights.values()), "loss weights must be >= 0")
@@ -363,7 +377,8 @@ def fixed_lights(config: Config) -> Tensor:
 @functools.lru_cache(maxsize=4)
 def direction_params(config: Config) -> RelightParams:
     """``method.direction_targets``: one fixed lighting change per direction (batch ``K``), relative
-    to each image's own lighting: environment rotation, exposure and colour temperature at the
+    to each image's own lighting: environment rotation, exposure (none with
+    ``physics.keep_exposure``) and colour temperature at the
     bounds of ``physics.severity`` (no lamp or sun: those depend on the scene), a function of
     ``seed`` only. Direction ``k``'s target is the product's relight of the image by change
     ``k``."""
@@ -375,11 +390,25 @@ def direction_params(config: Config) -> RelightParams:
     params = identity_params(k)
     azimuth = (torch.arange(k) + 0.5) * (2.0 * level.rotation_deg / k) - level.rotation_deg
     sign = torch.where(torch.rand(k, generator=gen) < 0.5, -1.0, 1.0)
+    elevation = sign * level.elevation_deg * (0.5 + 0.5 * torch.rand(k, generator=gen))
+    stops = level.stops * (2.0 * torch.rand(k, generator=gen) - 1.0)
+    if config.physics.keep_exposure:
+        stops = torch.zeros_like(stops)
     return dataclasses.replace(
-        params, azimuth_deg=azimuth.float(),
-        elevation_deg=sign * level.elevation_deg * (0.5 + 0.5 * torch.rand(k, generator=gen)),
-        stops=level.stops * (2.0 * torch.rand(k, generator=gen) - 1.0),
+        params, azimuth_deg=azimuth.float(), elevation_deg=elevation, stops=stops,
         mired_shift=level.mireds * (2.0 * torch.rand(k, generator=gen) - 1.0))
+
+
+def target_params(relighter: PhysicsRelight, scene: SceneEstimate,
+                  physics: PhysicsConfig) -> RelightParams:
+    """A draw from the product's lighting prior for the physics targets. With
+    ``physics.keep_exposure`` the draw keeps the image's exposure (stops 0): the embedded
+    generator renders auto-exposed rooms, so an exposure change lies outside what any edit of it
+    can make and would only set a floor under the photometric loss."""
+    params = relighter.make_params(scene)
+    if physics.keep_exposure:
+        params = dataclasses.replace(params, stops=torch.zeros_like(params.stops))
+    return params
 
 
 def lambert_phong(scene: SceneEstimate, light: Tensor, physics: PhysicsConfig
@@ -416,10 +445,14 @@ def draw_batch(model: DirectionModel, estimators: Estimators, config: Config,
     if m.light_conditioned or m.light_encoder or m.direction_targets:
         context = relighter.prepare(image, scene)
         batch["own_sh"] = context.base.sh
+    # An edit of strength alpha makes alpha / alpha_ref of its lighting change (alpha_ref: the
+    # middle of train.alpha), so the targets are consistent across the drawn strengths.
+    strength = (alpha / (0.5 * (t.alpha[0] + t.alpha[1]))).to(device)
     if m.light_conditioned:
-        params = relighter.make_params(scene)
+        params = target_params(relighter, scene, config.physics)
         lighting = relit_lighting(context.base, params, context.mean_basis)
-        target = relighter.transform(image, scene, params, context=context)
+        target = relighter.transform(image, scene, scale_change(params, strength),
+                                     context=context)
         batch["target_sh"] = lighting.sh
         batch["target"] = target
         batch["target_shading"] = srgb_to_linear(target) / scene.albedo.clamp_min(ALBEDO_FLOOR)
@@ -427,7 +460,8 @@ def draw_batch(model: DirectionModel, estimators: Estimators, config: Config,
         fixed = direction_params(config)
         chosen = RelightParams(**{name: getattr(fixed, name)[k.cpu()] for name in
                                   fixed.__dataclass_fields__ if getattr(fixed, name) is not None})
-        target_k = relighter.transform(image, scene, chosen.to(device), context=context)
+        target_k = relighter.transform(image, scene, scale_change(chosen.to(device), strength),
+                                       context=context)
         batch["k_target"] = target_k
         batch["k_target_shading"] = srgb_to_linear(target_k) / scene.albedo.clamp_min(
             ALBEDO_FLOOR)
@@ -510,6 +544,34 @@ def edit_losses(model: DirectionModel, batch: dict[str, Any], weights: dict[str,
         total = total + weights[name] * value
     out["total"] = total
     return out
+
+
+@torch.no_grad()
+def validation_batches(model: DirectionModel, estimators: Estimators, config: Config,
+                       lights: Tensor | None, device: torch.device) -> list[dict[str, Any]]:
+    """``train.validation_batches`` fixed batches of held-out latents with their targets: their
+    own seed, and the relighter's random stream is left as it was (training draws unchanged)."""
+    gen = torch.Generator().manual_seed(VALIDATION_SEED + config.seed)
+    stream = estimators.relighter.generator
+    state = stream.get_state()
+    stream.manual_seed(VALIDATION_SEED + config.seed + 1)
+    batches = [draw_batch(model, estimators, config, gen, lights, device)
+               for _ in range(config.train.validation_batches)]
+    stream.set_state(state)
+    for batch in batches:
+        batch["scale_invariant"] = config.loss.photometric_scale_invariant
+    return batches
+
+
+@torch.no_grad()
+def validate(model: DirectionModel, batches: list[dict[str, Any]], weights: dict[str, float],
+             perceptual: losses.Perceptual | None) -> dict[str, float]:
+    """Mean of every loss term over the fixed validation batches (noise-free progress)."""
+    sums: dict[str, float] = {}
+    for batch in batches:
+        for name, value in model(batch, weights, perceptual).items():
+            sums[name] = sums.get(name, 0.0) + float(value)
+    return {name: value / len(batches) for name, value in sums.items()}
 
 
 def loss_weights(config: Config) -> dict[str, float]:
@@ -694,6 +756,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     gen = torch.Generator().manual_seed(config.seed * 1009 + rank)
     step, train_seconds = 0, 0.0
     history: list[dict[str, float]] = []
+    validation: dict[str, dict[str, float]] = {}  # "first" (before training) and "last" scores
     checkpoint_path = out / "checkpoint.pt"
     if args.resume and checkpoint_path.exists():
         state = torch.load(checkpoint_path, map_location="cpu", weights_only=True)
@@ -702,6 +765,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         step, train_seconds = int(state["step"]), float(state["train_seconds"])
         gen.set_state(state["rng"][rank] if rank < len(state["rng"]) else state["rng"][0])
         history = [dict(zip(state["history_keys"], row, strict=True)) for row in state["history"]]
+        validation = state.get("validation", {})
         log(f"resumed from {checkpoint_path} at iteration {step}")
     runner: nn.Module = model
     if world > 1:
@@ -718,6 +782,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     scalars = ScalarLog(out, log) if main_process else None
     if scalars is not None:  # drop rows a killed run wrote after its last checkpoint (or all)
         scalars.truncate("train", step)
+        scalars.truncate("validation", step)
 
     def checkpoint() -> None:
         rngs = [gen.get_state()]
@@ -730,12 +795,31 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         keys = sorted({k for row in history for k in row})
         state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                  "step": step, "train_seconds": train_seconds, "rng": rngs,
-                 "history_keys": keys,
+                 "history_keys": keys, "validation": validation,
                  "history": [[row.get(k, float("nan")) for k in keys] for row in history]}
         tmp = checkpoint_path.with_suffix(".tmp")
         torch.save(state, tmp)
         os.replace(tmp, checkpoint_path)
 
+    held_out = validation_batches(model, estimators, config, lights, device) if (
+        main_process and config.train.validation_batches) else []
+
+    def score(label: str) -> None:
+        if not held_out:
+            return
+        model.eval()
+        values = validate(model, held_out, weights, perceptual)
+        model.train()
+        if label == "first":
+            validation["first"] = values
+        validation["last"] = values
+        if scalars is not None:
+            scalars.write("validation", step, values)
+        log(f"validation at iteration {step}: " + ", ".join(
+            f"{k} {v:.4f}" for k, v in values.items()))
+
+    if step == 0:
+        score("first")
     budget = config.train.time_budget_minutes * 60.0
     model.train()
     while step < config.train.iterations:
@@ -763,8 +847,18 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             checkpoint()
         if main_process and step % config.train.sample_every == 0:
             sample_grids(model, config, out, device)
+            score("during")
+    if step % config.train.sample_every:
+        score("last")
     checkpoint()
     metrics = summarize(history, config.method.num_directions)
+    for name, value in validation.get("first", {}).items():
+        metrics[f"val_{name}_first"] = value
+    for name, value in validation.get("last", {}).items():
+        metrics[f"val_{name}_last"] = value
+    if metrics.get("val_photometric_first", 0.0) > 0:
+        metrics["val_photometric_reduction"] = (
+            1.0 - metrics["val_photometric_last"] / metrics["val_photometric_first"])
     metrics["iterations"] = float(step)
     metrics["train_seconds"] = round(train_seconds, 1)
     if main_process:

@@ -1,12 +1,15 @@
 """Lighting priors: sample a new, physically plausible lighting relative to an image's own."""
 
 from physlit_aug.lighting.priors import (
+    MeterGrid,
     RelightParams,
     ShadowGeometry,
     ambient_floor,
+    auto_expose,
     base_for_draw,
     identity_params,
     mean_sh_basis,
+    meter_grid,
     metered_environment,
     ratio_scene,
     reference_irradiance,
@@ -14,19 +17,23 @@ from physlit_aug.lighting.priors import (
     relit_lighting,
     rotation_matrix,
     sample_relight_params,
+    scale_change,
     shadow_geometry,
 )
 from physlit_aug.lighting.severity import SEVERITY_LEVELS, SeverityLevel, severity_level
 
 __all__ = [
     "SEVERITY_LEVELS",
+    "MeterGrid",
     "RelightParams",
     "SeverityLevel",
     "ShadowGeometry",
     "ambient_floor",
+    "auto_expose",
     "base_for_draw",
     "identity_params",
     "mean_sh_basis",
+    "meter_grid",
     "metered_environment",
     "ratio_scene",
     "reference_irradiance",
@@ -34,6 +41,7 @@ __all__ = [
     "relit_lighting",
     "rotation_matrix",
     "sample_relight_params",
+    "scale_change",
     "severity_level",
     "shadow_geometry",
 ]

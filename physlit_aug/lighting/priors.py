@@ -21,7 +21,8 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from physlit_aug.lighting.severity import severity_level
-from physlit_aug.physics.color import kelvin_to_rgb, luminance, mired_to_kelvin
+from physlit_aug.physics.cached import prepare_relight
+from physlit_aug.physics.color import kelvin_to_rgb, luminance, mired_to_kelvin, srgb_to_linear
 from physlit_aug.physics.geometry import depth_to_points
 from physlit_aug.physics.lights import DirectionalLights, Lighting, PointLights
 from physlit_aug.physics.scene import SceneEstimate
@@ -40,6 +41,12 @@ SUN_ELEVATION_DEG = (20.0, 65.0)
 LAMP_DEPTH_FRACTION = (0.35, 0.8)
 # ...raised by this fraction of that point's depth (camera up is -y).
 LAMP_LIFT = 0.15
+# A lamp keeps at least this fraction of the scene's median distance from every visible surface
+# (else it is pulled toward the camera): its irradiance never exceeds ~1/0.3^2 = 11x its share.
+LAMP_CLEARANCE = 0.3
+LAMP_PULL = (1.0, 0.85, 0.7, 0.55, 0.4, 0.25)
+# Auto-exposure meters the discrete lights on a grid whose longer side is at most this.
+METER_MAX_SIDE = 64
 SHADOW_STEPS = 16
 SHADOW_MAX_SIDE = 128
 # After a rotation the view keeps at least this fraction of its mean brightness (ambient fill).
@@ -126,6 +133,38 @@ def identity_params(batch: int, device: torch.device | str | None = None,
                          mired_shift=zeros(), ambient_stops=zeros(), lamp_on=off,
                          lamp_position=zeros(3), lamp_intensity=zeros(3), sun_on=off.clone(),
                          sun_direction=up, sun_irradiance=zeros(3), shadow_strength=zeros())
+
+
+def scale_change(params: RelightParams, strength: Tensor | float) -> RelightParams:
+    """The same lighting change at ``strength`` times its size (a float or per sample ``(B,)``).
+
+    Rotation angles, stops, mireds and ambient stops scale linearly and the lamp's and sun's
+    intensities in proportion, so ``strength`` 0 changes nothing and 1 gives ``params`` back; the
+    lamp's position, the sun's direction, the colours and the shadow strength are kept. Used to
+    pair a latent edit of strength ``alpha`` with the physics change it should make. A draw that
+    carries an absolute ``environment`` has no size to scale and is refused.
+
+    Example:
+        >>> half = scale_change(identity_params(2), 0.5)
+        >>> half.stops.tolist(), half.applied.tolist()
+        ([0.0, 0.0], [True, True])
+    """
+    if params.environment is not None:
+        raise ValueError("scale_change: params carry an absolute environment, which has no "
+                         "size to scale")
+    s = torch.as_tensor(strength, dtype=params.stops.dtype, device=params.stops.device)
+    if s.dim() == 0:
+        s = s.expand(params.batch_size)
+    if s.shape != (params.batch_size,):
+        raise ValueError(f"scale_change: strength must be a float or have shape "
+                         f"({params.batch_size},), got {tuple(s.shape)}")
+    if not bool(torch.isfinite(s).all()):
+        raise ValueError("scale_change: strength has NaN or Inf values")
+    return replace(params, azimuth_deg=params.azimuth_deg * s,
+                   elevation_deg=params.elevation_deg * s, stops=params.stops * s,
+                   mired_shift=params.mired_shift * s, ambient_stops=params.ambient_stops * s,
+                   lamp_intensity=params.lamp_intensity * s[:, None],
+                   sun_irradiance=params.sun_irradiance * s[:, None])
 
 
 def _signed(generator: torch.Generator, batch: int, bound: float) -> Tensor:
@@ -228,9 +267,9 @@ def sample_relight_params(scene: SceneEstimate, severity: int, generator: torch.
     lamp_position = anchor * lamp_fraction.to(device, dtype)[:, None]
     lamp_position[:, 1] -= LAMP_LIFT * anchor[:, 2]
     lamp_position[:, 2] = lamp_position[:, 2].clamp_min(0.1 * anchor[:, 2])
-    # The median distance over a regular subsample of pixels (every 4th row and column).
-    sparse = points[:, :, ::4, ::4]
-    distance = length(sparse - lamp_position[:, :, None, None], keepdim=False).flatten(1)
+    # Distances over a regular subsample of pixels (every 4th row and column).
+    sparse = points[:, :, ::4, ::4].flatten(2)  # (B,3,P)
+    lamp_position, distance = _clear_lamp(lamp_position, sparse)
     median_distance2 = distance.median(dim=1).values ** 2
     # One black-body evaluation for both lights' colours (each integrates Planck's law).
     colours = white_balanced_rgb(torch.cat([lamp_kelvin, sun_kelvin]).to(dtype)).to(device)
@@ -250,6 +289,22 @@ def sample_relight_params(scene: SceneEstimate, severity: int, generator: torch.
         sun_on=sun_on.to(device), sun_direction=sun_direction, sun_irradiance=sun_irradiance,
         shadow_strength=torch.full((batch,), level.shadow_strength, device=device, dtype=dtype),
     )
+
+
+def _clear_lamp(position: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
+    """Pull each lamp ``(B,3)`` toward the camera (along its ray from the origin, by the first
+    factor of :data:`LAMP_PULL` that works) until no surface point ``(B,3,P)`` is closer than
+    :data:`LAMP_CLEARANCE` of the median distance; returns the positions and their distances
+    ``(B,P)`` to the points. A lamp almost touching a wall would otherwise burn a white blob
+    into it (inverse-square falloff), which no room lamp does."""
+    pull = torch.tensor(LAMP_PULL, dtype=position.dtype, device=position.device)
+    candidates = position[:, None, :] * pull[None, :, None]  # (B,C,3)
+    distance = length(points[:, None] - candidates[..., None], dim=2, keepdim=False)  # (B,C,P)
+    clear = distance.amin(dim=2) >= LAMP_CLEARANCE * distance.median(dim=2).values  # (B,C)
+    clear[:, -1] = True  # the nearest candidate to the camera when none is clear
+    choice = clear.to(torch.int64).argmax(dim=1)  # the first clear candidate
+    index = torch.arange(position.shape[0], device=position.device)
+    return candidates[index, choice], distance[index, choice]
 
 
 def rotation_matrix(azimuth_deg: Tensor, elevation_deg: Tensor) -> Tensor:
@@ -419,6 +474,68 @@ def relit_lighting(base: Lighting, params: RelightParams,
         directional_lights=DirectionalLights(direction=params.sun_direction[:, None],
                                              irradiance=sun[:, None]),
     )
+
+
+@dataclass(frozen=True)
+class MeterGrid:
+    """A regular subsample of a scene's pixels, where auto-exposure meters the view:
+    ``normals``, camera-frame ``points`` and ``albedo``, all ``(B,3,h,w)``."""
+
+    normals: Tensor
+    points: Tensor
+    albedo: Tensor
+
+
+def meter_grid(scene: SceneEstimate, image: Tensor, base: Lighting, srgb: bool = False,
+               max_side: int = METER_MAX_SIDE) -> MeterGrid:
+    """Every ``s``-th pixel of ``scene`` in both directions, ``s`` the smallest stride that keeps
+    the longer side at most ``max_side``, with the reflectance the relit image is formed with
+    there: the ratio form's effective albedo of ``image`` (linear RGB, or sRGB with ``srgb``;
+    converted after subsampling) under ``base`` (the floored
+    fitted lighting, :func:`ratio_scene` and :func:`~physlit_aug.physics.cached.prepare_relight`),
+    so that the meter sees what the output will show. Per pixel, hence the same for a whole
+    image and for its strips."""
+    stride = max(1, math.ceil(max(scene.size) / max_side))
+    grid = copy.copy(scene)
+    for item in fields(scene):
+        value = getattr(scene, item.name)
+        if value is not None and item.name != "K":
+            object.__setattr__(grid, item.name, value[:, :, ::stride, ::stride])
+    K = scene.K.clone()  # pixel (s u, s v) of the full image is pixel (u, v) of the grid
+    K[:, :2, :] = K[:, :2, :] / stride
+    object.__setattr__(grid, "K", K)
+    image = image[:, :, ::stride, ::stride]
+    image = srgb_to_linear(image) if srgb else image
+    prepared = prepare_relight(image, ratio_scene(grid, base))
+    return MeterGrid(normals=grid.normals, points=depth_to_points(grid.depth, K),
+                     albedo=prepared.effective_albedo.view_as(grid.normals))
+
+
+def auto_expose(lighting: Lighting, base: Lighting, params: RelightParams,
+                grid: MeterGrid) -> Lighting:
+    """Scale the whole new ``lighting`` (environment, lamp and sun) so that the view's mean
+    luminance is ``2^stops`` times what it is under ``base``, the lighting it was drawn from.
+
+    A camera with auto-exposure meters the total light: a lamp or sun added to a room makes it
+    brighter only as far as ``stops`` says, and the rest of the room darkens relative to it, as
+    in a photograph. Both means are of the diffuse radiance (albedo times shading clamped at 0,
+    unshadowed) on ``grid``, a regular subsample of the view (:func:`meter_grid`).
+    """
+    dtype = lighting.sh.dtype
+    normals, points, albedo = (grid.normals.to(dtype), grid.points.to(dtype),
+                               grid.albedo.to(dtype))
+
+    def mean_luminance(light: Lighting) -> Tensor:
+        radiance = albedo * diffuse_shading(normals, light, points)
+        return luminance(radiance, dim=1).mean(dim=(1, 2, 3))
+
+    target = mean_luminance(base) * torch.exp2(params.stops.to(dtype))
+    gain = (target / mean_luminance(lighting).clamp_min(1e-8))[:, None, None]
+    point, sun = lighting.point_lights, lighting.directional_lights
+    return Lighting(
+        sh=lighting.sh * gain,
+        point_lights=None if point is None else replace(point, intensity=point.intensity * gain),
+        directional_lights=None if sun is None else replace(sun, irradiance=sun.irradiance * gain))
 
 
 def _with_shading(scene: SceneEstimate, shading: Tensor) -> SceneEstimate:

@@ -16,7 +16,8 @@ severity  rotate    elevation  stops   mireds  ambient  lamp p  sun p   shadow
 
 * rotate / elevation: rotation of the environment (and of the dominant light with it) about the
   camera's vertical axis, then about its horizontal axis;
-* stops: exposure change of all light, ``x 2^stops``;
+* stops: exposure change, ``x 2^stops`` of the mean shading (the camera auto-exposes after the
+  lamp and sun are added, :func:`physlit_aug.lighting.auto_expose`);
 * mireds: shift of the colour temperature of the light away from 6504 K (D65), applied as the
   ratio of black-body white points (Planck's law; 1e6 / K);
 * ambient: extra change in stops of the uniform (band-0) part of the environment;

@@ -8,17 +8,27 @@ import torch
 
 import physlit_aug as pa
 from physlit_aug.lighting import (
+    ambient_floor,
+    auto_expose,
     identity_params,
+    mean_sh_basis,
+    meter_grid,
     ratio_scene,
     relight_visibility,
     relit_lighting,
     rotation_matrix,
     sample_relight_params,
+    scale_change,
     severity_level,
 )
+from physlit_aug.lighting.priors import LAMP_CLEARANCE
 from physlit_aug.physics.cached import prepare_relight, relight_prepared
-from physlit_aug.physics.color import srgb_to_linear
+from physlit_aug.physics.color import luminance, srgb_to_linear
+from physlit_aug.physics.geometry import depth_to_points
 from physlit_aug.physics.sh import sh_irradiance, sh_project_directional
+from physlit_aug.physics.shading import diffuse_shading
+from physlit_aug.scenes.dataset import SyntheticRooms
+from physlit_aug.transforms import PhysicsRelight
 
 from ..physics.test_shading import _lighting, _observed, _sphere_scene
 
@@ -218,3 +228,86 @@ def test_white_balanced_colours_equal_kelvin_to_rgb() -> None:
     torch.testing.assert_close(white_balanced_rgb(kelvin),
                                kelvin_to_rgb(kelvin, white_balance_k=NEUTRAL_KELVIN),
                                atol=1e-12, rtol=0)
+
+
+def test_scale_change_spans_identity_to_the_full_change() -> None:
+    scene, image, base = _scene_and_image(batch=4)
+    prepared = prepare_relight(srgb_to_linear(image), ratio_scene(scene, base))
+    params = sample_relight_params(scene, 5, torch.Generator().manual_seed(3))
+    params = replace(params, lamp_on=torch.ones(4, dtype=torch.bool))
+
+    def relit(p: object) -> torch.Tensor:
+        return relight_prepared(prepared, relit_lighting(base, p), relight_visibility(scene, p))
+
+    # 0: nothing changes; 1: the draw itself; per-sample strengths pick per sample.
+    torch.testing.assert_close(relit(scale_change(params, 0.0)), srgb_to_linear(image),
+                               atol=1e-5, rtol=0)
+    assert scale_change(params, 1.0).as_dict() == params.as_dict()
+    mixed = relit(scale_change(params, torch.tensor([0.0, 1.0, 0.0, 1.0])))
+    torch.testing.assert_close(mixed[1::2], relit(params)[1::2])
+    half = scale_change(params, 0.5)
+    torch.testing.assert_close(half.stops, 0.5 * params.stops)
+    torch.testing.assert_close(half.lamp_intensity, 0.5 * params.lamp_intensity)
+    torch.testing.assert_close(half.lamp_position, params.lamp_position)
+    # The change grows with the strength.
+    sizes = [float((relit(scale_change(params, s)) - srgb_to_linear(image)).abs().mean())
+             for s in (0.25, 0.5, 1.0)]
+    assert sizes[0] < sizes[1] < sizes[2]
+
+
+def test_scale_change_refuses_what_it_cannot_scale() -> None:
+    params = identity_params(2)
+    with pytest.raises(ValueError, match=r"strength must be a float or have shape \(2,\)"):
+        scale_change(params, torch.ones(3))
+    with pytest.raises(ValueError, match="NaN or Inf"):
+        scale_change(params, float("nan"))
+    with pytest.raises(ValueError, match="absolute environment"):
+        scale_change(replace(params, environment=torch.zeros(2, 9, 3)), 0.5)
+
+
+def _rooms(n: int = 12, size: int = 48) -> tuple[pa.SceneEstimate, torch.Tensor]:
+    items = [SyntheticRooms(n, size=size, seed_offset=4321)[i] for i in range(n)]
+    scene = pa.SceneEstimate(**{k: torch.stack([it[k] for it in items])
+                                for k in ("depth", "normals", "albedo", "shading", "K")})
+    return scene, torch.stack([it["image"] for it in items])
+
+
+def test_auto_exposure_keeps_the_mean_luminance_at_the_exposure_change() -> None:
+    scene, image = _rooms(size=96)  # metered on every second pixel
+    params = sample_relight_params(scene, 5, torch.Generator().manual_seed(0))
+    params = replace(params, lamp_on=torch.arange(12) % 2 == 0, sun_on=torch.arange(12) % 3 == 0)
+    base = ambient_floor(pa.fit_lighting(image, scene), mean_sh_basis(scene))
+    mean_basis = mean_sh_basis(scene)
+    lighting = auto_expose(relit_lighting(base, params, mean_basis), base, params,
+                           meter_grid(scene, image, base, srgb=True))
+    # The full-resolution diffuse renders of both lightings (unshadowed) with the reflectance
+    # the relit image is formed with; the meter's grid is coarser.
+    albedo = prepare_relight(srgb_to_linear(image), ratio_scene(scene, base)).effective_albedo
+    albedo = albedo.view_as(scene.normals)
+    points = depth_to_points(scene.depth, scene.K)
+    before = luminance(albedo * diffuse_shading(scene.normals, base, points), dim=1)
+    after = luminance(albedo * diffuse_shading(scene.normals, lighting, points), dim=1)
+    ratio = after.mean((1, 2, 3)) / before.mean((1, 2, 3))
+    torch.testing.assert_close(ratio, torch.exp2(params.stops), rtol=0.03, atol=0)
+
+
+def test_added_lamps_and_suns_do_not_brighten_the_image_beyond_the_stops() -> None:
+    # Measured on ground-truth rooms: without auto-exposure a severity-5 lamp or sun made the
+    # image +0.6 stops brighter on average than its exposure change said.
+    scene, image = _rooms()
+    t = PhysicsRelight(severity=5, seed=1)
+    t(image, scene=scene)
+    params = replace(t.last_params, stops=torch.zeros(12), lamp_on=torch.ones(12, dtype=torch.bool))
+    out = t(image, scene=scene, params=params)
+    ratio = torch.log2(luminance(srgb_to_linear(out), dim=1).mean((1, 2, 3))
+                       / luminance(srgb_to_linear(image), dim=1).mean((1, 2, 3)))
+    assert abs(float(ratio.mean())) < 0.2, ratio
+
+
+def test_lamps_keep_their_distance_from_every_surface() -> None:
+    scene, _ = _rooms(n=16)
+    params = sample_relight_params(scene, 5, torch.Generator().manual_seed(2))
+    points = depth_to_points(scene.depth, scene.K).flatten(2)
+    distance = (points - params.lamp_position[:, :, None]).norm(dim=1)
+    nearest, median = distance.amin(dim=1), distance.median(dim=1).values
+    assert bool((nearest >= 0.9 * LAMP_CLEARANCE * median).all()), nearest / median

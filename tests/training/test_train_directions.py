@@ -18,6 +18,7 @@ import yaml
 from physlit_aug.latent.directions import DirectionBank
 from physlit_aug.latent.loaders import load_generator, save_generator
 from physlit_aug.latent.stylegan2 import Generator
+from physlit_aug.physics.color import srgb_to_linear
 from training import losses
 from training import train_directions as td
 from training.config import ConfigError
@@ -46,7 +47,7 @@ def _tiny(name: str, tmp_path: Path, generator: Path, **train: object) -> Path:
     raw["method"]["num_directions"] = 3
     raw["train"].update({"iterations": 2, "batch_size": 3, "checkpoint_every": 1,
                          "log_every": 1, "sample_every": 100, "time_budget_minutes": 0.0,
-                         **train})
+                         "validation_batches": 1, **train})
     if "retinex_iterations" in raw.get("estimators", {}):
         raw["estimators"]["retinex_iterations"] = 3
     raw["output"] = {"out": str(tmp_path / name)}
@@ -149,6 +150,43 @@ def _model_and_batch(name: str, tmp_path: Path, generator_path: Path, alpha: flo
     return model, batch, config, estimators
 
 
+def test_targets_scale_with_the_edit_strength(tmp_path: Path, generator_path: Path) -> None:
+    # The same latents under alpha = alpha_ref (strength 1) and under alpha drawn in [0, 2]
+    # (alpha_ref 1): weaker edits aim at smaller lighting changes, stronger at larger ones.
+    (tmp_path / "a").mkdir()
+    _, full, _, _ = _model_and_batch("impl2", tmp_path / "a", generator_path, alpha=1.0)
+    config = td.load_config(_tiny("impl2", tmp_path, generator_path, alpha=[0.0, 2.0]))
+    model = td.DirectionModel(load_generator(config.generator), config)
+    drawn = td.draw_batch(model, td.make_estimators(config, seed=0), config, _gen(5), None,
+                          torch.device("cpu"))
+    torch.testing.assert_close(drawn["image"], full["image"])
+    for key in ("k_target", "target"):
+        size = (drawn[key] - drawn["image"]).abs().mean((1, 2, 3))
+        reference = (full[key] - full["image"]).abs().mean((1, 2, 3))
+        alpha = drawn["alpha"]
+        assert bool((alpha < 1.0).any()) and bool((alpha > 1.0).any()), alpha  # both cases
+        assert bool(((size < reference) == (alpha < 1.0)).all()), (key, alpha, size, reference)
+
+
+def test_kept_exposure_targets_keep_the_image_brightness(tmp_path: Path,
+                                                        generator_path: Path) -> None:
+    def brightness_change(keep: bool) -> torch.Tensor:
+        folder = tmp_path / str(keep)
+        folder.mkdir()
+        config = td.load_config(_tiny("impl2", folder, generator_path, batch_size=6))
+        config = dataclasses.replace(config, physics=dataclasses.replace(config.physics,
+                                                                         keep_exposure=keep))
+        model = td.DirectionModel(load_generator(config.generator), config)
+        batch = td.draw_batch(model, td.make_estimators(config, seed=0), config, _gen(5), None,
+                              torch.device("cpu"))
+        mean = [srgb_to_linear(batch[key]).mean((1, 2, 3)) for key in ("image", "k_target")]
+        return torch.log2(mean[1] / mean[0]).abs()
+
+    kept, varied = brightness_change(True), brightness_change(False)
+    assert float(kept.max()) < 0.3, kept
+    assert float(varied.mean()) > 2 * float(kept.mean()), (kept, varied)
+
+
 def _estimator_parameters(estimators: td.Estimators) -> list[torch.nn.Parameter]:
     found: list[torch.nn.Parameter] = []
     for obj in (estimators.decomposer, estimators.relighter.depth_estimator):
@@ -211,9 +249,16 @@ def test_tiny_run_writes_outputs_and_resumes(tmp_path: Path, generator_path: Pat
                  "samples_grid.png", "directions.safetensors", "directions.json", "log.txt"):
         assert (out / name).is_file(), name
     assert [r["step"] for r in _rows(out / "train.csv")] == ["1", "2"]
+    first = _rows(out / "validation.csv")
+    assert [r["step"] for r in first] == ["0", "2"]  # before training and at the end
     metrics = td.main(["--config", str(config_path), "--iterations", "3", "--resume"])
     assert metrics["iterations"] == 3.0
     assert [r["step"] for r in _rows(out / "train.csv")] == ["1", "2", "3"]
+    assert [r["step"] for r in _rows(out / "validation.csv")] == ["0", "2", "3"]
+    # The fixed validation batches score the same initial bank the same way after a resume.
+    assert metrics["val_photometric_first"] == pytest.approx(float(first[0]["photometric"]))
+    assert metrics["val_photometric_reduction"] == pytest.approx(
+        1.0 - metrics["val_photometric_last"] / metrics["val_photometric_first"])
     assert "resumed from" in (out / "log.txt").read_text()
     G = load_generator(generator_path)
     bank = DirectionBank.load(out / "directions.safetensors", generator=G)

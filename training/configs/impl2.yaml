@@ -28,6 +28,7 @@ physics:
   shadows: true
   roughness: 0.4
   f0: 0.04
+  keep_exposure: true        # the embedded generator renders auto-exposed rooms: no stops
 train:
   iterations: 500
   batch_size: 8
@@ -40,6 +41,7 @@ train:
   checkpoint_every: 50
   log_every: 10
   sample_every: 250
+  validation_batches: 4      # fixed held-out batches: val_* metrics (photometric reduction)
 loss:
   albedo: 1.0
   geometric: 0.1
