@@ -43,11 +43,14 @@ from torch import Tensor
 import physlit_aug as pa
 from physlit_aug.lighting import (
     SEVERITY_LEVELS,
+    MeterGrid,
     RelightParams,
+    auto_expose,
     relit_lighting,
     sample_relight_params,
 )
 from physlit_aug.physics.color import luminance, srgb_to_linear
+from physlit_aug.physics.geometry import depth_to_points
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.scenes import lighting_preset, render_room, sample_rooms, scale_lighting
 
@@ -241,8 +244,9 @@ def rooms_figure(path: Path) -> None:
     """Rooms at severities 1..5: ours from the estimated scene (what users get), ours from the
     true scene, and the exact render of the room under its true lighting changed by the same
     parameters (same draw as the true-scene row): rotation, exposure, colour temperature and
-    ambient applied to the renderer's own environment, the same lamp and sun added, with the
-    renderer's ray-traced shadows (a sun only enters through the window)."""
+    ambient applied to the renderer's own environment, the same lamp and sun added, the same
+    auto-exposure, with the renderer's ray-traced shadows (a sun only enters through the
+    window)."""
     rooms = sample_rooms(list(ROOM_SEEDS), size=ROOM_SIZE)
     lighting, _ = lighting_preset(rooms, "overcast", torch.Generator().manual_seed(0))
     original = render_room(rooms, lighting)
@@ -259,13 +263,17 @@ def rooms_figure(path: Path) -> None:
         estimated_row = [image[0], *relit_severities(transform, image, seed=b)]
         true_row, exact_row = [image[0]], [image[0]]
         context = transform.prepare(image, true_scene)
+        # The camera of the exact render auto-exposes like ours, metering the true materials.
+        meter = MeterGrid(normals=true_scene.normals, albedo=true_scene.albedo,
+                          points=depth_to_points(true_scene.depth, true_scene.K))
         for severity in SEVERITIES:
             with torch.no_grad():
                 params = sample_relight_params(
                     true_scene, severity, torch.Generator().manual_seed(100 * b + severity))
                 true_row.append(transform.transform(image, true_scene, params,
                                                     context=context)[0])
-                new_light = relit_lighting(true_light, params, context.mean_basis)
+                new_light = auto_expose(relit_lighting(true_light, params, context.mean_basis),
+                                        true_light, params, meter)
                 exact_row.append(render_room(room, scale_lighting(new_light, 1.0 / exposure),
                                              exposure=exposure).image_srgb[0])
         rows += [estimated_row, true_row, exact_row]
@@ -481,16 +489,18 @@ def reading(stats: dict[str, dict[int, ChangeStats]], gain_lift: float,
         f"{span('imagenet_c', 'dark_lift')}, against {gain_lift:.2f} for a pure gain on these "
         f"photos. Ours leaves blacks where a change of light leaves them (dark lift "
         f"{min(ours_lift):.2f} to {max(ours_lift):.2f}, close to the pure gain's "
-        f"{gain_lift:.2f}), and a global gain explains only {min(ours_r2):.2f} to "
-        f"{max(ours_r2):.2f} of its change at any severity: the rest is shading that differs "
-        f"with surface orientation (a turned environment), falls off with distance from an "
-        f"added lamp, and stops at shadows. The mean change grows with severity for both "
+        f"{gain_lift:.2f}). A global gain explains {min(ours_r2):.2f} to {max(ours_r2):.2f} "
+        f"of its change (most of it is the drawn exposure change in stops; the camera "
+        f"auto-exposes, so added lights do not brighten the whole image): the rest is shading "
+        f"that differs with surface orientation (a turned environment), falls off with "
+        f"distance from an added lamp, and stops at shadows. The mean change grows with "
+        f"severity for both "
         f"(ours is averaged over {DRAWS_PER_SEVERITY} random draws per photo, so neighbouring "
         f"severities can swap).\n\nThe figure shows one draw per severity: "
         + "; ".join(f"severity {s}: {text}" for s, text in zip(SEVERITIES, figure_draws,
                                                               strict=True))
-        + ". Positive stops brighten; where they add up with new lights at severity 5 the "
-        "photo clips toward white, as a photo of the scene under that much more light would.")
+        + ". Positive stops brighten; at severity 5 (up to +2 stops) bright regions clip "
+        "toward white, as a photo of the scene exposed that much longer would.")
 
 
 def write_comparison(path: Path, stats: dict[str, dict[int, ChangeStats]],

@@ -466,6 +466,8 @@ def relit_lighting(base: Lighting, params: RelightParams,
     tint = white_balanced_rgb(kelvin.to(dtype)).to(base.sh.device)
     sh = sh * scale * tint[:, None, :]
     sh = torch.cat([sh[:, :1] * ambient[:, None, None], sh[:, 1:]], dim=1)
+    if mean_basis is not None:  # less ambient must not leave orientations unlit either
+        sh = ambient_floor(Lighting(sh=sh), mean_basis).sh
     lamp = params.lamp_on.to(dtype)[:, None] * params.lamp_intensity * scale[:, :, 0]
     sun = params.sun_on.to(dtype)[:, None] * params.sun_irradiance * scale[:, :, 0]
     return Lighting(
