@@ -190,9 +190,8 @@ class PhysicsRelight(nn.Module):
 
     def __init__(self, severity: int = 3, p: float = 1.0, seed: int | None = None,
                  depth: Any = None, intrinsics: Any = None, fov_deg: float | None = None,
-                 shadows: bool = True, max_side: int = 512, auto_exposure: bool = True, *,
-                 mode: str = "physics",
-                 directions: Any = None, generator: Any = None,
+                 shadows: bool = True, max_side: int = 512, *, auto_exposure: bool = True,
+                 mode: str = "physics", directions: Any = None, generator: Any = None,
                  alpha_range: tuple[float, float] | None = None) -> None:
         super().__init__()
         severity_level(severity)
@@ -358,10 +357,10 @@ class PhysicsRelight(nn.Module):
         ratio = ratio_scene(scene, base, basis=basis)
         del basis  # before the shading buffers are built (peak memory)
         prepared = prepare_relight(linear, ratio)
-        points = prepared.points.view(b, 3, height, width)
         return RelightContext(image=batch_image, scene=scene, base=base,
-                              mean_basis=mean_basis, prepared=prepared, points=points,
-                              shadow=shadow, meter=meter_grid(scene, linear, base))
+                              mean_basis=mean_basis, prepared=prepared,
+                              points=prepared.points.view(b, 3, height, width), shadow=shadow,
+                              meter=meter_grid(scene, linear, base))
 
     @staticmethod
     def _relight_strips(context: RelightContext, lighting: Lighting,
