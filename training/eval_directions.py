@@ -27,10 +27,18 @@ Metrics (means over latents):
   directions on the same image (0: all different);
 * ``distinction_accuracy``: nearest-centroid accuracy naming ``k`` from the effect ``I_k - I``
   (centroids from the first half of the latents, tested on the second; chance ``1/K``);
+* ``photometric_reduction``: ``1 - P(edit) / P(I)`` with ``P`` the trainer's photometric loss
+  against ``I_phys`` (log-shading L1 over the albedo of ``I``), means over latents; and
+  ``val_photometric_reduction``, the trainer's own on its fixed validation batches;
 * ``physics_residual`` (only for the embedded generator, whose latents have ground-truth
   scenes, :mod:`physlit_aug.latent.scene_latent`): the part of the edit that no SH relighting of
   the true scene explains, ``max(0, r(I_edit) - r(I)) / mean|lin I_edit - lin I|`` with
   ``r(J) = mean|lin J - A sh_fit(n, lin J / A)|`` over the true albedo ``A`` and normals ``n``.
+
+On the embedded generator an **oracle** row bounds what any edit can reach: for each room the
+best of ``--oracle-relightings`` true relightings by the generator itself (the latent's lighting
+block replaced, :func:`evaluate_oracle`). Its photometric reduction is the ceiling of an edit that
+stays within the lighting the generator learnt; a bank near it has learnt what there is to learn.
 
 Outputs: ``eval.json`` and ``eval.md`` in ``--out``.
 """
@@ -58,6 +66,7 @@ from physlit_aug.physics.color import luminance, srgb_to_linear
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.sh import sh_fit
 from physlit_aug.physics.shading import EPS, diffuse_shading
+from training import losses
 from training import train_directions as td
 
 SEED_START = 8_000_000
@@ -67,6 +76,9 @@ RESIDUAL_RIDGE = 1e-5
 """Ridge of the SH fit in the physics residual (small: the fit should explain all it can)."""
 CENTROID_SIZE = 16
 """Effects are compared at this resolution for the nearest-centroid distinction probe."""
+ORACLE_SEED = 8_500_000
+"""Seed of the oracle's lighting blocks."""
+ORACLE_RELIGHTINGS = 64
 
 
 def psnr(x: Tensor, y: Tensor) -> Tensor:
@@ -110,6 +122,124 @@ def _init_reference(bank: DirectionBank, seed: int) -> DirectionBank:
                              bank.mid_layers, bank.hidden_features, init_std=init_std)
 
 
+class HeldOutTargets:
+    """Held-out latents, their images, scene estimates and physics targets, chunk by chunk: the
+    same for every bank (and the oracle) of an evaluation."""
+
+    def __init__(self, G: Generator, severity: int, embedded: bool, keep_exposure: bool) -> None:
+        self.G, self.embedded = G, embedded
+        self.config = td.Config(physics=td.PhysicsConfig(severity=severity,
+                                                         keep_exposure=keep_exposure))
+        self.estimators = td.make_estimators(self.config, seed=0)  # the trainer's (impl2) targets
+
+    def latents(self, first: int, stop: int) -> Tensor:
+        seeds = list(range(SEED_START + first, SEED_START + stop))
+        if self.embedded:
+            return scene_latent.latent_seed_z(seeds)
+        return torch.stack([torch.randn(self.G.z_dim, generator=torch.Generator().manual_seed(s))
+                            for s in seeds])
+
+    def chunk(self, first: int, stop: int) -> dict[str, Any]:
+        """Latents ``first..stop-1`` (offsets from :data:`SEED_START`) with their targets."""
+        z = self.latents(first, stop)
+        ws = self.G.mapping(z)
+        image = _synth(self.G, ws)
+        scene = self.estimators.scene(image, self.config.physics)
+        relighter = self.estimators.relighter
+        relighter.generator.manual_seed(first)  # the same target draws for every bank
+        params = td.target_params(relighter, scene, self.config.physics)
+        context = relighter.prepare(image, scene)
+        return {"z": z, "ws": ws, "image": image, "scene": scene,
+                "target_sh": relit_lighting(context.base, params, context.mean_basis).sh,
+                "target": relighter.transform(image, scene, params, context=context)}
+
+
+def _synth(G: Generator, ws: Tensor) -> Tensor:
+    return ((G.synthesis(ws, noise_mode="const") + 1.0) * 0.5).clamp(0.0, 1.0)
+
+
+def _means(sums: dict[str, float], count: int) -> dict[str, float]:
+    metrics = {name: total / count for name, total in sums.items()}
+    unedited = metrics.pop("photometric_unedited")
+    metrics["photometric_reduction"] = 1.0 - metrics["photometric"] / max(unedited, 1e-12)
+    return metrics
+
+
+def photometric(image: Tensor, target: Tensor, albedo: Tensor) -> Tensor:
+    """The trainer's photometric loss of ``image`` against ``target``, per image ``(B,)``."""
+    return losses.photometric_loss(td.image_shading(image, albedo),
+                                   td.image_shading(target, albedo), per_image=True)
+
+
+def edit_metrics(edit: Tensor, held_out: dict[str, Any], decomposer: Any,
+                 true_scene_size: int | None) -> dict[str, Tensor]:
+    """Per-image metrics of edits of the held-out images (``true_scene_size``: the embedded
+    generator's resolution, for the physics residual against the true scenes)."""
+    image, target, scene = held_out["image"], held_out["target"], held_out["scene"]
+    albedo = decomposer(image, scene.normals)[0]
+    albedo_edit = decomposer(edit, None)[0]
+    lum = luminance(srgb_to_linear(image))
+    values = {"psnr_db": psnr(edit, target), "ssim": ssim_map(edit, target).flatten(1).mean(1),
+              "albedo_mse": (albedo_edit - albedo).square().flatten(1).mean(1),
+              "edit_strength": (luminance(srgb_to_linear(edit)) - lum).abs().flatten(1).mean(1),
+              "photometric": photometric(edit, target, scene.albedo),
+              "photometric_unedited": photometric(image, target, scene.albedo)}
+    if true_scene_size is not None:
+        render = scene_latent.render_latent(held_out["z"], size=true_scene_size)
+        base_r = sh_residual(image, render.albedo, render.normals)
+        edit_r = sh_residual(edit, render.albedo, render.normals)
+        change = (srgb_to_linear(edit) - srgb_to_linear(image)).abs().flatten(1).mean(1)
+        values["physics_residual"] = (edit_r - base_r).clamp_min(0) / change.clamp_min(EPS)
+    return values
+
+
+@torch.no_grad()
+def best_relighting(G: Generator, z: Tensor, target: Tensor, albedo: Tensor,
+                    blocks: Tensor) -> tuple[Tensor, Tensor]:
+    """Per room of ``z``: the image, among ``G(z)`` itself (no edit) and ``G(z)`` with the
+    lighting block replaced by each of ``blocks`` ``(M, LIGHTING_DIMS)``, with the lowest
+    photometric loss against ``target``; returns the images and their losses ``(B,)``."""
+    best = _synth(G, G.mapping(z))
+    best_loss = photometric(best, target, albedo)
+    for block in blocks:
+        relit_z = z.clone()
+        relit_z[:, scene_latent.LIGHTING_SLICE] = block
+        candidate = _synth(G, G.mapping(relit_z))
+        loss = photometric(candidate, target, albedo)
+        better = loss < best_loss
+        best[better], best_loss[better] = candidate[better], loss[better]
+    return best, best_loss
+
+
+@torch.no_grad()
+def evaluate_oracle(G: Generator, seeds: int, severity: int, relightings: int,
+                    keep_exposure: bool = True, log: Any = print) -> dict[str, float]:
+    """The best any lighting change the embedded generator knows can do: for each held-out room,
+    the one of ``relightings`` true relightings (its latent's lighting block replaced by seeded
+    draws; :mod:`physlit_aug.latent.scene_latent`: the room stays, only its lighting changes)
+    or of no edit with the lowest photometric loss against the target
+    (:func:`best_relighting`). What no edit within the generator's
+    own lighting reaches bounds the photometric reduction a bank can show."""
+    targets = HeldOutTargets(G, severity, embedded=True, keep_exposure=keep_exposure)
+    blocks = torch.randn(relightings, scene_latent.LIGHTING_DIMS,
+                         generator=torch.Generator().manual_seed(ORACLE_SEED))
+    sums: dict[str, float] = {}
+    count = 0
+    for start in range(0, seeds, CHUNK):
+        held_out = targets.chunk(start, min(seeds, start + CHUNK))
+        best, _ = best_relighting(G, held_out["z"], held_out["target"],
+                                  held_out["scene"].albedo, blocks)
+        values = edit_metrics(best, held_out, targets.estimators.decomposer, G.img_resolution)
+        for name, value in values.items():
+            sums[name] = sums.get(name, 0.0) + float(value.sum())
+        count += best.shape[0]
+        log(f"oracle: {count}/{seeds} latents")
+    metrics = _means(sums, count)
+    metrics["latents"] = float(count)
+    metrics["relightings"] = float(relightings)
+    return metrics
+
+
 @torch.no_grad()
 def evaluate_bank(path: Path, G: Generator, seeds: int, severity: int, alpha: float | None,
                   embedded: bool, log: Any = print, keep_exposure: bool = True
@@ -120,36 +250,25 @@ def evaluate_bank(path: Path, G: Generator, seeds: int, severity: int, alpha: fl
     if alpha is None:
         low, high = bank.training_config.get("config", {}).get("train", {}).get("alpha", [1, 2])
         alpha = 0.5 * (float(low) + float(high))
-    config = td.Config(physics=td.PhysicsConfig(severity=severity, keep_exposure=keep_exposure))
-    estimators = td.make_estimators(config, seed=0)  # the trainer's (impl2) targets
-    relighter, decomposer = estimators.relighter, estimators.decomposer
+    targets = HeldOutTargets(G, severity, embedded, keep_exposure)
+    decomposer = targets.estimators.decomposer
     sums: dict[str, float] = {}
     effects: list[Tensor] = []
     count = 0
     for start in range(0, seeds, CHUNK):
-        chunk = list(range(SEED_START + start, SEED_START + min(seeds, start + CHUNK)))
-        z = scene_latent.latent_seed_z(chunk) if embedded else torch.stack([
-            torch.randn(G.z_dim, generator=torch.Generator().manual_seed(s)) for s in chunk])
-        ws = G.mapping(z)
-        image = ((G.synthesis(ws, noise_mode="const") + 1.0) * 0.5).clamp(0.0, 1.0)
-        scene = estimators.scene(image, config.physics)
-        relighter.generator.manual_seed(start)  # the same target draws for every bank
-        params = td.target_params(relighter, scene, config.physics)
-        context = relighter.prepare(image, scene)
-        target_sh = relit_lighting(context.base, params, context.mean_basis).sh
-        target = relighter.transform(image, scene, params, context=context)
-        light, per_k = _bank_edits(bank, G, ws, alpha, target_sh)
+        held_out = targets.chunk(start, min(seeds, start + CHUNK))
+        ws, image, target = held_out["ws"], held_out["image"], held_out["target"]
+        chunk = image.shape[0]
+        light, per_k = _bank_edits(bank, G, ws, alpha, held_out["target_sh"])
         if light is None:  # oracle choice among the K directions
             scores = torch.stack([psnr(e, target) for e in per_k])  # (K,B)
             best = scores.argmax(0)
-            edit = per_k[best, torch.arange(len(chunk))]
+            edit = per_k[best, torch.arange(chunk)]
         else:
             edit = light
-        _, ref_k = _bank_edits(reference, G, ws, alpha, target_sh)
-        albedo = decomposer(image, scene.normals)[0]
-        albedo_edit = decomposer(edit, None)[0]
+        _, ref_k = _bank_edits(reference, G, ws, alpha, held_out["target_sh"])
+        values = edit_metrics(edit, held_out, decomposer, G.img_resolution if embedded else None)
         lum = luminance(srgb_to_linear(image))
-        strength = (luminance(srgb_to_linear(edit)) - lum).abs().flatten(1).mean(1)
         ref_strength = (luminance(srgb_to_linear(ref_k)) - lum).abs().flatten(2).mean(
             2).mean(0)
         effect = (per_k - image).flatten(2)  # (K,B,N)
@@ -157,30 +276,21 @@ def evaluate_bank(path: Path, G: Generator, seeds: int, severity: int, alpha: fl
         cos = torch.einsum("kbn,jbn->bkj", unit, unit).abs()
         K = bank.num_directions
         off = ~torch.eye(K, dtype=torch.bool)
-        values = {"psnr_db": psnr(edit, target), "ssim": ssim_map(edit, target).flatten(1).mean(1),
-                  "albedo_mse": (albedo_edit - albedo).square().flatten(1).mean(1),
-                  "edit_strength": strength, "init_strength": ref_strength,
-                  "direction_similarity": cos[:, off].mean(1)}
-        if embedded:
-            render = scene_latent.render_latent(z, size=G.img_resolution)
-            base_r = sh_residual(image, render.albedo, render.normals)
-            edit_r = sh_residual(edit, render.albedo, render.normals)
-            change = (srgb_to_linear(edit) - srgb_to_linear(image)).abs().flatten(1).mean(1)
-            values["physics_residual"] = (edit_r - base_r).clamp_min(0) / change.clamp_min(EPS)
+        values.update(init_strength=ref_strength, direction_similarity=cos[:, off].mean(1))
         for name, value in values.items():
             sums[name] = sums.get(name, 0.0) + float(value.sum())
         effects.append(F.interpolate(per_k.flatten(0, 1) - image.repeat(K, 1, 1, 1),
-                                     size=CENTROID_SIZE, mode="area").view(K, len(chunk), -1))
-        count += len(chunk)
+                                     size=CENTROID_SIZE, mode="area").view(K, chunk, -1))
+        count += chunk
         log(f"{path.name}: {count}/{seeds} latents")
-    metrics = {name: total / count for name, total in sums.items()}
+    metrics = _means(sums, count)
     metrics["strength_vs_init"] = metrics["edit_strength"] / max(metrics.pop("init_strength"),
                                                                  1e-12)
     metrics["distinction_accuracy"] = centroid_accuracy(torch.cat(effects, dim=1))
     metrics["chance_accuracy"] = 1.0 / bank.num_directions
     metrics["alpha"] = float(alpha)
     if "val_photometric_reduction" in bank.metrics:
-        metrics["photometric_reduction"] = float(bank.metrics["val_photometric_reduction"])
+        metrics["val_photometric_reduction"] = float(bank.metrics["val_photometric_reduction"])
     metrics["latents"] = float(count)
     return metrics
 
@@ -207,11 +317,17 @@ def markdown(results: dict[str, dict[str, float]], setup: dict[str, Any]) -> str
                ("direction_similarity", "direction |cos|", ".2f"),
                ("distinction_accuracy", "distinction acc.", ".2f"),
                ("physics_residual", "physics residual", ".2f"),
-               ("photometric_reduction", "photometric reduction", ".0%")]
+               ("photometric_reduction", "photometric reduction", ".0%"),
+               ("val_photometric_reduction", "in training (val)", ".0%")]
     lines = [f"{setup['latents']} held-out latents (seeds from {SEED_START}), severity "
              f"{setup['severity']}, exposure {setup.get('exposure', 'varied')}, generator "
-             f"{setup['generator']}; photometric reduction: the trainer's, on its fixed "
-             "validation batches (initial vs final):", "",
+             f"{setup['generator']}. Photometric reduction: 1 - (the trainer's photometric loss "
+             "of the edit against the target) / (that of the unedited image); in training: the "
+             "same on the trainer's fixed validation batches, initial vs final bank. The oracle "
+             "row is the best (lowest photometric loss) of "
+             f"{setup.get('oracle_relightings', 0)} true relightings of each room by the "
+             "generator itself: what an edit within the generator's own lighting can reach.",
+             "",
              "| bank | " + " | ".join(c[1] for c in columns) + " |",
              "|---|" + "---|" * len(columns)]
     for name, m in results.items():
@@ -230,6 +346,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--vary-exposure", action="store_true",
                         help="targets change the exposure too (stops drawn at --severity)")
     parser.add_argument("--generator", default=None, help="default: the embedded generator")
+    parser.add_argument("--oracle-relightings", type=int, default=ORACLE_RELIGHTINGS,
+                        help="true relightings per room for the oracle row (embedded generator "
+                             "only; 0: no oracle)")
     parser.add_argument("--out", default="runs/eval_directions")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
@@ -248,9 +367,15 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         name = path.parent.name if path.stem == "directions" else path.stem
         results[name] = evaluate_bank(path, G, args.seeds, args.severity, args.alpha, embedded,
                                       keep_exposure=not args.vary_exposure)
+    if embedded and args.oracle_relightings > 0:
+        results[f"oracle: best of {args.oracle_relightings} true relightings"] = evaluate_oracle(
+            G, args.seeds, args.severity, args.oracle_relightings,
+            keep_exposure=not args.vary_exposure)
     setup = {"latents": args.seeds, "severity": args.severity,
              "exposure": "varied" if args.vary_exposure else "kept",
-             "generator": args.generator or "embedded", "seconds": round(time.time() - started)}
+             "generator": args.generator or "embedded",
+             "oracle_relightings": args.oracle_relightings if embedded else 0,
+             "seconds": round(time.time() - started)}
     report = {"setup": setup, "results": results}
     (out / "eval.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "eval.md").write_text(markdown(results, setup))

@@ -84,16 +84,21 @@ def geometric_loss(shading_relit: Tensor, normals: Tensor,
     return 0.5 * ((wx * gx.abs()).mean() + (wy * gy.abs()).mean())
 
 
-def photometric_loss(shading_relit: Tensor, shading_physics: Tensor) -> Tensor:
-    """L1 between log shadings (relative error: bright and dark regions count alike).
+def photometric_loss(shading_relit: Tensor, shading_physics: Tensor,
+                     per_image: bool = False) -> Tensor:
+    """L1 between log shadings (relative error: bright and dark regions count alike); with
+    ``per_image`` one value per batch element ``(B,)`` (their mean is the loss).
 
     Example:
-        >>> s = torch.rand(1, 1, 3, 3) + 0.1
+        >>> s = torch.rand(2, 1, 3, 3) + 0.1
         >>> photometric_loss(s, s).item()
         0.0
+        >>> photometric_loss(s, s.flip(0), per_image=True).shape
+        torch.Size([2])
     """
-    return (torch.log(shading_relit.clamp_min(0.0) + LOG_EPS)
-            - torch.log(shading_physics.clamp_min(0.0) + LOG_EPS)).abs().mean()
+    error = (torch.log(shading_relit.clamp_min(0.0) + LOG_EPS)
+             - torch.log(shading_physics.clamp_min(0.0) + LOG_EPS)).abs()
+    return error.flatten(1).mean(1) if per_image else error.mean()
 
 
 def image_gradient_loss(x: Tensor, y: Tensor) -> Tensor:

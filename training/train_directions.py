@@ -425,6 +425,12 @@ def lambert_phong(scene: SceneEstimate, light: Tensor, physics: PhysicsConfig
     return shading, scene.albedo * shading + specular
 
 
+def image_shading(image: Tensor, albedo: Tensor) -> Tensor:
+    """Shading of an sRGB image in ``[0, 1]`` over the *original* image's albedo (the seed's
+    refinement: the albedo is held fixed, so an edit can only change the shading)."""
+    return srgb_to_linear(image.clamp_min(1e-6)) / albedo.clamp_min(ALBEDO_FLOOR)
+
+
 @torch.no_grad()
 def draw_batch(model: DirectionModel, estimators: Estimators, config: Config,
                gen: torch.Generator, lights: Tensor | None, device: torch.device
@@ -455,7 +461,7 @@ def draw_batch(model: DirectionModel, estimators: Estimators, config: Config,
                                      context=context)
         batch["target_sh"] = lighting.sh
         batch["target"] = target
-        batch["target_shading"] = srgb_to_linear(target) / scene.albedo.clamp_min(ALBEDO_FLOOR)
+        batch["target_shading"] = image_shading(target, scene.albedo)
     if m.direction_targets:  # each sample's direction has its own fixed lighting change
         fixed = direction_params(config)
         chosen = RelightParams(**{name: getattr(fixed, name)[k.cpu()] for name in
@@ -463,8 +469,7 @@ def draw_batch(model: DirectionModel, estimators: Estimators, config: Config,
         target_k = relighter.transform(image, scene, scale_change(chosen.to(device), strength),
                                        context=context)
         batch["k_target"] = target_k
-        batch["k_target_shading"] = srgb_to_linear(target_k) / scene.albedo.clamp_min(
-            ALBEDO_FLOOR)
+        batch["k_target_shading"] = image_shading(target_k, scene.albedo)
     if lights is not None:  # Implementation 1: the fixed light of each sample's direction
         shading, radiance = lambert_phong(scene, lights.to(device)[k], config.physics)
         batch["k_target_shading"] = shading
@@ -484,7 +489,7 @@ def _relit_terms(model: DirectionModel, batch: dict[str, Any], raw: Tensor,
     relit = raw.clamp(0.0, 1.0)
     linear = srgb_to_linear(relit.clamp_min(1e-6))
     terms: dict[str, Tensor] = {}
-    shading = linear / scene.albedo.clamp_min(ALBEDO_FLOOR)  # the seed's refinement: A fixed
+    shading = image_shading(relit, scene.albedo)
     if weights["albedo"] > 0:
         estimated = batch["estimators"].shading(relit, scene.normals)
         albedo = linear / estimated.clamp_min(SHADING_FLOOR)

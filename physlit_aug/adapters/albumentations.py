@@ -131,6 +131,8 @@ class PhysicsRelight(ImageOnlyTransform):
         depth_holes: what a ``depth`` pixel ``<= 0`` means: ``"fill"`` (a hole, filled from its
             neighbours and marked invalid in the scene's mask) or ``"error"``.
         p: probability of applying the transform (albumentations' convention, default 0.5).
+        auto_exposure: re-expose after an added lamp or sun (see
+            :class:`physlit_aug.PhysicsRelight`).
 
     Targets:
         image (volume and images: each slice or image with the same parameters)
@@ -168,11 +170,14 @@ class PhysicsRelight(ImageOnlyTransform):
         shadows: bool = Field(default=True, strict=True)
         max_side: int = Field(default=512, ge=16, strict=True)
         depth_holes: Literal["error", "fill"] = "fill"
+        auto_exposure: bool = Field(default=True, strict=True)
 
     def __init__(self, severity: int = 3, depth: Any = None, intrinsics: Any = None,
                  fov_deg: float | None = None, shadows: bool = True, max_side: int = 512,
-                 depth_holes: Literal["error", "fill"] = "fill", p: float = 0.5) -> None:
+                 depth_holes: Literal["error", "fill"] = "fill", p: float = 0.5,
+                 auto_exposure: bool = True) -> None:
         super().__init__(p=p)
+        self.auto_exposure = auto_exposure
         self.severity = severity
         self.depth = _unbox(depth)
         self.intrinsics = _unbox(intrinsics)
@@ -184,13 +189,14 @@ class PhysicsRelight(ImageOnlyTransform):
         # draws come from this transform's random_generator (see get_params).
         self._relight = core.PhysicsRelight(severity=severity, p=1.0, seed=0, depth=self.depth,
                                             intrinsics=self.intrinsics, fov_deg=fov_deg,
-                                            shadows=shadows, max_side=max_side)
+                                            shadows=shadows, max_side=max_side,
+                                            auto_exposure=auto_exposure)
         # The scene estimated for the draw, reused by apply() when it receives the same array.
         self._scene_cache: tuple[np.ndarray, SceneEstimate] | None = None
 
     def get_transform_init_args_names(self) -> tuple[str, ...]:
         return ("severity", "depth", "intrinsics", "fov_deg", "shadows", "max_side",
-                "depth_holes")
+                "depth_holes", "auto_exposure")
 
     def _scene(self, image: np.ndarray, depth: np.ndarray | None) -> SceneEstimate:
         rgb, _, _ = to_batch("image", image)

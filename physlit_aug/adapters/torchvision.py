@@ -259,6 +259,8 @@ class PhysicsRelight(v2.Transform):
         depth_holes: what a :class:`Depth` pixel ``<= 0`` means: ``"fill"`` (default: a hole,
             e.g. uncovered by rotation or padding, filled from its neighbours and marked invalid
             in the scene's ``mask``) or ``"error"``.
+        auto_exposure: re-expose after an added lamp or sun (see
+            :class:`physlit_aug.PhysicsRelight`).
 
     Example:
         >>> import torch
@@ -277,13 +279,15 @@ class PhysicsRelight(v2.Transform):
 
     def __init__(self, severity: int = 3, p: float = 1.0, seed: int | None = None,
                  depth: Any = None, intrinsics: Any = None, fov_deg: float | None = None,
-                 shadows: bool = True, max_side: int = 512, depth_holes: str = "fill") -> None:
+                 shadows: bool = True, max_side: int = 512, depth_holes: str = "fill", *,
+                 auto_exposure: bool = True) -> None:
         super().__init__()
         if depth_holes not in HOLE_POLICIES:
             raise ValueError(f"depth_holes must be one of {HOLE_POLICIES}, got {depth_holes!r}")
         self.relight = core.PhysicsRelight(severity=severity, p=p, seed=seed, depth=depth,
                                            intrinsics=intrinsics, fov_deg=fov_deg,
-                                           shadows=shadows, max_side=max_side)
+                                           shadows=shadows, max_side=max_side,
+                                           auto_exposure=auto_exposure)
         self.depth_holes = depth_holes
         self.last_params: RelightParams | None = None
         self._replay_params: RelightParams | None = None

@@ -83,10 +83,52 @@ def test_a_bank_evaluates_end_to_end(tiny_bank: tuple[Path, Path]) -> None:
     metrics = ed.evaluate_bank(bank_path, G, seeds=4, severity=3, alpha=1.0, embedded=True,
                                log=lambda _: None)
     for key in ("psnr_db", "ssim", "albedo_mse", "edit_strength", "strength_vs_init",
-                "direction_similarity", "distinction_accuracy", "physics_residual"):
+                "direction_similarity", "distinction_accuracy", "physics_residual",
+                "photometric_reduction"):
         assert math.isfinite(metrics[key]), key
     assert 0.0 <= metrics["distinction_accuracy"] <= 1.0
     assert metrics["chance_accuracy"] == pytest.approx(1 / 3)
     assert metrics["edit_strength"] > 0 and metrics["physics_residual"] >= 0
     report = ed.markdown({"impl2": metrics}, {"latents": 4, "severity": 3, "generator": "tiny"})
     assert report.count("\n| impl2 |") == 1
+
+
+def test_photometric_reduction_is_zero_without_an_edit_and_one_on_the_target(
+        tiny_bank: tuple[Path, Path]) -> None:
+    G = load_generator(tiny_bank[1])
+    targets = ed.HeldOutTargets(G, severity=3, embedded=True, keep_exposure=True)
+    held_out = targets.chunk(0, 3)
+    decomposer = targets.estimators.decomposer
+    unedited = ed.edit_metrics(held_out["image"], held_out, decomposer, None)
+    assert float(unedited["photometric"].min()) > 0
+    assert torch.equal(unedited["photometric"], unedited["photometric_unedited"])
+    exact = ed.edit_metrics(held_out["target"], held_out, decomposer, None)
+    assert float(exact["photometric"].max()) == 0.0
+    sums = {name: float(value.sum()) for name, value in exact.items()}
+    assert ed._means(sums, 3)["photometric_reduction"] == 1.0
+
+
+def test_best_relighting_finds_a_true_relighting_and_never_loses_to_no_edit(
+        tiny_bank: tuple[Path, Path]) -> None:
+    G = load_generator(tiny_bank[1])
+    z = torch.randn(3, 12, generator=_gen(6))
+    blocks = torch.randn(5, 4, generator=_gen(7))
+    relit_z = z.clone()
+    relit_z[:, 8:] = blocks[2]
+    albedo = torch.full((3, 3, 32, 32), 0.5)
+    target = ed._synth(G, G.mapping(relit_z))  # the room under block 2's lighting
+    best, loss = ed.best_relighting(G, z, target, albedo, blocks)
+    assert torch.equal(best, target) and float(loss.max()) == 0.0
+    other = torch.rand(3, 3, 32, 32, generator=_gen(8))
+    _, loss = ed.best_relighting(G, z, other, albedo, blocks)
+    assert torch.all(loss <= ed.photometric(ed._synth(G, G.mapping(z)), other, albedo))
+
+
+def test_oracle_evaluates_and_is_tabulated(tiny_bank: tuple[Path, Path]) -> None:
+    G = load_generator(tiny_bank[1])
+    oracle = ed.evaluate_oracle(G, seeds=3, severity=3, relightings=2, log=lambda _: None)
+    assert 0.0 <= oracle["photometric_reduction"] <= 1.0
+    assert oracle["relightings"] == 2 and math.isfinite(oracle["physics_residual"])
+    report = ed.markdown({"oracle": oracle}, {"latents": 3, "severity": 3, "generator": "tiny",
+                                              "oracle_relightings": 2})
+    assert "| oracle |" in report and "best (lowest photometric loss) of 2" in report

@@ -15,6 +15,7 @@ import pytest
 import torch
 import yaml
 
+from physlit_aug import lighting
 from physlit_aug.latent.directions import DirectionBank
 from physlit_aug.latent.loaders import load_generator, save_generator
 from physlit_aug.latent.stylegan2 import Generator
@@ -150,22 +151,36 @@ def _model_and_batch(name: str, tmp_path: Path, generator_path: Path, alpha: flo
     return model, batch, config, estimators
 
 
-def test_targets_scale_with_the_edit_strength(tmp_path: Path, generator_path: Path) -> None:
-    # The same latents under alpha = alpha_ref (strength 1) and under alpha drawn in [0, 2]
-    # (alpha_ref 1): weaker edits aim at smaller lighting changes, stronger at larger ones.
-    (tmp_path / "a").mkdir()
-    _, full, _, _ = _model_and_batch("impl2", tmp_path / "a", generator_path, alpha=1.0)
+def test_targets_scale_with_the_edit_strength(tmp_path: Path, generator_path: Path,
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    # Every target is the product's relight by the drawn change at strength alpha / alpha_ref
+    # (alpha_ref: the middle of train.alpha, here 1): weaker edits aim at smaller changes.
+    # (The image change itself need not grow monotonically with the strength: a turned
+    # environment can look more like the original at a larger angle.)
+    calls: list[tuple[lighting.RelightParams, torch.Tensor]] = []
+
+    def recording(params: lighting.RelightParams, strength: torch.Tensor
+                  ) -> lighting.RelightParams:
+        calls.append((params, strength))
+        return lighting.scale_change(params, strength)
+
+    monkeypatch.setattr(td, "scale_change", recording)
     config = td.load_config(_tiny("impl2", tmp_path, generator_path, alpha=[0.0, 2.0]))
     model = td.DirectionModel(load_generator(config.generator), config)
-    drawn = td.draw_batch(model, td.make_estimators(config, seed=0), config, _gen(5), None,
-                          torch.device("cpu"))
-    torch.testing.assert_close(drawn["image"], full["image"])
-    for key in ("k_target", "target"):
-        size = (drawn[key] - drawn["image"]).abs().mean((1, 2, 3))
-        reference = (full[key] - full["image"]).abs().mean((1, 2, 3))
-        alpha = drawn["alpha"]
-        assert bool((alpha < 1.0).any()) and bool((alpha > 1.0).any()), alpha  # both cases
-        assert bool(((size < reference) == (alpha < 1.0)).all()), (key, alpha, size, reference)
+    estimators = td.make_estimators(config, seed=0)
+    drawn = td.draw_batch(model, estimators, config, _gen(5), None, torch.device("cpu"))
+    assert len(calls) == 2  # the light-conditioned target, then the per-direction one
+    for params, strength in calls:
+        torch.testing.assert_close(strength, drawn["alpha"])
+        assert params.batch_size == drawn["alpha"].shape[0]
+    # The per-direction change is direction k's fixed change, at its full size for alpha_ref.
+    fixed = td.direction_params(config)
+    torch.testing.assert_close(calls[1][0].azimuth_deg, fixed.azimuth_deg[drawn["k"]])
+    monkeypatch.undo()
+    scaled = lighting.scale_change(calls[1][0], drawn["alpha"])
+    context = estimators.relighter.prepare(drawn["image"], drawn["scene"])
+    torch.testing.assert_close(drawn["k_target"], estimators.relighter.transform(
+        drawn["image"], drawn["scene"], scaled, context=context))
 
 
 def test_kept_exposure_targets_keep_the_image_brightness(tmp_path: Path,
