@@ -79,6 +79,8 @@ CENTROID_SIZE = 16
 ORACLE_SEED = 8_500_000
 """Seed of the oracle's lighting blocks."""
 ORACLE_RELIGHTINGS = 64
+WITH_ERROR = ("psnr_db", "physics_residual")
+"""Columns shown with the standard error of their mean."""
 
 
 def psnr(x: Tensor, y: Tensor) -> Tensor:
@@ -158,11 +160,24 @@ def _synth(G: Generator, ws: Tensor) -> Tensor:
     return ((G.synthesis(ws, noise_mode="const") + 1.0) * 0.5).clamp(0.0, 1.0)
 
 
-def _means(sums: dict[str, float], count: int) -> dict[str, float]:
-    metrics = {name: total / count for name, total in sums.items()}
+def _means(per_image: dict[str, list[Tensor]]) -> dict[str, float]:
+    """Means over latents of the per-image metrics, with the standard error of each mean
+    (``<name>_se``), and the photometric reduction (a ratio of means)."""
+    metrics: dict[str, float] = {}
+    for name, parts in per_image.items():
+        values = torch.cat(parts).double()
+        metrics[name] = float(values.mean())
+        if values.numel() > 1:
+            metrics[f"{name}_se"] = float(values.std() / values.numel() ** 0.5)
     unedited = metrics.pop("photometric_unedited")
+    metrics.pop("photometric_unedited_se", None)
     metrics["photometric_reduction"] = 1.0 - metrics["photometric"] / max(unedited, 1e-12)
     return metrics
+
+
+def _collect(per_image: dict[str, list[Tensor]], values: dict[str, Tensor]) -> None:
+    for name, value in values.items():
+        per_image.setdefault(name, []).append(value.detach().flatten().cpu())
 
 
 def photometric(image: Tensor, target: Tensor, albedo: Tensor) -> Tensor:
@@ -223,18 +238,17 @@ def evaluate_oracle(G: Generator, seeds: int, severity: int, relightings: int,
     targets = HeldOutTargets(G, severity, embedded=True, keep_exposure=keep_exposure)
     blocks = torch.randn(relightings, scene_latent.LIGHTING_DIMS,
                          generator=torch.Generator().manual_seed(ORACLE_SEED))
-    sums: dict[str, float] = {}
+    per_image: dict[str, list[Tensor]] = {}
     count = 0
     for start in range(0, seeds, CHUNK):
         held_out = targets.chunk(start, min(seeds, start + CHUNK))
         best, _ = best_relighting(G, held_out["z"], held_out["target"],
                                   held_out["scene"].albedo, blocks)
-        values = edit_metrics(best, held_out, targets.estimators.decomposer, G.img_resolution)
-        for name, value in values.items():
-            sums[name] = sums.get(name, 0.0) + float(value.sum())
+        _collect(per_image, edit_metrics(best, held_out, targets.estimators.decomposer,
+                                         G.img_resolution))
         count += best.shape[0]
         log(f"oracle: {count}/{seeds} latents")
-    metrics = _means(sums, count)
+    metrics = _means(per_image)
     metrics["latents"] = float(count)
     metrics["relightings"] = float(relightings)
     return metrics
@@ -252,7 +266,7 @@ def evaluate_bank(path: Path, G: Generator, seeds: int, severity: int, alpha: fl
         alpha = 0.5 * (float(low) + float(high))
     targets = HeldOutTargets(G, severity, embedded, keep_exposure)
     decomposer = targets.estimators.decomposer
-    sums: dict[str, float] = {}
+    per_image: dict[str, list[Tensor]] = {}
     effects: list[Tensor] = []
     count = 0
     for start in range(0, seeds, CHUNK):
@@ -277,13 +291,13 @@ def evaluate_bank(path: Path, G: Generator, seeds: int, severity: int, alpha: fl
         K = bank.num_directions
         off = ~torch.eye(K, dtype=torch.bool)
         values.update(init_strength=ref_strength, direction_similarity=cos[:, off].mean(1))
-        for name, value in values.items():
-            sums[name] = sums.get(name, 0.0) + float(value.sum())
+        _collect(per_image, values)
         effects.append(F.interpolate(per_k.flatten(0, 1) - image.repeat(K, 1, 1, 1),
                                      size=CENTROID_SIZE, mode="area").view(K, chunk, -1))
         count += chunk
         log(f"{path.name}: {count}/{seeds} latents")
-    metrics = _means(sums, count)
+    metrics = _means(per_image)
+    metrics.pop("init_strength_se", None)
     metrics["strength_vs_init"] = metrics["edit_strength"] / max(metrics.pop("init_strength"),
                                                                  1e-12)
     metrics["distinction_accuracy"] = centroid_accuracy(torch.cat(effects, dim=1))
@@ -326,12 +340,20 @@ def markdown(results: dict[str, dict[str, float]], setup: dict[str, Any]) -> str
              "same on the trainer's fixed validation batches, initial vs final bank. The oracle "
              "row is the best (lowest photometric loss) of "
              f"{setup.get('oracle_relightings', 0)} true relightings of each room by the "
-             "generator itself: what an edit within the generator's own lighting can reach.",
+             "generator itself: what an edit within the generator's own lighting can reach. "
+             "± : standard error of the mean over latents.",
              "",
              "| bank | " + " | ".join(c[1] for c in columns) + " |",
              "|---|" + "---|" * len(columns)]
+    def cell(m: dict[str, float], key: str, spec: str) -> str:
+        if key not in m:
+            return "-"
+        if key in WITH_ERROR and f"{key}_se" in m:
+            return f"{m[key]:{spec}} ± {m[f'{key}_se']:{spec}}"
+        return format(m[key], spec)
+
     for name, m in results.items():
-        cells = [format(m[key], spec) if key in m else "-" for key, _, spec in columns]
+        cells = [cell(m, key, spec) for key, _, spec in columns]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

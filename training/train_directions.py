@@ -145,6 +145,7 @@ class TrainConfig:
     batch_size: int = 8
     optimizer: str = "adamw"          # adam | adamw
     lr: float = 0.01
+    lr_schedule: str = "constant"     # constant | cosine (to 0 at train.iterations)
     weight_decay: float = 0.0
     alpha: tuple[float, float] = (1.0, 3.0)
     truncation_psi: float = 1.0
@@ -212,6 +213,8 @@ def validate_config(config: Config) -> None:
             "method.light_conditioned must be false")
     require(t.iterations >= 1 and t.batch_size >= 2, "train.iterations >= 1, batch_size >= 2")
     require(t.optimizer in ("adam", "adamw"), "train.optimizer must be adam or adamw")
+    require(t.lr_schedule in ("constant", "cosine"),
+            f"train.lr_schedule must be constant or cosine, got {t.lr_schedule!r}")
     require(t.lr > 0 and t.weight_decay >= 0, "train.lr > 0 and weight_decay >= 0")
     require(0 <= t.alpha[0] <= t.alpha[1] and t.alpha[1] > 0, "train.alpha must be [low, high]")
     require(min(t.checkpoint_every, t.log_every, t.sample_every) >= 1,
@@ -579,6 +582,21 @@ def validate(model: DirectionModel, batches: list[dict[str, Any]], weights: dict
     return {name: value / len(batches) for name, value in sums.items()}
 
 
+def learning_rate(train: TrainConfig, step: int) -> float:
+    """The learning rate of iteration ``step`` (0-based): ``train.lr``, or with ``cosine``
+    ``lr (1 + cos(pi step / iterations)) / 2`` (Loshchilov & Hutter 2017, no restarts), a
+    function of the iteration alone, so a resumed run continues the same schedule.
+
+    Example:
+        >>> learning_rate(TrainConfig(lr=0.1, lr_schedule="cosine", iterations=10), 5)
+        0.05
+    """
+    if train.lr_schedule == "constant":
+        return train.lr
+    return train.lr * 0.5 * (1.0 + math.cos(math.pi * min(step, train.iterations)
+                                            / train.iterations))
+
+
 def loss_weights(config: Config) -> dict[str, float]:
     return {term: float(getattr(config.loss, term)) for term in TERMS}
 
@@ -832,6 +850,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             log(f"time budget of {config.train.time_budget_minutes} min reached at {step}")
             break
         tick = time.time()
+        lr = learning_rate(config.train, step)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
         batch = draw_batch(model, estimators, config, gen, lights, device)
         batch["scale_invariant"] = config.loss.photometric_scale_invariant
         parts = runner(batch, weights, perceptual)
@@ -844,7 +865,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             values = {name: float(value.detach()) for name, value in parts.items()}
             history.append({"step": float(step), **values})
             if scalars is not None:
-                scalars.write("train", step, {"seconds": train_seconds, "lr": config.train.lr,
+                scalars.write("train", step, {"seconds": train_seconds, "lr": lr,
                                               **values})
             log(f"iteration {step} ({train_seconds:.0f} s): " + ", ".join(
                 f"{k} {v:.4f}" for k, v in values.items()))

@@ -104,8 +104,9 @@ def test_photometric_reduction_is_zero_without_an_edit_and_one_on_the_target(
     assert torch.equal(unedited["photometric"], unedited["photometric_unedited"])
     exact = ed.edit_metrics(held_out["target"], held_out, decomposer, None)
     assert float(exact["photometric"].max()) == 0.0
-    sums = {name: float(value.sum()) for name, value in exact.items()}
-    assert ed._means(sums, 3)["photometric_reduction"] == 1.0
+    means = ed._means({name: [value] for name, value in exact.items()})
+    assert means["photometric_reduction"] == 1.0
+    assert means["psnr_db_se"] == pytest.approx(float(exact["psnr_db"].std()) / 3 ** 0.5)
 
 
 def test_best_relighting_finds_a_true_relighting_and_never_loses_to_no_edit(

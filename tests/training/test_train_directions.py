@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -88,6 +89,21 @@ def test_unknown_keys_and_inconsistent_configs_are_errors(tmp_path: Path) -> Non
     path.write_text(yaml.safe_dump(raw))
     with pytest.raises(ConfigError, match=r"train.alpha must have 2 entries"):
         td.load_config(path)
+    raw = yaml.safe_load((CONFIGS / "impl2.yaml").read_text())
+    raw["train"]["lr_schedule"] = "step"
+    path.write_text(yaml.safe_dump(raw))
+    with pytest.raises(ConfigError, match="train.lr_schedule must be constant or cosine"):
+        td.load_config(path)
+
+
+def test_learning_rate_schedules() -> None:
+    constant = td.TrainConfig(lr=0.02, iterations=100)
+    assert {td.learning_rate(constant, step) for step in range(100)} == {0.02}
+    cosine = td.TrainConfig(lr=0.02, iterations=100, lr_schedule="cosine")
+    rates = [td.learning_rate(cosine, step) for step in range(101)]
+    assert rates[0] == 0.02 and rates[100] == 0.0
+    assert math.isclose(rates[50], 0.01) and math.isclose(rates[25] + rates[75], 0.02)
+    assert all(a > b for a, b in itertools.pairwise(rates))
 
 
 def test_command_line_overrides(tmp_path: Path, generator_path: Path) -> None:

@@ -33,7 +33,8 @@ train:
   iterations: 500
   batch_size: 8
   optimizer: adamw
-  lr: 0.01
+  lr: 0.005
+  lr_schedule: cosine       # to 0 at the last iteration (val photometric: -27%; constant: -11%)
   weight_decay: 0.0001
   alpha: [1.0, 2.0]
   truncation_psi: 1.0

@@ -24,6 +24,7 @@ train:
   batch_size: 8
   optimizer: adam
   lr: 0.01
+  lr_schedule: cosine       # to 0 at the last iteration
   alpha: [1.0, 2.0]
   truncation_psi: 1.0
   time_budget_minutes: 21   # wall-time cap (this CPU: 3 runs share 2 cores)
