@@ -31,9 +31,12 @@ Metrics (means over latents):
   against ``I_phys`` (log-shading L1 over the albedo of ``I``), means over latents; and
   ``val_photometric_reduction``, the trainer's own on its fixed validation batches;
 * ``physics_residual`` (only for the embedded generator, whose latents have ground-truth
-  scenes, :mod:`physlit_aug.latent.scene_latent`): the part of the edit that no SH relighting of
-  the true scene explains, ``max(0, r(I_edit) - r(I)) / mean|lin I_edit - lin I|`` with
-  ``r(J) = mean|lin J - A sh_fit(n, lin J / A)|`` over the true albedo ``A`` and normals ``n``.
+  scenes, :mod:`physlit_aug.latent.scene_latent`): the part of the edit that no lighting of the
+  true scene explains, ``max(0, r(I_edit) - r(I)) / mean|lin I_edit - lin I|`` with
+  ``r(J) = mean|lin J - A S_fit|`` over the true albedo ``A``, ``S_fit`` the best fit of
+  ``lin J / A`` by an SH environment plus non-negative lamps and suns with shadows (the scene's
+  own lights and a fixed set of candidates: :mod:`training.light_basis`);
+  ``sh_residual`` is the same with the SH environment alone (blind to lamps and sun patches).
 
 On the embedded generator an **oracle** row bounds what any edit can reach: for each room the
 best of ``--oracle-relightings`` true relightings by the generator itself (the latent's lighting
@@ -68,6 +71,7 @@ from physlit_aug.physics.sh import sh_fit
 from physlit_aug.physics.shading import EPS, diffuse_shading
 from training import losses
 from training import train_directions as td
+from training.light_basis import light_basis, lighting_residual
 
 SEED_START = 8_000_000
 """First held-out latent seed (training draws come from ``torch.randn`` streams, not seeds)."""
@@ -133,6 +137,7 @@ class HeldOutTargets:
         self.config = td.Config(physics=td.PhysicsConfig(severity=severity,
                                                          keep_exposure=keep_exposure))
         self.estimators = td.make_estimators(self.config, seed=0)  # the trainer's (impl2) targets
+        self._chunks: dict[tuple[int, int], dict[str, Any]] = {}
 
     def latents(self, first: int, stop: int) -> Tensor:
         seeds = list(range(SEED_START + first, SEED_START + stop))
@@ -142,7 +147,15 @@ class HeldOutTargets:
                             for s in seeds])
 
     def chunk(self, first: int, stop: int) -> dict[str, Any]:
-        """Latents ``first..stop-1`` (offsets from :data:`SEED_START`) with their targets."""
+        """Latents ``first..stop-1`` (offsets from :data:`SEED_START`) with their targets and,
+        on the embedded generator, their true scenes (``render``), the scenes' light basis
+        (:func:`training.light_basis.light_basis`) and the residuals of the unedited images;
+        kept, so that every bank of an evaluation reuses them."""
+        if (first, stop) not in self._chunks:
+            self._chunks[(first, stop)] = self._chunk(first, stop)
+        return self._chunks[(first, stop)]
+
+    def _chunk(self, first: int, stop: int) -> dict[str, Any]:
         z = self.latents(first, stop)
         ws = self.G.mapping(z)
         image = _synth(self.G, ws)
@@ -151,9 +164,18 @@ class HeldOutTargets:
         relighter.generator.manual_seed(first)  # the same target draws for every bank
         params = td.target_params(relighter, scene, self.config.physics)
         context = relighter.prepare(image, scene)
-        return {"z": z, "ws": ws, "image": image, "scene": scene,
-                "target_sh": relit_lighting(context.base, params, context.mean_basis).sh,
-                "target": relighter.transform(image, scene, params, context=context)}
+        out = {"z": z, "ws": ws, "image": image, "scene": scene,
+               "target_sh": relit_lighting(context.base, params, context.mean_basis).sh,
+               "target": relighter.transform(image, scene, params, context=context)}
+        if self.embedded:
+            render = scene_latent.render_latent(z, size=self.G.img_resolution)
+            basis = light_basis(render.normals, render.depth, render.K, render.lighting,
+                                render.visibility)
+            out.update(render=render, basis=basis,
+                       base_residual=lighting_residual(srgb_to_linear(image), render.albedo,
+                                                       basis),
+                       base_sh_residual=sh_residual(image, render.albedo, render.normals))
+        return out
 
 
 def _synth(G: Generator, ws: Tensor) -> Tensor:
@@ -186,10 +208,9 @@ def photometric(image: Tensor, target: Tensor, albedo: Tensor) -> Tensor:
                                    td.image_shading(target, albedo), per_image=True)
 
 
-def edit_metrics(edit: Tensor, held_out: dict[str, Any], decomposer: Any,
-                 true_scene_size: int | None) -> dict[str, Tensor]:
-    """Per-image metrics of edits of the held-out images (``true_scene_size``: the embedded
-    generator's resolution, for the physics residual against the true scenes)."""
+def edit_metrics(edit: Tensor, held_out: dict[str, Any], decomposer: Any) -> dict[str, Tensor]:
+    """Per-image metrics of edits of the held-out images (the physics residuals when the chunk
+    carries its true scenes, :meth:`HeldOutTargets.chunk`)."""
     image, target, scene = held_out["image"], held_out["target"], held_out["scene"]
     albedo = decomposer(image, scene.normals)[0]
     albedo_edit = decomposer(edit, None)[0]
@@ -199,12 +220,15 @@ def edit_metrics(edit: Tensor, held_out: dict[str, Any], decomposer: Any,
               "edit_strength": (luminance(srgb_to_linear(edit)) - lum).abs().flatten(1).mean(1),
               "photometric": photometric(edit, target, scene.albedo),
               "photometric_unedited": photometric(image, target, scene.albedo)}
-    if true_scene_size is not None:
-        render = scene_latent.render_latent(held_out["z"], size=true_scene_size)
-        base_r = sh_residual(image, render.albedo, render.normals)
-        edit_r = sh_residual(edit, render.albedo, render.normals)
+    if "render" in held_out:
+        render = held_out["render"]
         change = (srgb_to_linear(edit) - srgb_to_linear(image)).abs().flatten(1).mean(1)
-        values["physics_residual"] = (edit_r - base_r).clamp_min(0) / change.clamp_min(EPS)
+        edit_r = lighting_residual(srgb_to_linear(edit), render.albedo, held_out["basis"])
+        values["physics_residual"] = ((edit_r - held_out["base_residual"]).clamp_min(0)
+                                      / change.clamp_min(EPS))
+        sh_r = sh_residual(edit, render.albedo, render.normals)
+        values["sh_residual"] = (sh_r - held_out["base_sh_residual"]).clamp_min(0) / (
+            change.clamp_min(EPS))
     return values
 
 
@@ -244,8 +268,7 @@ def evaluate_oracle(G: Generator, seeds: int, severity: int, relightings: int,
         held_out = targets.chunk(start, min(seeds, start + CHUNK))
         best, _ = best_relighting(G, held_out["z"], held_out["target"],
                                   held_out["scene"].albedo, blocks)
-        _collect(per_image, edit_metrics(best, held_out, targets.estimators.decomposer,
-                                         G.img_resolution))
+        _collect(per_image, edit_metrics(best, held_out, targets.estimators.decomposer))
         count += best.shape[0]
         log(f"oracle: {count}/{seeds} latents")
     metrics = _means(per_image)
@@ -281,7 +304,7 @@ def evaluate_bank(path: Path, G: Generator, seeds: int, severity: int, alpha: fl
         else:
             edit = light
         _, ref_k = _bank_edits(reference, G, ws, alpha, held_out["target_sh"])
-        values = edit_metrics(edit, held_out, decomposer, G.img_resolution if embedded else None)
+        values = edit_metrics(edit, held_out, decomposer)
         lum = luminance(srgb_to_linear(image))
         ref_strength = (luminance(srgb_to_linear(ref_k)) - lum).abs().flatten(2).mean(
             2).mean(0)
@@ -330,7 +353,8 @@ def markdown(results: dict[str, dict[str, float]], setup: dict[str, Any]) -> str
                ("strength_vs_init", "x init", ".1f"),
                ("direction_similarity", "direction |cos|", ".2f"),
                ("distinction_accuracy", "distinction acc.", ".2f"),
-               ("physics_residual", "physics residual", ".2f"),
+               ("physics_residual", "physics residual", ".3f"),
+               ("sh_residual", "SH-only residual", ".3f"),
                ("photometric_reduction", "photometric reduction", ".0%"),
                ("val_photometric_reduction", "in training (val)", ".0%")]
     lines = [f"{setup['latents']} held-out latents (seeds from {SEED_START}), severity "

@@ -99,10 +99,13 @@ def test_photometric_reduction_is_zero_without_an_edit_and_one_on_the_target(
     targets = ed.HeldOutTargets(G, severity=3, embedded=True, keep_exposure=True)
     held_out = targets.chunk(0, 3)
     decomposer = targets.estimators.decomposer
-    unedited = ed.edit_metrics(held_out["image"], held_out, decomposer, None)
+    unedited = ed.edit_metrics(held_out["image"], held_out, decomposer)
     assert float(unedited["photometric"].min()) > 0
     assert torch.equal(unedited["photometric"], unedited["photometric_unedited"])
-    exact = ed.edit_metrics(held_out["target"], held_out, decomposer, None)
+    # No edit, no change: nothing left for a lighting to explain (0 by the clamp).
+    assert float(unedited["physics_residual"].max()) == 0.0
+    assert targets.chunk(0, 3) is held_out  # kept for the next bank
+    exact = ed.edit_metrics(held_out["target"], held_out, decomposer)
     assert float(exact["photometric"].max()) == 0.0
     means = ed._means({name: [value] for name, value in exact.items()})
     assert means["photometric_reduction"] == 1.0
