@@ -252,14 +252,16 @@ def best_relighting(G: Generator, z: Tensor, target: Tensor, albedo: Tensor,
 
 @torch.no_grad()
 def evaluate_oracle(G: Generator, seeds: int, severity: int, relightings: int,
-                    keep_exposure: bool = True, log: Any = print) -> dict[str, float]:
+                    keep_exposure: bool = True, log: Any = print,
+                    targets: HeldOutTargets | None = None) -> dict[str, float]:
     """The best any lighting change the embedded generator knows can do: for each held-out room,
     the one of ``relightings`` true relightings (its latent's lighting block replaced by seeded
     draws; :mod:`physlit_aug.latent.scene_latent`: the room stays, only its lighting changes)
     or of no edit with the lowest photometric loss against the target
     (:func:`best_relighting`). What no edit within the generator's
     own lighting reaches bounds the photometric reduction a bank can show."""
-    targets = HeldOutTargets(G, severity, embedded=True, keep_exposure=keep_exposure)
+    if targets is None:
+        targets = HeldOutTargets(G, severity, embedded=True, keep_exposure=keep_exposure)
     blocks = torch.randn(relightings, scene_latent.LIGHTING_DIMS,
                          generator=torch.Generator().manual_seed(ORACLE_SEED))
     per_image: dict[str, list[Tensor]] = {}
@@ -279,15 +281,17 @@ def evaluate_oracle(G: Generator, seeds: int, severity: int, relightings: int,
 
 @torch.no_grad()
 def evaluate_bank(path: Path, G: Generator, seeds: int, severity: int, alpha: float | None,
-                  embedded: bool, log: Any = print, keep_exposure: bool = True
-                  ) -> dict[str, float]:
-    """All metrics of one bank (see the module docstring)."""
+                  embedded: bool, log: Any = print, keep_exposure: bool = True,
+                  targets: HeldOutTargets | None = None) -> dict[str, float]:
+    """All metrics of one bank (see the module docstring); ``targets`` (built for the same
+    generator, severity and exposure) shares the held-out chunks between banks."""
     bank = DirectionBank.load(path, generator=G).eval()
     reference = _init_reference(bank, seed=1234)
     if alpha is None:
         low, high = bank.training_config.get("config", {}).get("train", {}).get("alpha", [1, 2])
         alpha = 0.5 * (float(low) + float(high))
-    targets = HeldOutTargets(G, severity, embedded, keep_exposure)
+    if targets is None:
+        targets = HeldOutTargets(G, severity, embedded, keep_exposure)
     decomposer = targets.estimators.decomposer
     per_image: dict[str, list[Tensor]] = {}
     effects: list[Tensor] = []
@@ -408,15 +412,16 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     started = time.time()
     results = {}
+    targets = HeldOutTargets(G, args.severity, embedded, keep_exposure=not args.vary_exposure)
     for bank_path in args.banks:
         path = Path(bank_path)
         name = path.parent.name if path.stem == "directions" else path.stem
         results[name] = evaluate_bank(path, G, args.seeds, args.severity, args.alpha, embedded,
-                                      keep_exposure=not args.vary_exposure)
+                                      keep_exposure=not args.vary_exposure, targets=targets)
     if embedded and args.oracle_relightings > 0:
         results[f"oracle: best of {args.oracle_relightings} true relightings"] = evaluate_oracle(
             G, args.seeds, args.severity, args.oracle_relightings,
-            keep_exposure=not args.vary_exposure)
+            keep_exposure=not args.vary_exposure, targets=targets)
     setup = {"latents": args.seeds, "severity": args.severity,
              "exposure": "varied" if args.vary_exposure else "kept",
              "generator": args.generator or "embedded",

@@ -91,6 +91,12 @@ def test_a_bank_evaluates_end_to_end(tiny_bank: tuple[Path, Path]) -> None:
     assert metrics["edit_strength"] > 0 and metrics["physics_residual"] >= 0
     report = ed.markdown({"impl2": metrics}, {"latents": 4, "severity": 3, "generator": "tiny"})
     assert report.count("\n| impl2 |") == 1
+    # Held-out chunks shared between banks give the same numbers as chunks of their own.
+    shared = ed.HeldOutTargets(G, severity=3, embedded=True, keep_exposure=True)
+    for _ in range(2):
+        again = ed.evaluate_bank(bank_path, G, seeds=4, severity=3, alpha=1.0, embedded=True,
+                                 log=lambda _: None, targets=shared)
+        assert again == metrics
 
 
 def test_photometric_reduction_is_zero_without_an_edit_and_one_on_the_target(
