@@ -24,6 +24,7 @@ from torch import Tensor
 
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
+from physlit_aug.physics.vectors import normalize
 
 CACHE_FORMAT = 1
 
@@ -70,9 +71,13 @@ class SceneCache:
         try:
             tensors = load_file(str(path))
             sh = tensors.pop("lighting_sh").float()
-            scene = SceneEstimate(**{name: (value if value.dtype == torch.bool else value.float())
-                                     for name, value in tensors.items()}).to(dtype=torch.float32)
-            return scene, Lighting(sh=sh)
+            values = {name: (value if value.dtype == torch.bool else value.float())
+                      for name, value in tensors.items()}
+            if "normals" in values:  # re-normalised after the storage precision (as .to does)
+                normals = values["normals"]
+                values["normals"] = normalize(normals)
+            # One construction, one validation (NaN, shapes, ranges, unit normals).
+            return SceneEstimate(**values), Lighting(sh=sh)
         except (SafetensorError, OSError, ValueError, TypeError, KeyError) as error:
             warnings.warn(f"scene cache entry {path} is unreadable ({error}); recomputing it",
                           RuntimeWarning, stacklevel=2)

@@ -28,6 +28,7 @@ import torch
 from torch import Tensor
 
 from physlit_aug import checks
+from physlit_aug.physics.vectors import normalize
 
 _OPTIONAL_CHANNELS = {"residual": 3, "specular": 3, "roughness": 1, "f0": 3, "mask": 1}
 
@@ -126,8 +127,7 @@ class SceneEstimate:
         normals = moved["normals"]
         assert normals is not None
         if dtype is not None:
-            moved["normals"] = (normals.float() / normals.float().norm(dim=1, keepdim=True)
-                                .clamp_min(1e-12)).to(dtype)
+            moved["normals"] = normalize(normals.float()).to(dtype)
         return SceneEstimate(**moved)  # type: ignore[arg-type]
 
     def select(self, index: int | slice | Tensor) -> SceneEstimate:
