@@ -355,8 +355,7 @@ class PhysicsRelight(nn.Module):
         mean_basis = mean_sh_basis(scene, basis=basis)
         base = ambient_floor(base, mean_basis)
         ratio = ratio_scene(scene, base, basis=basis)
-        del basis  # before the shading buffers are built (peak memory)
-        prepared = prepare_relight(linear, ratio)
+        prepared = prepare_relight(linear, ratio, basis=basis)  # the same basis, not a copy
         return RelightContext(image=batch_image, scene=scene, base=base,
                               mean_basis=mean_basis, prepared=prepared,
                               points=prepared.points.view(b, 3, height, width), shadow=shadow,

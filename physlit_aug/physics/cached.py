@@ -76,12 +76,15 @@ def _flat(x: Tensor) -> Tensor:
     return x.flatten(2).contiguous()
 
 
-def prepare_relight(image_linear: Tensor, scene: SceneEstimate) -> PreparedRelight:
+def prepare_relight(image_linear: Tensor, scene: SceneEstimate,
+                    basis: Tensor | None = None) -> PreparedRelight:
     """Precompute the lighting-independent part of relighting ``image_linear``.
 
     Args:
         image_linear: the image in linear RGB, ``(B,3,H,W)``.
         scene: its estimate (shading explains the image; specular, if present, is removed first).
+        basis: ``sh_basis(normals.flatten(2), dim=1)`` ``(B,9,H*W)`` of ``scene``, if already
+            computed (kept as the buffer, not copied).
 
     Returns:
         A :class:`PreparedRelight` for :func:`relight_prepared`.
@@ -110,7 +113,8 @@ def prepare_relight(image_linear: Tensor, scene: SceneEstimate) -> PreparedRelig
         glossy = dict(n_dot_v=n_dot_v, alpha2=alpha2, f0=_flat(scene.f0),
                       view_term=torch.where(n_dot_v > 0.0, g1_v / (4.0 * cos_v),
                                             torch.zeros_like(cos_v)))
-    basis = sh_basis(normals, dim=1)  # (B,9,HW), channel-first
+    if basis is None:
+        basis = sh_basis(normals, dim=1)  # (B,9,HW), channel-first
     return PreparedRelight(height=height, width=width, basis=basis, normals=normals,
                            points=points_flat, n_dot_x=n_dot_x, x_norm2=x_norm2,
                            inv_x_norm=inv_x_norm, effective_albedo=_flat(effective_albedo),

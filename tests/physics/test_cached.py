@@ -7,6 +7,7 @@ import physlit_aug as pa
 from physlit_aug.physics import shading
 from physlit_aug.physics.cached import prepare_relight, relight_prepared
 from physlit_aug.physics.color import srgb_to_linear
+from physlit_aug.relighting import sh_basis_maps
 
 from .test_shading import _lighting, _observed, _sphere_scene
 
@@ -25,6 +26,11 @@ def test_cached_relight_equals_reference(materials: bool, with_visibility: bool)
     reference = shading.relight_linear(linear, seen, target, visibility)
     fast = relight_prepared(prepare_relight(linear, seen), target, visibility)
     torch.testing.assert_close(fast, reference, atol=1e-10, rtol=1e-9)
+    # A basis computed beforehand (the transform's fit uses it too) is the buffer itself.
+    basis = sh_basis_maps(seen.normals)
+    prepared = prepare_relight(linear, seen, basis=basis)
+    assert prepared.basis is basis
+    assert torch.equal(relight_prepared(prepared, target, visibility), fast)
 
 
 def test_cached_relight_float32_batch() -> None:
