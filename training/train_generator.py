@@ -1,7 +1,7 @@
 """Train the embedded StyleGAN2 generator so that ``G(z)`` renders the scene of ``z``.
 
     python training/train_generator.py --config training/configs/generator.yaml \\
-        [--steps N] [--out DIR] [--device D] [--resume]
+        [--steps N] [--out DIR] [--device D] [--resume] [--init GENERATOR.safetensors]
 
 Every latent has a ground-truth scene
 (:func:`physlit_aug.latent.scene_latent.scene_from_latent`); the target of ``z`` is its
@@ -29,6 +29,9 @@ left of each exact render). Held-out metrics: PSNR and SSIM of ``G(z)`` against 
 ``eval.num_latents`` latents never used in training (seeds from ``eval.seed``), and the PSNR of
 the mean training image as a trivial baseline.
 
+``--init`` continues from a saved generator (the bundled one, say) when no checkpoint is at
+hand: its weights, a fresh optimiser, warm-up and schedule; the manifest records its hash.
+
 References:
     T. Karras, S. Laine, M. Aittala, J. Hellsten, J. Lehtinen, T. Aila, "Analyzing and Improving
     the Image Quality of StyleGAN", CVPR 2020 (the generator; Adam betas, EMA of G).
@@ -44,6 +47,7 @@ import argparse
 import copy
 import csv
 import dataclasses
+import hashlib
 import math
 import platform
 import sys
@@ -62,7 +66,7 @@ from torch import Tensor
 
 from physlit_aug.latent import scene_latent
 from physlit_aug.latent.inversion import multiscale_ssim_loss, ssim_map
-from physlit_aug.latent.loaders import save_generator, write_json_atomic
+from physlit_aug.latent.loaders import load_generator, save_generator, write_json_atomic
 from physlit_aug.latent.stylegan2 import Generator, to_unit_range
 from training.config import ConfigError, parse_section, read_yaml
 
@@ -347,6 +351,22 @@ def write_assets(G_ema: Generator, assets_dir: Path, manifest: dict[str, Any],
 # The run.
 
 
+def warm_start(G: Generator, path: Path) -> dict[str, Any]:
+    """Load the weights of the generator saved at ``path`` into ``G`` (same architecture, key
+    for key, or a :class:`ConfigError` naming both); returns the manifest entry ``{path,
+    sha256}`` of the weights file."""
+    source = load_generator(path)
+    theirs, ours = source.state_dict(), G.state_dict()
+    mismatched = sorted(k for k in set(theirs) | set(ours)
+                        if k not in theirs or k not in ours or theirs[k].shape != ours[k].shape)
+    if mismatched:
+        raise ConfigError(f"--init {path}: its generator does not match the config's model "
+                          f"(e.g. {mismatched[0]}); {len(mismatched)} parameters differ")
+    G.load_state_dict({k: v.to(ours[k].device) for k, v in theirs.items()})
+    digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    return {"path": str(path), "sha256": digest}
+
+
 def pick_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -360,6 +380,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--out", default="runs/generator", help="run folder")
     parser.add_argument("--device", default=None, help="override device (auto|cpu|cuda[:N])")
     parser.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
+    parser.add_argument("--init", default=None,
+                        help="start from the weights of a saved generator (ours: .safetensors + "
+                             ".json, e.g. physlit_aug/assets/generator.safetensors) with a fresh "
+                             "optimiser and schedule; ignored when --resume finds a checkpoint")
     return parser.parse_args(argv)
 
 
@@ -413,6 +437,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     size_mb = weights_megabytes(G)
     if size_mb > MAX_WEIGHTS_MB:
         raise ConfigError(f"model too large: {size_mb:.1f} MB of weights > {MAX_WEIGHTS_MB} MB")
+    init: dict[str, Any] | None = None
+    if args.init is not None and not (args.resume and (out / "checkpoint.pt").exists()):
+        init = warm_start(G, Path(args.init))
+        log(f"weights from {args.init} (sha256 {init['sha256'][:16]})")
     G_ema = copy.deepcopy(G).eval().requires_grad_(False)
     opt = torch.optim.Adam(G.parameters(), lr=config.train.lr,
                            betas=(config.train.beta1, config.train.beta2))
@@ -477,6 +505,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                      "latents_seen": config.data.pool_size + step * config.data.refresh_per_step,
                      "eval_seeds": [config.eval.seed, config.eval.seed + config.eval.num_latents]},
             "steps": step, "seed": config.seed,
+            **({"init": init} if init is not None else {}),
             "train_seconds": round(train_seconds, 1),
             "metrics": metrics,
             "scene_latent": {"z_dim": scene_latent.Z_DIM,

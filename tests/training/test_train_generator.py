@@ -11,7 +11,7 @@ import torch
 import yaml
 
 from physlit_aug.latent import scene_latent
-from physlit_aug.latent.loaders import load_generator
+from physlit_aug.latent.loaders import load_generator, save_generator
 from training import train_generator as tg
 
 TINY = {
@@ -81,6 +81,32 @@ def test_two_steps_then_resume_writes_a_loadable_generator(tmp_path: Path) -> No
     assert saved["steps"] == 3 and {"psnr_db", "ssim", "mean_image_psnr_db"} <= set(
         saved["metrics"])
     assert (assets / tg.SAMPLES_NAME).stat().st_size > 0
+
+
+def test_init_starts_from_a_saved_generator_and_refuses_another_architecture(
+        tmp_path: Path) -> None:
+    config = _config(tmp_path, {"train": {"steps": 1, "lr": 1e-6}})
+    source = tg.build_generator(tg.load_config(config).model)
+    with torch.no_grad():
+        for p in source.parameters():
+            p.add_(0.5)  # far from any fresh initialisation
+    save_generator(source, tmp_path / "start.safetensors")
+    manifest = tg.main(["--config", str(config), "--out", str(tmp_path / "run"), "--device",
+                        "cpu", "--init", str(tmp_path / "start.safetensors")])
+    assert manifest["init"]["path"] == str(tmp_path / "start.safetensors")
+    assert len(manifest["init"]["sha256"]) == 64
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    # One step at lr 1e-6 from the saved weights: still those weights, not a fresh network
+    # (parameters; the w_avg buffer tracks the batch in training, as it should).
+    for name, value in source.named_parameters():
+        torch.testing.assert_close(state["G_ema"][name], value.detach(), atol=1e-4, rtol=0)
+    (tmp_path / "other").mkdir()
+    other_config = _config(tmp_path / "other", {"model": {"w_dim": 8}})
+    other = tg.build_generator(tg.load_config(other_config).model)
+    save_generator(other, tmp_path / "other.safetensors")
+    with pytest.raises(tg.ConfigError, match="does not match the config's model"):
+        tg.main(["--config", str(config), "--out", str(tmp_path / "run2"), "--device", "cpu",
+                 "--init", str(tmp_path / "other.safetensors")])
 
 
 def test_sample_grid_puts_generated_left_of_render() -> None:
