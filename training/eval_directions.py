@@ -280,6 +280,21 @@ def evaluate_oracle(G: Generator, seeds: int, severity: int, relightings: int,
 
 
 @torch.no_grad()
+def evaluate_targets(targets: HeldOutTargets, seeds: int) -> dict[str, float]:
+    """The physics targets themselves scored as edits: how strong and (on the embedded
+    generator) how physical the changes are that the banks are asked to make. They come from
+    estimated scenes, so their residual against the true scenes measures estimation error."""
+    per_image: dict[str, list[Tensor]] = {}
+    for start in range(0, seeds, CHUNK):
+        held_out = targets.chunk(start, min(seeds, start + CHUNK))
+        values = edit_metrics(held_out["target"], held_out, targets.estimators.decomposer)
+        _collect(per_image, {k: v for k, v in values.items() if k not in ("psnr_db", "ssim")})
+    metrics = _means(per_image)
+    metrics["latents"] = float(seeds)
+    return metrics
+
+
+@torch.no_grad()
 def evaluate_bank(path: Path, G: Generator, seeds: int, severity: int, alpha: float | None,
                   embedded: bool, log: Any = print, keep_exposure: bool = True,
                   targets: HeldOutTargets | None = None) -> dict[str, float]:
@@ -368,7 +383,8 @@ def markdown(results: dict[str, dict[str, float]], setup: dict[str, Any]) -> str
              "same on the trainer's fixed validation batches, initial vs final bank. The oracle "
              "row is the best (lowest photometric loss) of "
              f"{setup.get('oracle_relightings', 0)} true relightings of each room by the "
-             "generator itself: what an edit within the generator's own lighting can reach. "
+             "generator itself: what an edit within the generator's own lighting can reach; "
+             "the targets row scores the physics targets as if they were edits. "
              "± : standard error of the mean over latents.",
              "",
              "| bank | " + " | ".join(c[1] for c in columns) + " |",
@@ -418,6 +434,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         name = path.parent.name if path.stem == "directions" else path.stem
         results[name] = evaluate_bank(path, G, args.seeds, args.severity, args.alpha, embedded,
                                       keep_exposure=not args.vary_exposure, targets=targets)
+    results["physics targets themselves"] = evaluate_targets(targets, args.seeds)
     if embedded and args.oracle_relightings > 0:
         results[f"oracle: best of {args.oracle_relightings} true relightings"] = evaluate_oracle(
             G, args.seeds, args.severity, args.oracle_relightings,

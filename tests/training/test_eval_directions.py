@@ -134,6 +134,15 @@ def test_best_relighting_finds_a_true_relighting_and_never_loses_to_no_edit(
     assert torch.all(loss <= ed.photometric(ed._synth(G, G.mapping(z)), other, albedo))
 
 
+def test_targets_scored_as_edits_reach_them_exactly(tiny_bank: tuple[Path, Path]) -> None:
+    G = load_generator(tiny_bank[1])
+    targets = ed.HeldOutTargets(G, severity=3, embedded=True, keep_exposure=True)
+    scored = ed.evaluate_targets(targets, seeds=3)
+    assert scored["photometric"] == 0.0 and scored["photometric_reduction"] == 1.0
+    assert scored["edit_strength"] > 0 and math.isfinite(scored["physics_residual"])
+    assert "psnr_db" not in scored  # an exact match has no meaningful PSNR
+
+
 def test_oracle_evaluates_and_is_tabulated(tiny_bank: tuple[Path, Path]) -> None:
     G = load_generator(tiny_bank[1])
     oracle = ed.evaluate_oracle(G, seeds=3, severity=3, relightings=2, log=lambda _: None)
