@@ -74,8 +74,7 @@ class SceneCache:
             values = {name: (value if value.dtype == torch.bool else value.float())
                       for name, value in tensors.items()}
             if "normals" in values:  # re-normalised after the storage precision (as .to does)
-                normals = values["normals"]
-                values["normals"] = normalize(normals)
+                values["normals"] = normalize(values["normals"])
             # One construction, one validation (NaN, shapes, ranges, unit normals).
             return SceneEstimate(**values), Lighting(sh=sh)
         except (SafetensorError, OSError, ValueError, TypeError, KeyError) as error:

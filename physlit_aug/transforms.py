@@ -342,9 +342,10 @@ class PhysicsRelight(nn.Module):
                 base = match_lighting(base, b, batch_image.device, batch_image.dtype)
             mean_basis = mean_sh_basis(scene, max_pixels=STRIP_PIXELS)
             base = ambient_floor(base, mean_basis)
+            meter = meter_grid(scene, batch_image, base, srgb=True) if self.auto_exposure else None
             return RelightContext(image=batch_image, scene=scene, base=base,
                                   mean_basis=mean_basis, prepared=None, shadow=shadow,
-                                  meter=meter_grid(scene, batch_image, base, srgb=True))
+                                  meter=meter)
         linear = srgb_to_linear(batch_image)
         # One SH basis serves the fit, the metering and the ratio shading.
         basis = sh_basis_maps(scene.normals)
@@ -356,10 +357,14 @@ class PhysicsRelight(nn.Module):
         base = ambient_floor(base, mean_basis)
         ratio = ratio_scene(scene, base, basis=basis)
         prepared = prepare_relight(linear, ratio, basis=basis)  # the same basis, not a copy
+        meter = None
+        if self.auto_exposure:  # metered on the effective albedo just computed
+            meter = meter_grid(scene, linear, base, effective_albedo=prepared.effective_albedo
+                               .view(b, 3, height, width))
         return RelightContext(image=batch_image, scene=scene, base=base,
                               mean_basis=mean_basis, prepared=prepared,
                               points=prepared.points.view(b, 3, height, width), shadow=shadow,
-                              meter=meter_grid(scene, linear, base))
+                              meter=meter)
 
     @staticmethod
     def _relight_strips(context: RelightContext, lighting: Lighting,
@@ -400,7 +405,7 @@ class PhysicsRelight(nn.Module):
         lighting = relit_lighting(base, params, context.mean_basis)
         if self.auto_exposure:
             meter = context.meter
-            if meter is None:
+            if meter is None:  # a context prepared while auto_exposure was off
                 meter = meter_grid(context.scene, context.image, context.base, srgb=True)
             lighting = auto_expose(lighting, base, params, meter)
         visibility = None

@@ -225,6 +225,20 @@ def test_the_context_is_kept_for_the_same_scene_and_image_only(
     assert pickle.loads(pickle.dumps(other))._context_cache is None  # workers start empty
 
 
+def test_a_context_prepared_without_auto_exposure_meters_when_it_is_turned_on() -> None:
+    scene = _given_scene(2, 24, torch.float64)
+    image = _image(batch=2).double()
+    params = _transform(severity=5).make_params(scene)
+    assert bool((params.lamp_on | params.sun_on).any())
+    off = _transform(severity=5, auto_exposure=False)
+    context = off.prepare(image, scene)
+    assert context.meter is None  # nothing metered that nobody asks for
+    off.auto_exposure = True
+    metered = off.transform(image, scene, params, context=context)
+    fresh = _transform(severity=5).transform(image, scene, params)
+    torch.testing.assert_close(metered, fresh, atol=1e-9, rtol=0)
+
+
 def test_huge_batches_are_shaded_in_strips_like_the_whole(monkeypatch: pytest.MonkeyPatch) -> None:
     from physlit_aug import transforms
 

@@ -24,6 +24,7 @@ import math
 import torch
 from torch import Tensor
 
+from physlit_aug.lighting.priors import sun_direction_from_angles
 from physlit_aug.physics.geometry import depth_to_points
 from physlit_aug.physics.lights import DirectionalLights, Lighting, PointLights
 from physlit_aug.physics.shading import diffuse_shading
@@ -46,13 +47,10 @@ ALBEDO_MIN = 0.02
 def sun_directions(dtype: torch.dtype = torch.float32) -> Tensor:
     """``(S,3)`` unit directions toward candidate suns, camera frame (up is ``-y``), every
     elevation of :data:`SUN_ELEVATIONS_DEG` at :data:`SUN_AZIMUTHS` azimuths."""
-    rows = []
-    for elevation in SUN_ELEVATIONS_DEG:
-        e = math.radians(elevation)
-        for k in range(SUN_AZIMUTHS):
-            a = 2.0 * math.pi * k / SUN_AZIMUTHS
-            rows.append([math.cos(e) * math.sin(a), -math.sin(e), -math.cos(e) * math.cos(a)])
-    return torch.tensor(rows, dtype=dtype)
+    elevation = torch.tensor(SUN_ELEVATIONS_DEG, dtype=torch.float64).deg2rad()
+    azimuth = torch.arange(SUN_AZIMUTHS, dtype=torch.float64) * (2.0 * math.pi / SUN_AZIMUTHS)
+    grid_e, grid_a = torch.meshgrid(elevation, azimuth, indexing="ij")
+    return sun_direction_from_angles(grid_e.flatten(), grid_a.flatten()).to(dtype)
 
 
 def lamp_positions(points: Tensor) -> Tensor:

@@ -466,9 +466,7 @@ def draw_batch(model: DirectionModel, estimators: Estimators, config: Config,
         batch["target"] = target
         batch["target_shading"] = image_shading(target, scene.albedo)
     if m.direction_targets:  # each sample's direction has its own fixed lighting change
-        fixed = direction_params(config)
-        chosen = RelightParams(**{name: getattr(fixed, name)[k.cpu()] for name in
-                                  fixed.__dataclass_fields__ if getattr(fixed, name) is not None})
+        chosen = direction_params(config).select(k.cpu())
         target_k = relighter.transform(image, scene, scale_change(chosen.to(device), strength),
                                        context=context)
         batch["k_target"] = target_k

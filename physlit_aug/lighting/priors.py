@@ -96,10 +96,11 @@ class RelightParams:
     def to(self, device: torch.device | str) -> RelightParams:
         return RelightParams(**{name: getattr(self, name).to(device) for name in self._present()})
 
-    def select(self, index: int) -> RelightParams:
-        """The parameters of one sample, batch size 1."""
-        return RelightParams(**{name: getattr(self, name)[index : index + 1]
-                                for name in self._present()})
+    def select(self, index: int | Tensor) -> RelightParams:
+        """The parameters of one sample (an int: batch size 1) or of the samples a 1-d index
+        tensor picks, in its order (repeats allowed)."""
+        rows = slice(index, index + 1) if isinstance(index, int) else index
+        return RelightParams(**{name: getattr(self, name)[rows] for name in self._present()})
 
     def as_dict(self) -> dict[str, list[object]]:
         """Plain Python values (for manifests and logs); :meth:`from_dict` inverts it."""
@@ -277,9 +278,7 @@ def sample_relight_params(scene: SceneEstimate, severity: int, generator: torch.
     lamp_power = lamp_share.to(device, dtype) * e_ref * median_distance2
     lamp_intensity = lamp_power[:, None] * lamp_colour
     # Sun: elevation above the horizon (camera up is -y), any azimuth (0 = behind the camera).
-    cos_e = torch.cos(sun_elevation)
-    sun_direction = torch.stack([cos_e * torch.sin(sun_azimuth), -torch.sin(sun_elevation),
-                                 -cos_e * torch.cos(sun_azimuth)], dim=-1).to(device, dtype)
+    sun_direction = sun_direction_from_angles(sun_elevation, sun_azimuth).to(device, dtype)
     sun_irradiance = (sun_share.to(device, dtype) * e_ref)[:, None] * sun_colour
     return RelightParams(
         applied=applied.to(device), azimuth_deg=azimuth.to(device, dtype),
@@ -289,6 +288,19 @@ def sample_relight_params(scene: SceneEstimate, severity: int, generator: torch.
         sun_on=sun_on.to(device), sun_direction=sun_direction, sun_irradiance=sun_irradiance,
         shadow_strength=torch.full((batch,), level.shadow_strength, device=device, dtype=dtype),
     )
+
+
+def sun_direction_from_angles(elevation_rad: Tensor, azimuth_rad: Tensor) -> Tensor:
+    """Unit directions toward a sun ``(...,3)`` in the camera frame: ``elevation`` above the
+    horizon (camera up is ``-y``), ``azimuth`` about the vertical (0: behind the camera).
+
+    Example:
+        >>> sun_direction_from_angles(torch.tensor([0.0]), torch.tensor([0.0])).tolist()
+        [[0.0, -0.0, -1.0]]
+    """
+    cos_e = torch.cos(elevation_rad)
+    return torch.stack([cos_e * torch.sin(azimuth_rad), -torch.sin(elevation_rad),
+                        -cos_e * torch.cos(azimuth_rad)], dim=-1)
 
 
 def _clear_lamp(position: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
@@ -489,14 +501,17 @@ class MeterGrid:
 
 
 def meter_grid(scene: SceneEstimate, image: Tensor, base: Lighting, srgb: bool = False,
-               max_side: int = METER_MAX_SIDE) -> MeterGrid:
+               max_side: int = METER_MAX_SIDE,
+               effective_albedo: Tensor | None = None) -> MeterGrid:
     """Every ``s``-th pixel of ``scene`` in both directions, ``s`` the smallest stride that keeps
     the longer side at most ``max_side``, with the reflectance the relit image is formed with
     there: the ratio form's effective albedo of ``image`` (linear RGB, or sRGB with ``srgb``;
     converted after subsampling) under ``base`` (the floored
     fitted lighting, :func:`ratio_scene` and :func:`~physlit_aug.physics.cached.prepare_relight`),
     so that the meter sees what the output will show. Per pixel, hence the same for a whole
-    image and for its strips."""
+    image and for its strips; ``effective_albedo`` ``(B,3,H,W)``, where the caller has it at full
+    resolution (:class:`~physlit_aug.physics.cached.PreparedRelight`), is subsampled instead of
+    computed again (``image`` and ``base`` are then not needed)."""
     stride = max(1, math.ceil(max(scene.size) / max_side))
     grid = copy.copy(scene)
     for item in fields(scene):
@@ -506,11 +521,14 @@ def meter_grid(scene: SceneEstimate, image: Tensor, base: Lighting, srgb: bool =
     K = scene.K.clone()  # pixel (s u, s v) of the full image is pixel (u, v) of the grid
     K[:, :2, :] = K[:, :2, :] / stride
     object.__setattr__(grid, "K", K)
-    image = image[:, :, ::stride, ::stride]
-    image = srgb_to_linear(image) if srgb else image
-    prepared = prepare_relight(image, ratio_scene(grid, base))
-    return MeterGrid(normals=grid.normals, points=depth_to_points(grid.depth, K),
-                     albedo=prepared.effective_albedo.view_as(grid.normals))
+    if effective_albedo is not None:
+        albedo = effective_albedo[:, :, ::stride, ::stride]
+    else:
+        image = image[:, :, ::stride, ::stride]
+        image = srgb_to_linear(image) if srgb else image
+        albedo = prepare_relight(image, ratio_scene(grid, base)).effective_albedo.view_as(
+            grid.normals)
+    return MeterGrid(normals=grid.normals, points=depth_to_points(grid.depth, K), albedo=albedo)
 
 
 def auto_expose(lighting: Lighting, base: Lighting, params: RelightParams,

@@ -58,6 +58,9 @@ def test_sampling_is_deterministic_and_seed_dependent() -> None:
     assert a.as_dict() == b.as_dict()
     assert a.as_dict() != c.as_dict()
     assert a.batch_size == 4 and a.select(2).batch_size == 1
+    picked = a.select(torch.tensor([3, 0, 3]))  # an index tensor: those samples, in order
+    assert picked.batch_size == 3
+    assert picked.as_dict() == {k: [v[3], v[0], v[3]] for k, v in a.as_dict().items()}
 
 
 def test_rotation_moves_a_light_lobe_to_the_rotated_direction() -> None:

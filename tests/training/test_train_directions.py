@@ -170,7 +170,7 @@ def _model_and_batch(name: str, tmp_path: Path, generator_path: Path, alpha: flo
 def test_targets_scale_with_the_edit_strength(tmp_path: Path, generator_path: Path,
                                              monkeypatch: pytest.MonkeyPatch) -> None:
     # Every target is the product's relight by the drawn change at strength alpha / alpha_ref
-    # (alpha_ref: the middle of train.alpha, here 1): weaker edits aim at smaller changes.
+    # (alpha_ref: the middle of train.alpha, here 2): weaker edits aim at smaller changes.
     # (The image change itself need not grow monotonically with the strength: a turned
     # environment can look more like the original at a larger angle.)
     calls: list[tuple[lighting.RelightParams, torch.Tensor]] = []
@@ -181,19 +181,19 @@ def test_targets_scale_with_the_edit_strength(tmp_path: Path, generator_path: Pa
         return lighting.scale_change(params, strength)
 
     monkeypatch.setattr(td, "scale_change", recording)
-    config = td.load_config(_tiny("impl2", tmp_path, generator_path, alpha=[0.0, 2.0]))
+    config = td.load_config(_tiny("impl2", tmp_path, generator_path, alpha=[0.0, 4.0]))
     model = td.DirectionModel(load_generator(config.generator), config)
     estimators = td.make_estimators(config, seed=0)
     drawn = td.draw_batch(model, estimators, config, _gen(5), None, torch.device("cpu"))
     assert len(calls) == 2  # the light-conditioned target, then the per-direction one
     for params, strength in calls:
-        torch.testing.assert_close(strength, drawn["alpha"])
+        torch.testing.assert_close(strength, drawn["alpha"] / 2.0)
         assert params.batch_size == drawn["alpha"].shape[0]
     # The per-direction change is direction k's fixed change, at its full size for alpha_ref.
     fixed = td.direction_params(config)
     torch.testing.assert_close(calls[1][0].azimuth_deg, fixed.azimuth_deg[drawn["k"]])
     monkeypatch.undo()
-    scaled = lighting.scale_change(calls[1][0], drawn["alpha"])
+    scaled = lighting.scale_change(calls[1][0], drawn["alpha"] / 2.0)
     context = estimators.relighter.prepare(drawn["image"], drawn["scene"])
     torch.testing.assert_close(drawn["k_target"], estimators.relighter.transform(
         drawn["image"], drawn["scene"], scaled, context=context))
