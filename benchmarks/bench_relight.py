@@ -148,6 +148,13 @@ def main() -> None:
             throughput[name] = {"images per second": count / elapsed,
                                 "relit variants per second": count * args.variants / elapsed}
         report["dataloader"] = throughput
+        # 3. One warm RelitDataset item in this process (the workers filled the cache): cache
+        # read, context, variants.
+        start = time.perf_counter()
+        for index in range(len(dataset)):
+            dataset[index]
+        report["RelitDataset item ms, warm cache, one process"] = (
+            (time.perf_counter() - start) / len(dataset) * 1e3)
     report["peak rss MB"] = {
         "main process": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "largest worker": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
