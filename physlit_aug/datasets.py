@@ -34,7 +34,6 @@ from physlit_aug._version import __version__
 from physlit_aug.cache import SceneCache, cache_key
 from physlit_aug.image_types import to_batch
 from physlit_aug.lighting import RelightParams, sample_relight_params
-from physlit_aug.physics.geometry import depth_to_points
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.relighting import fit_lighting
@@ -203,10 +202,10 @@ class RelitDataset(Dataset):
                                                             self.epoch))
         variants, drawn = [], []
         context = self.transform.prepare(rgb, scene, lighting)
-        points = depth_to_points(scene.depth, scene.K)
         for _ in range(self.num_variants):
             params = sample_relight_params(scene, self.transform.severity, generator,
-                                           self.transform.p, points=points)
+                                           self.transform.p, points=context.points,
+                                           reference=context.reference)
             variants.append(self.transform.transform(rgb, scene, params, context=context))
             drawn.append(params)
         item: dict[str, Any] = {"image": rgb[0], "variants": torch.cat(variants),

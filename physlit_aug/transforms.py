@@ -45,9 +45,12 @@ from physlit_aug.lighting import (
     ambient_floor,
     auto_expose,
     base_for_draw,
+    lit_lights_only,
     mean_sh_basis,
     meter_grid,
+    meter_luminance,
     ratio_scene,
+    reference_irradiance,
     relight_visibility,
     relit_lighting,
     sample_relight_params,
@@ -90,7 +93,8 @@ class RelightContext:
     basis used for metering, the cached shading buffers (:class:`PreparedRelight`; None above
     :data:`CONTEXT_CACHE_MAX_PIXELS`, where strips are prepared as they are shaded), the camera
     points (where lamps are placed; None likewise), the shadow depth buffer (None without
-    shadows) and the grid auto-exposure meters lamps and suns on."""
+    shadows), the grid auto-exposure meters lamps and suns on and the view's metered luminance
+    under ``base``."""
 
     image: Tensor
     scene: SceneEstimate
@@ -100,6 +104,8 @@ class RelightContext:
     points: Tensor | None = None
     shadow: ShadowGeometry | None = None
     meter: MeterGrid | None = None
+    meter_base: Tensor | None = None  # meter_luminance(base, meter): the draw does not change it
+    reference: Tensor | None = None  # reference_irradiance(scene): what new lights are sized by
 
 
 @dataclass(frozen=True)
@@ -277,11 +283,13 @@ class PhysicsRelight(nn.Module):
         return estimate(image, depth=depth_source, intrinsics=self.decomposer,
                         fov_deg=self.fov_deg, max_side=self.max_side)
 
-    def make_params(self, scene: SceneEstimate, points: Tensor | None = None) -> RelightParams:
-        """Draw parameters for a batch (the 'sample' half); ``points`` are the scene's camera
-        points if already computed (``RelightContext.points``)."""
+    def make_params(self, scene: SceneEstimate, points: Tensor | None = None,
+                    reference: Tensor | None = None) -> RelightParams:
+        """Draw parameters for a batch (the 'sample' half); ``points`` and ``reference`` are the
+        scene's camera points and reference irradiance if already computed
+        (``RelightContext.points``, ``RelightContext.reference``)."""
         params = sample_relight_params(scene, self.severity, self.generator, self.p,
-                                       points=points)
+                                       points=points, reference=reference)
         if self.lighting_prior is not None:  # environments from the direction bank's prior
             from physlit_aug.latent.relight import sample_prior_sh
 
@@ -345,7 +353,8 @@ class PhysicsRelight(nn.Module):
             meter = meter_grid(scene, batch_image, base, srgb=True) if self.auto_exposure else None
             return RelightContext(image=batch_image, scene=scene, base=base,
                                   mean_basis=mean_basis, prepared=None, shadow=shadow,
-                                  meter=meter)
+                                  meter=meter, meter_base=self._meter_base(base, meter),
+                                  reference=reference_irradiance(scene))
         linear = srgb_to_linear(batch_image)
         # One SH basis serves the fit, the metering and the ratio shading.
         basis = sh_basis_maps(scene.normals)
@@ -364,7 +373,12 @@ class PhysicsRelight(nn.Module):
         return RelightContext(image=batch_image, scene=scene, base=base,
                               mean_basis=mean_basis, prepared=prepared,
                               points=prepared.points.view(b, 3, height, width), shadow=shadow,
-                              meter=meter)
+                              meter=meter, meter_base=self._meter_base(base, meter),
+                              reference=reference_irradiance(scene))
+
+    @staticmethod
+    def _meter_base(base: Lighting, meter: MeterGrid | None) -> Tensor | None:
+        return None if meter is None else meter_luminance(base, meter)
 
     @staticmethod
     def _relight_strips(context: RelightContext, lighting: Lighting,
@@ -402,16 +416,22 @@ class PhysicsRelight(nn.Module):
         if context is None:
             context = self.prepare(image, scene, base)
         base = base_for_draw(context.base, params, context.mean_basis)
-        lighting = relit_lighting(base, params, context.mean_basis)
+        # A lamp or sun that is off in the whole batch adds nothing: it is not shaded at all.
+        lighting, lit = lit_lights_only(relit_lighting(base, params, context.mean_basis), params)
         if self.auto_exposure:
-            meter = context.meter
+            meter, reference = context.meter, context.meter_base
             if meter is None:  # a context prepared while auto_exposure was off
                 meter = meter_grid(context.scene, context.image, context.base, srgb=True)
-            lighting = auto_expose(lighting, base, params, meter)
+                reference = None
+            if base is not context.base:  # the draw carries its own environment
+                reference = None
+            lighting = auto_expose(lighting, base, params, meter, base_luminance=reference)
         visibility = None
         # Visibility multiplies only lights that are on; with none on it is skipped (exactly 1).
-        if self.shadows and bool((params.lamp_on | params.sun_on).any()):
+        if self.shadows and lit:
             visibility = relight_visibility(context.scene, params, geometry=context.shadow)
+            if len(lit) < visibility.shape[1]:
+                visibility = visibility[:, lit]
         if context.prepared is None:
             out = self._relight_strips(context, lighting, visibility)
         else:
@@ -460,7 +480,8 @@ class PhysicsRelight(nn.Module):
                              f"{rgb.shape[0]}")
         context = self._prepare(rgb, scene, None, key=key, checked=True)
         if params is None:
-            params = self.make_params(scene, points=context.points)
+            params = self.make_params(scene, points=context.points,
+                                      reference=context.reference)
         self.last_params = params
         out = self.transform(rgb, scene, params, context=context)
         del rgb, context  # not needed for the conversion back (peak memory of huge images)

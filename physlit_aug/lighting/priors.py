@@ -168,15 +168,13 @@ def scale_change(params: RelightParams, strength: Tensor | float) -> RelightPara
                    sun_irradiance=params.sun_irradiance * s[:, None])
 
 
-def _signed(generator: torch.Generator, batch: int, bound: float) -> Tensor:
-    """Magnitude in ``[0.5, 1] * bound`` with a random sign (see :mod:`severity`)."""
-    magnitude = (0.5 + 0.5 * torch.rand(batch, generator=generator)) * bound
-    sign = torch.where(torch.rand(batch, generator=generator) < 0.5, -1.0, 1.0)
-    return magnitude * sign
+_DRAWS = 22
+"""Uniform numbers one :func:`sample_relight_params` call takes from the generator per sample."""
 
 
-def _uniform(generator: torch.Generator, batch: int, low: float, high: float) -> Tensor:
-    return low + (high - low) * torch.rand(batch, generator=generator)
+def _scaled(uniform: Tensor, low: float, high: float) -> Tensor:
+    """``uniform`` in [0, 1) mapped to [low, high)."""
+    return low + (high - low) * uniform
 
 
 _NEUTRAL_RGB: dict[tuple[torch.dtype, torch.device], Tensor] = {}
@@ -217,7 +215,8 @@ def reference_irradiance(scene: SceneEstimate) -> Tensor:
 
 
 def sample_relight_params(scene: SceneEstimate, severity: int, generator: torch.Generator,
-                          p: float = 1.0, points: Tensor | None = None) -> RelightParams:
+                          p: float = 1.0, points: Tensor | None = None,
+                          reference: Tensor | None = None) -> RelightParams:
     """Draw relighting parameters for every image of ``scene`` at ``severity`` (1..5).
 
     Random numbers come only from ``generator`` (CPU), in a fixed order, so a seed reproduces a
@@ -230,6 +229,7 @@ def sample_relight_params(scene: SceneEstimate, severity: int, generator: torch.
         generator: a CPU ``torch.Generator``.
         p: probability that each sample is relit at all.
         points: the scene's camera-frame points (``depth_to_points``), if already computed.
+        reference: :func:`reference_irradiance` of ``scene``, if already computed.
 
     Returns:
         :class:`RelightParams` on the scene's device.
@@ -239,26 +239,29 @@ def sample_relight_params(scene: SceneEstimate, severity: int, generator: torch.
         raise ValueError(f"p must be in [0, 1], got {p}")
     batch = scene.batch_size
     height, width = scene.size
-    applied = torch.rand(batch, generator=generator) < p
-    azimuth = _signed(generator, batch, level.rotation_deg)
-    elevation = _signed(generator, batch, level.elevation_deg)
-    stops = _signed(generator, batch, level.stops)
-    mired = _signed(generator, batch, level.mireds)
-    ambient = _signed(generator, batch, level.ambient_stops)
-    lamp_on = torch.rand(batch, generator=generator) < level.lamp_probability
-    lamp_u = torch.rand(batch, generator=generator) * (width - 1)
-    lamp_v = torch.rand(batch, generator=generator) * 0.7 * (height - 1)  # upper 70% of view
-    lamp_fraction = _uniform(generator, batch, *LAMP_DEPTH_FRACTION)
-    lamp_kelvin = _uniform(generator, batch, *LAMP_KELVIN)
-    lamp_share = (0.5 + 0.5 * torch.rand(batch, generator=generator)) * level.lamp_share
-    sun_on = torch.rand(batch, generator=generator) < level.sun_probability
-    sun_elevation = torch.deg2rad(_uniform(generator, batch, *SUN_ELEVATION_DEG))
-    sun_azimuth = torch.deg2rad(_uniform(generator, batch, -180.0, 180.0))
-    sun_kelvin = _uniform(generator, batch, *SUN_KELVIN)
-    sun_share = (0.5 + 0.5 * torch.rand(batch, generator=generator)) * level.sun_share
+    # All uniforms of the draw in one call, one row per quantity (the generator hands them out
+    # in order: the same numbers as one call per row).
+    draws = torch.rand(_DRAWS, batch, generator=generator)
+    applied = draws[0] < p
+    # Rotation, elevation, stops, mireds, ambient: magnitude in [0.5, 1] x bound, random sign.
+    bounds = torch.tensor([level.rotation_deg, level.elevation_deg, level.stops, level.mireds,
+                           level.ambient_stops])[:, None]
+    signed = (0.5 + 0.5 * draws[1:11:2]) * bounds * torch.where(draws[2:11:2] < 0.5, -1.0, 1.0)
+    azimuth, elevation, stops, mired, ambient = signed
+    lamp_on = draws[11] < level.lamp_probability
+    lamp_u = draws[12] * (width - 1)
+    lamp_v = draws[13] * 0.7 * (height - 1)  # upper 70% of view
+    lamp_fraction = _scaled(draws[14], *LAMP_DEPTH_FRACTION)
+    lamp_kelvin = _scaled(draws[15], *LAMP_KELVIN)
+    lamp_share = (0.5 + 0.5 * draws[16]) * level.lamp_share
+    sun_on = draws[17] < level.sun_probability
+    sun_elevation = torch.deg2rad(_scaled(draws[18], *SUN_ELEVATION_DEG))
+    sun_azimuth = torch.deg2rad(_scaled(draws[19], -180.0, 180.0))
+    sun_kelvin = _scaled(draws[20], *SUN_KELVIN)
+    sun_share = (0.5 + 0.5 * draws[21]) * level.sun_share
 
     device, dtype = scene.device, scene.depth.dtype
-    e_ref = reference_irradiance(scene).to(dtype)
+    e_ref = (reference_irradiance(scene) if reference is None else reference).to(dtype)
     # Lamp: in front of the surface seen at a random pixel, lifted toward the ceiling.
     rows = lamp_v.round().long().clamp(0, height - 1).to(device)
     cols = lamp_u.round().long().clamp(0, width - 1).to(device)
@@ -270,8 +273,8 @@ def sample_relight_params(scene: SceneEstimate, severity: int, generator: torch.
     lamp_position[:, 2] = lamp_position[:, 2].clamp_min(0.1 * anchor[:, 2])
     # Distances over a regular subsample of pixels (every 4th row and column).
     sparse = points[:, :, ::4, ::4].flatten(2)  # (B,3,P)
-    lamp_position, distance = _clear_lamp(lamp_position, sparse)
-    median_distance2 = distance.median(dim=1).values ** 2
+    lamp_position, median_distance = _clear_lamp(lamp_position, sparse)
+    median_distance2 = median_distance**2
     # One black-body evaluation for both lights' colours (each integrates Planck's law).
     colours = white_balanced_rgb(torch.cat([lamp_kelvin, sun_kelvin]).to(dtype)).to(device)
     lamp_colour, sun_colour = colours[:batch], colours[batch:]
@@ -306,17 +309,18 @@ def sun_direction_from_angles(elevation_rad: Tensor, azimuth_rad: Tensor) -> Ten
 def _clear_lamp(position: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
     """Pull each lamp ``(B,3)`` toward the camera (along its ray from the origin, by the first
     factor of :data:`LAMP_PULL` that works) until no surface point ``(B,3,P)`` is closer than
-    :data:`LAMP_CLEARANCE` of the median distance; returns the positions and their distances
-    ``(B,P)`` to the points. A lamp almost touching a wall would otherwise burn a white blob
-    into it (inverse-square falloff), which no room lamp does."""
+    :data:`LAMP_CLEARANCE` of the median distance; returns the positions and their median
+    distances ``(B,)`` to the points. A lamp almost touching a wall would otherwise burn a white
+    blob into it (inverse-square falloff), which no room lamp does."""
     pull = torch.tensor(LAMP_PULL, dtype=position.dtype, device=position.device)
     candidates = position[:, None, :] * pull[None, :, None]  # (B,C,3)
     distance = length(points[:, None] - candidates[..., None], dim=2, keepdim=False)  # (B,C,P)
-    clear = distance.amin(dim=2) >= LAMP_CLEARANCE * distance.median(dim=2).values  # (B,C)
+    median = distance.median(dim=2).values  # (B,C)
+    clear = distance.amin(dim=2) >= LAMP_CLEARANCE * median
     clear[:, -1] = True  # the nearest candidate to the camera when none is clear
     choice = clear.to(torch.int64).argmax(dim=1)  # the first clear candidate
     index = torch.arange(position.shape[0], device=position.device)
-    return candidates[index, choice], distance[index, choice]
+    return candidates[index, choice], median[index, choice]
 
 
 def rotation_matrix(azimuth_deg: Tensor, elevation_deg: Tensor) -> Tensor:
@@ -531,31 +535,62 @@ def meter_grid(scene: SceneEstimate, image: Tensor, base: Lighting, srgb: bool =
     return MeterGrid(normals=grid.normals, points=depth_to_points(grid.depth, K), albedo=albedo)
 
 
+def meter_luminance(lighting: Lighting, grid: MeterGrid) -> Tensor:
+    """Mean luminance ``(B,)`` of the view under ``lighting`` as :func:`auto_expose` meters it:
+    the diffuse radiance (albedo times shading clamped at 0, unshadowed) on ``grid``."""
+    dtype = lighting.sh.dtype
+    normals, points, albedo = (grid.normals.to(dtype), grid.points.to(dtype),
+                               grid.albedo.to(dtype))
+    radiance = albedo * diffuse_shading(normals, lighting, points)
+    return luminance(radiance, dim=1).mean(dim=(1, 2, 3))
+
+
 def auto_expose(lighting: Lighting, base: Lighting, params: RelightParams,
-                grid: MeterGrid) -> Lighting:
+                grid: MeterGrid, base_luminance: Tensor | None = None) -> Lighting:
     """Scale the whole new ``lighting`` (environment, lamp and sun) so that the view's mean
     luminance is ``2^stops`` times what it is under ``base``, the lighting it was drawn from.
 
     A camera with auto-exposure meters the total light: a lamp or sun added to a room makes it
     brighter only as far as ``stops`` says, and the rest of the room darkens relative to it, as
     in a photograph. Both means are of the diffuse radiance (albedo times shading clamped at 0,
-    unshadowed) on ``grid``, a regular subsample of the view (:func:`meter_grid`).
+    unshadowed) on ``grid``, a regular subsample of the view (:func:`meter_grid`);
+    ``base_luminance`` is :func:`meter_luminance` of ``base`` if already computed (it does not
+    depend on the draw).
     """
+    if base_luminance is None:
+        base_luminance = meter_luminance(base, grid)
     dtype = lighting.sh.dtype
-    normals, points, albedo = (grid.normals.to(dtype), grid.points.to(dtype),
-                               grid.albedo.to(dtype))
-
-    def mean_luminance(light: Lighting) -> Tensor:
-        radiance = albedo * diffuse_shading(normals, light, points)
-        return luminance(radiance, dim=1).mean(dim=(1, 2, 3))
-
-    target = mean_luminance(base) * torch.exp2(params.stops.to(dtype))
-    gain = (target / mean_luminance(lighting).clamp_min(1e-8))[:, None, None]
+    target = base_luminance.to(dtype) * torch.exp2(params.stops.to(dtype))
+    gain = (target / meter_luminance(lighting, grid).clamp_min(1e-8))[:, None, None]
     point, sun = lighting.point_lights, lighting.directional_lights
     return Lighting(
         sh=lighting.sh * gain,
         point_lights=None if point is None else replace(point, intensity=point.intensity * gain),
         directional_lights=None if sun is None else replace(sun, irradiance=sun.irradiance * gain))
+
+
+def lit_lights_only(lighting: Lighting, params: RelightParams) -> tuple[Lighting, list[int]]:
+    """Drop the lamp and/or the sun of :func:`relit_lighting` where no sample of the batch has
+    it on; returns the lighting and the indices of the lights kept (0 lamp, 1 sun: the channels
+    of :func:`relight_visibility` that go with it).
+
+    A light that is off has zero intensity and adds exactly nothing, so the shading is the same;
+    skipping it saves its per-pixel geometry (most of the cost of the discrete lights).
+
+    Example:
+        >>> sh = torch.zeros(1, 9, 3)
+        >>> light = relit_lighting(Lighting(sh=sh), identity_params(1))
+        >>> kept, channels = lit_lights_only(light, identity_params(1))
+        >>> kept.num_point_lights, kept.num_directional_lights, channels
+        (0, 0, [])
+    """
+    lamp, sun = bool(params.lamp_on.any()), bool(params.sun_on.any())
+    channels = [index for index, on in enumerate((lamp, sun)) if on]
+    if lamp and sun:
+        return lighting, channels
+    kept = Lighting(sh=lighting.sh, point_lights=lighting.point_lights if lamp else None,
+                    directional_lights=lighting.directional_lights if sun else None)
+    return kept, channels
 
 
 def _with_shading(scene: SceneEstimate, shading: Tensor) -> SceneEstimate:

@@ -357,6 +357,20 @@ def sh_fit(normals: Tensor, shading: Tensor, mask: Tensor | None = None,
     return shading_coefficients * (math.pi / _per_coefficient(SH_ZONAL_A, design))[:, None]
 
 
+_ICOSAHEDRON_CACHE: dict[tuple[torch.dtype, torch.device], tuple[Tensor, Tensor]] = {}
+
+
+def _icosahedron_band2(dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor]:
+    """The 12 unit icosahedron vertices ``(12,3)`` and the band-2 basis at them ``(12,5)``,
+    computed once per dtype and device (constants of :func:`sh_rotation_matrix`)."""
+    key = (dtype, device)
+    if key not in _ICOSAHEDRON_CACHE:
+        vertices = torch.tensor(_ICOSAHEDRON, dtype=dtype, device=device)
+        vertices = vertices / vertices.norm(dim=-1, keepdim=True)
+        _ICOSAHEDRON_CACHE[key] = vertices, sh_basis(vertices)[:, 4:]
+    return _ICOSAHEDRON_CACHE[key]
+
+
 def sh_rotation_matrix(rotation: Tensor) -> Tensor:
     """The ``9x9`` block-diagonal matrix ``M(R)`` with ``Y(R w) = M(R) Y(w)`` for all ``w``.
 
@@ -386,9 +400,7 @@ def sh_rotation_matrix(rotation: Tensor) -> Tensor:
     """
     axes = list(_BAND1_AXES)
     band1 = rotation[..., axes, :][..., :, axes]
-    vertices = torch.tensor(_ICOSAHEDRON, dtype=rotation.dtype, device=rotation.device)
-    vertices = vertices / vertices.norm(dim=-1, keepdim=True)
-    band2_at_vertices = sh_basis(vertices)[:, 4:]  # (12, 5)
+    vertices, band2_at_vertices = _icosahedron_band2(rotation.dtype, rotation.device)
     rotated_vertices = torch.matmul(vertices, rotation.transpose(-1, -2))  # rows R u_i
     band2_rotated = sh_basis(rotated_vertices)[..., 4:]  # (..., 12, 5)
     band2 = torch.matmul(band2_rotated.transpose(-1, -2), band2_at_vertices)

@@ -60,31 +60,39 @@ def screen_space_visibility(points: Tensor, depth: Tensor, K: Tensor, to_light: 
     """
     batch, _, height, width = depth.shape
     dtype, device = depth.dtype, depth.device
-
-    # ~30 passes per step over small maps, so the overheads matter: steps are evaluated
-    # together along dim 1 (up to CHUNK_SAMPLES samples at a time), constants are 0-d tensors of
-    # the working dtype (a Python number is converted on every pass), coordinates are separate
-    # contiguous maps, and tests that cannot change the result are skipped. The arithmetic of
-    # each sample is that of marching one step at a time.
-    def constant(value: float) -> Tensor:
-        return torch.tensor(value, dtype=dtype, device=device)
-
+    # The projection is linear in homogeneous coordinates, so along a ray every sample's
+    # (grid-u numerator, grid-v numerator, z) is h0 + f dh with per-pixel h0, dh and the step's
+    # fraction f: three fused passes per step, one division per coordinate, one gather, and the
+    # depth test as one interval test on seen / z. Steps are marched together along dim 1 (up to
+    # CHUNK_SAMPLES samples at a time): few and small maps are overhead-bound.
     start = bias * points[:, 2:3]
     span = (max_distance - start).clamp_min(0.0)
-    x0, y0, z0 = (points[:, i : i + 1].contiguous() for i in range(3))
-    lx, ly, lz = (to_light[:, i : i + 1].contiguous() for i in range(3))
-    fx, fy = K[:, 0, 0].view(-1, 1, 1, 1), K[:, 1, 1].view(-1, 1, 1, 1)
-    cx, cy = K[:, 0, 2].view(-1, 1, 1, 1), K[:, 1, 2].view(-1, 1, 1, 1)
-    skew = K[:, 0, 1].view(-1, 1, 1, 1)
-    # A zero skew term adds exactly nothing.
-    has_skew = bool((skew != 0).any())
-    eps, zero = constant(EPS), constant(0.0)
-    # Behind (or at) the camera a sample's z*(1 - margin) <= EPS < every buffer depth: the
-    # in-front test already fails, so the explicit z > EPS test is needed only for depth <= EPS.
-    near_camera = bool((depth <= eps).any())
-    scale_u, scale_v = constant(2.0 / max(width - 1, 1)), constant(2.0 / max(height - 1, 1))
-    last_u, last_v, one = constant(width - 1), constant(height - 1), constant(1.0)
-    front, thick = constant(1.0 - DEPTH_MARGIN), constant(thickness)
+    # Rows of grid = M K p / z (grid_sample's [-1, 1] coordinates, align_corners=True): M maps
+    # pixel (u, v, 1) to (2u/(W-1) - 1, 2v/(H-1) - 1, 1).
+    scale_u, scale_v = 2.0 / max(width - 1, 1), 2.0 / max(height - 1, 1)
+    M = torch.tensor([[scale_u, 0.0, -1.0], [0.0, scale_v, -1.0], [0.0, 0.0, 1.0]],
+                     dtype=dtype, device=device)
+    P = M @ K  # (B,3,3)
+
+    def project(vectors: Tensor) -> Tensor:
+        return torch.einsum("bij,bjhw->bihw", P, vectors)
+
+    direction = project(to_light)
+    h0 = project(points) + start * direction  # at t = start
+    dh = span * direction  # from t = start to t = max_distance
+    h0u, h0v, h0z = (h0[:, i : i + 1].contiguous() for i in range(3))
+    dhu, dhv, dhz = (dh[:, i : i + 1].expand(batch, 1, height, width).contiguous()
+                     for i in range(3))
+    # A sample is blocked when the buffer depth `seen` there is in front of it by more than the
+    # margin yet within the occluder thickness behind the buffer:
+    # z / (1 + thickness) < seen < z (1 - margin), i.e. |seen / z - centre| < half.
+    low, high = 1.0 / (1.0 + thickness), 1.0 - DEPTH_MARGIN
+    centre = torch.tensor((low + high) / 2, dtype=dtype, device=device)
+    half = torch.tensor((high - low) / 2, dtype=dtype, device=device)
+    eps = torch.tensor(EPS, dtype=dtype, device=device)
+    # Behind (or at) the camera z is clamped to EPS: seen / EPS is far above the interval unless
+    # the buffer itself holds depths near EPS, which only then needs the explicit test.
+    near_camera = bool((depth <= 2.0 * EPS).any())
     occluded = torch.zeros(batch, 1, height, width, dtype=torch.bool, device=device)
     chunk = max(1, min(steps, CHUNK_SAMPLES // max(1, batch * height * width)))
     for first in range(0, steps, chunk):
@@ -92,27 +100,17 @@ def screen_space_visibility(points: Tensor, depth: Tensor, K: Tensor, to_light: 
         # Sample i sits at t = start + span (i + 1) / steps along the ray.
         fractions = torch.tensor([(i + 1) / steps for i in range(first, first + count)],
                                  dtype=dtype, device=device).view(1, count, 1, 1)
-        t = start + span * fractions  # (B,S,H,W)
-        x, y, z = x0 + t * lx, y0 + t * ly, z0 + t * lz
+        z = torch.addcmul(h0z, fractions, dhz)  # (B,S,H,W)
         near = z.clamp_min(eps)
-        u = fx * x / near
-        if has_skew:
-            u = u + skew * y / near
-        u = u + cx
-        v = fy * y / near + cy
         grid = torch.empty(batch, count, height, width, 2, dtype=dtype, device=device)
-        torch.sub(u * scale_u, one, out=grid[..., 0])
-        torch.sub(v * scale_v, one, out=grid[..., 1])
+        torch.div(torch.addcmul(h0u, fractions, dhu), near, out=grid[..., 0])
+        torch.div(torch.addcmul(h0v, fractions, dhv), near, out=grid[..., 1])
+        # Outside the frame the buffer reads 0 (zeros padding): never in front of a sample.
         seen = F.grid_sample(depth, grid.view(batch, count * height, width, 2), mode="nearest",
-                             padding_mode="border", align_corners=True)
-        seen = seen.view(batch, count, height, width)
-        # Comparisons are the slow passes on a CPU: the strict tests are folded into one
-        # minimum (for finite floats a > b exactly when a - b > 0), the frame test into another.
-        strict = torch.minimum(z * front - seen,  # the buffer is in front of the sample...
-                               seen - (z - thick * seen))  # ...but close enough to block it
+                             padding_mode="zeros", align_corners=True)
+        ratio = seen.view(batch, count, height, width).div_(near)
+        hit = ratio.sub_(centre).abs_() < half
         if near_camera:
-            strict = torch.minimum(strict, z - eps)
-        frame = torch.minimum(torch.minimum(u, last_u - u), torch.minimum(v, last_v - v))
-        hit = (strict > zero) & (frame >= zero)
+            hit &= z > eps
         occluded |= hit.any(dim=1, keepdim=True) if count > 1 else hit
     return (~occluded).to(dtype)

@@ -11,9 +11,12 @@ from physlit_aug.lighting import (
     ambient_floor,
     auto_expose,
     identity_params,
+    lit_lights_only,
     mean_sh_basis,
     meter_grid,
+    meter_luminance,
     ratio_scene,
+    reference_irradiance,
     relight_visibility,
     relit_lighting,
     rotation_matrix,
@@ -314,3 +317,49 @@ def test_lamps_keep_their_distance_from_every_surface() -> None:
     distance = (points - params.lamp_position[:, :, None]).norm(dim=1)
     nearest, median = distance.amin(dim=1), distance.median(dim=1).values
     assert bool((nearest >= 0.9 * LAMP_CLEARANCE * median).all()), nearest / median
+
+
+def test_lights_off_in_the_whole_batch_are_dropped_without_changing_a_pixel() -> None:
+    scene, image = _rooms(size=48)
+    base = ambient_floor(pa.fit_lighting(image, scene), mean_sh_basis(scene))
+    prepared = prepare_relight(srgb_to_linear(image), ratio_scene(scene, base))
+    params = sample_relight_params(scene, 5, torch.Generator().manual_seed(3))
+    for lamp, sun, channels in ((True, False, [0]), (False, True, [1]), (False, False, []),
+                                (True, True, [0, 1])):
+        draw = replace(params, lamp_on=torch.full((12,), lamp), sun_on=torch.full((12,), sun))
+        full = relit_lighting(base, draw)
+        visibility = relight_visibility(scene, draw)
+        kept, lit = lit_lights_only(full, draw)
+        assert lit == channels
+        assert kept.num_point_lights == int(lamp) and kept.num_directional_lights == int(sun)
+        expected = relight_prepared(prepared, full, visibility)
+        got = relight_prepared(prepared, kept, visibility[:, lit] if lit else None)
+        torch.testing.assert_close(got, expected, rtol=1e-6, atol=1e-7)
+
+
+def test_auto_exposure_with_the_base_luminance_given_equals_it_computed() -> None:
+    scene, image = _rooms(size=48)
+    base = ambient_floor(pa.fit_lighting(image, scene), mean_sh_basis(scene))
+    params = sample_relight_params(scene, 4, torch.Generator().manual_seed(0))
+    grid = meter_grid(scene, image, base, srgb=True)
+    lighting = relit_lighting(base, params, mean_sh_basis(scene))
+    computed = auto_expose(lighting, base, params, grid)
+    given = auto_expose(lighting, base, params, grid, base_luminance=meter_luminance(base, grid))
+    assert torch.equal(computed.sh, given.sh)
+    # A wrong reference is used, not ignored: twice the base luminance, twice the gain.
+    doubled = auto_expose(lighting, base, params, grid,
+                          base_luminance=2.0 * meter_luminance(base, grid))
+    torch.testing.assert_close(doubled.sh, 2.0 * computed.sh)
+
+
+def test_a_draw_takes_a_fixed_count_of_numbers_from_the_generator() -> None:
+    # Replays and the variants of RelitDataset rely on the generator advancing by exactly
+    # _DRAWS numbers per sample, whatever the scene.
+    from physlit_aug.lighting.priors import _DRAWS
+
+    scene, _ = _rooms(size=32)
+    generator = torch.Generator().manual_seed(5)
+    sample_relight_params(scene, 3, generator, reference=reference_irradiance(scene))
+    reference = torch.Generator().manual_seed(5)
+    torch.rand(_DRAWS, scene.batch_size, generator=reference)
+    assert torch.equal(torch.rand(4, generator=generator), torch.rand(4, generator=reference))
