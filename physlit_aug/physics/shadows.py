@@ -10,6 +10,8 @@ visible in the image (outside the frame, behind objects) casts no shadow.
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -85,15 +87,16 @@ def screen_space_visibility(points: Tensor, depth: Tensor, K: Tensor, to_light: 
                      for i in range(3))
     # A sample is blocked when the buffer depth `seen` there is in front of it by more than the
     # margin yet within the occluder thickness behind the buffer:
-    # z / (1 + thickness) < seen < z (1 - margin), i.e. |seen / z - centre| < half.
+    # z / (1 + thickness) < seen < z (1 - margin), i.e. |seen / z - centre| < half. The smallest
+    # |seen / z - centre| over the steps is kept (a float minimum is cheaper than a comparison).
     low, high = 1.0 / (1.0 + thickness), 1.0 - DEPTH_MARGIN
     centre = torch.tensor((low + high) / 2, dtype=dtype, device=device)
-    half = torch.tensor((high - low) / 2, dtype=dtype, device=device)
+    half = (high - low) / 2
     eps = torch.tensor(EPS, dtype=dtype, device=device)
     # Behind (or at) the camera z is clamped to EPS: seen / EPS is far above the interval unless
     # the buffer itself holds depths near EPS, which only then needs the explicit test.
     near_camera = bool((depth <= 2.0 * EPS).any())
-    occluded = torch.zeros(batch, 1, height, width, dtype=torch.bool, device=device)
+    closest = torch.full((batch, 1, height, width), math.inf, dtype=dtype, device=device)
     chunk = max(1, min(steps, CHUNK_SAMPLES // max(1, batch * height * width)))
     for first in range(0, steps, chunk):
         count = min(chunk, steps - first)
@@ -101,16 +104,18 @@ def screen_space_visibility(points: Tensor, depth: Tensor, K: Tensor, to_light: 
         fractions = torch.tensor([(i + 1) / steps for i in range(first, first + count)],
                                  dtype=dtype, device=device).view(1, count, 1, 1)
         z = torch.addcmul(h0z, fractions, dhz)  # (B,S,H,W)
-        near = z.clamp_min(eps)
+        near = z.clamp_min(eps) if near_camera else z.clamp_min_(eps)
         grid = torch.empty(batch, count, height, width, 2, dtype=dtype, device=device)
         torch.div(torch.addcmul(h0u, fractions, dhu), near, out=grid[..., 0])
         torch.div(torch.addcmul(h0v, fractions, dhv), near, out=grid[..., 1])
         # Outside the frame the buffer reads 0 (zeros padding): never in front of a sample.
         seen = F.grid_sample(depth, grid.view(batch, count * height, width, 2), mode="nearest",
                              padding_mode="zeros", align_corners=True)
-        ratio = seen.view(batch, count, height, width).div_(near)
-        hit = ratio.sub_(centre).abs_() < half
+        offset = seen.view(batch, count, height, width).div_(near).sub_(centre).abs_()
         if near_camera:
-            hit &= z > eps
-        occluded |= hit.any(dim=1, keepdim=True) if count > 1 else hit
-    return (~occluded).to(dtype)
+            offset = torch.where(z > eps, offset, math.inf)
+        if count > 1:
+            offset = offset.amin(dim=1, keepdim=True)
+        torch.minimum(closest, offset, out=closest)
+    # NaN offsets (none from finite inputs) would count as unblocked, as a failed test does.
+    return (~(closest < half)).to(dtype)
