@@ -5,7 +5,9 @@ behind the visible surface, i.e. some sample ``q = x + t l`` projects to a pixel
 front of ``q`` (by more than a bias) yet not so far in front that the occluder could not reach the
 ray (an assumed occluder thickness). This is the screen-space ray marching used in real-time
 renderers (e.g. McGuire & Mara, "Efficient GPU Screen-Space Ray Tracing", JCGT 2014); what is not
-visible in the image (outside the frame, behind objects) casts no shadow.
+visible in the image (outside the frame, behind objects) casts no shadow. A sample reads the pixel
+whose footprint it falls in (nearest pixel centre), so the frame ends half a pixel beyond the
+outermost pixel centres.
 """
 
 from __future__ import annotations
