@@ -44,6 +44,15 @@ def test_shipped_config_is_valid() -> None:
     assert tg.weights_megabytes(tg.build_generator(config.model)) < tg.MAX_WEIGHTS_MB
 
 
+def test_continuation_config_is_the_generator_config_but_budget_and_assets() -> None:
+    configs = Path(__file__).resolve().parents[2] / "training/configs"
+    base = tg.load_config(configs / "generator.yaml")
+    cont = tg.load_config(configs / "generator_continue.yaml")
+    assert cont.model == base.model and cont.data == base.data and cont.loss == base.loss
+    assert cont.output.assets_dir != base.output.assets_dir  # never over the bundled weights
+    assert cont.train.time_budget_minutes > 0
+
+
 @pytest.mark.parametrize("overrides, match", [
     ({"train": {"stepz": 3}}, r"unknown key\(s\) \['stepz'\] in train"),
     ({"colour": 1}, r"unknown key\(s\) \['colour'\]"),
