@@ -113,10 +113,10 @@ def from_batch(rgb: Tensor, alpha: Tensor | None, fmt: ImageFormat) -> Any:
     elif fmt.channels == 4:
         assert alpha is not None
         out = torch.cat([rgb, alpha.to(rgb.dtype)], dim=1)
-    out = out.clamp(0.0, 1.0)
+    out = out.clamp(0.0, 1.0)  # a new tensor: the in-place steps below touch only it
     if fmt.kind == "tensor":
         if fmt.dtype == torch.uint8:
-            out = (out * 255.0).round().to(torch.uint8)
+            out = out.mul_(255.0).round_().to(torch.uint8)
         else:
             out = out.to(fmt.dtype)
         out = out.to(fmt.device)
