@@ -23,6 +23,7 @@ References:
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -357,18 +358,16 @@ def sh_fit(normals: Tensor, shading: Tensor, mask: Tensor | None = None,
     return shading_coefficients * (math.pi / _per_coefficient(SH_ZONAL_A, design))[:, None]
 
 
-_ICOSAHEDRON_CACHE: dict[tuple[torch.dtype, torch.device], tuple[Tensor, Tensor]] = {}
-
-
+@functools.lru_cache(maxsize=8)
 def _icosahedron_band2(dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor]:
     """The 12 unit icosahedron vertices ``(12,3)`` and the band-2 basis at them ``(12,5)``,
-    computed once per dtype and device (constants of :func:`sh_rotation_matrix`)."""
-    key = (dtype, device)
-    if key not in _ICOSAHEDRON_CACHE:
+    constants of :func:`sh_rotation_matrix` built once per dtype and device (as normal tensors
+    even when first asked for under ``torch.inference_mode``, so autograd can use them later;
+    the pattern of :func:`physlit_aug.physics.color._cmf_quadrature`)."""
+    with torch.inference_mode(False), torch.no_grad():
         vertices = torch.tensor(_ICOSAHEDRON, dtype=dtype, device=device)
         vertices = vertices / vertices.norm(dim=-1, keepdim=True)
-        _ICOSAHEDRON_CACHE[key] = vertices, sh_basis(vertices)[:, 4:]
-    return _ICOSAHEDRON_CACHE[key]
+        return vertices, sh_basis(vertices)[:, 4:]
 
 
 def sh_rotation_matrix(rotation: Tensor) -> Tensor:

@@ -621,5 +621,18 @@ def test_rotation_gradcheck() -> None:
     assert torch.autograd.gradcheck(sh_rotate, (sh, rotation))
 
 
+def test_rotation_is_differentiable_after_a_first_call_under_inference_mode() -> None:
+    # Its constants are cached on first use; built under inference_mode they would be inference
+    # tensors, which autograd refuses to save. float32 on purpose: gradcheck above runs float64.
+    from physlit_aug.physics import sh as sh_module
+
+    sh_module._icosahedron_band2.cache_clear()
+    with torch.inference_mode():
+        sh_rotation_matrix(torch.eye(3)[None])
+    rotation = torch.eye(3)[None].requires_grad_(True)
+    sh_rotation_matrix(rotation).sum().backward()
+    assert rotation.grad is not None and bool(torch.isfinite(rotation.grad).all())
+
+
 def test_zonal_constants() -> None:
     assert SH_ZONAL_A == pytest.approx((math.pi, 2 * math.pi / 3, math.pi / 4))
