@@ -30,7 +30,9 @@ from skimage import data
 import physlit_aug as pa
 from physlit_aug.estimators.api import DEFAULT_DEPTH_ESTIMATOR
 from physlit_aug.estimators.base import EstimatorNotAvailableError, get_depth_estimator
-from physlit_aug.lighting import sample_relight_params
+from physlit_aug.lighting import sample_relight_params, shadow_geometry
+from physlit_aug.lighting.priors import SHADOW_STEPS
+from physlit_aug.physics.shadows import screen_space_visibility
 from physlit_aug.relighting import fit_lighting
 
 PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "hubble_deep_field", "immunohistochemistry")
@@ -119,6 +121,15 @@ def main() -> None:
         params = sample_relight_params(scene, 3, generator)
         return transform.transform(image, scene, params, base=base)
 
+    # The screen-space shadow trace alone (part of the calls above when a lamp or sun is on).
+    geometry = shadow_geometry(scene)
+    sun = torch.tensor([0.3, -0.8, -0.52]).view(1, 3, 1, 1)
+    sun = sun / sun.norm(dim=1, keepdim=True)
+
+    def trace_sun() -> torch.Tensor:
+        return screen_space_visibility(geometry.points, geometry.depth, geometry.K, sun,
+                                       geometry.extent, steps=SHADOW_STEPS)
+
     array = (image[0].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
     pixels = photos[0]["image"]
     timings = {
@@ -126,6 +137,8 @@ def main() -> None:
             relight_cached, 1),
         "PhysicsRelight(uint8 image, scene=scene) (the call users make)": per_image_ms(
             lambda: transform(pixels, scene=scene), 1),
+        f"shadow trace, one sun, {SHADOW_STEPS} steps at the shadow resolution "
+        f"({geometry.depth.shape[-1]}x{geometry.depth.shape[-2]})": per_image_ms(trace_sun, 1),
         "A.Illumination": per_image_ms(lambda: A.Illumination(p=1.0)(image=array), 1),
         "A.RandomShadow": per_image_ms(lambda: A.RandomShadow(p=1.0)(image=array), 1),
         "A.PlanckianJitter": per_image_ms(lambda: A.PlanckianJitter(p=1.0)(image=array), 1),

@@ -33,7 +33,7 @@ from torch.utils.data import Dataset
 from physlit_aug._version import __version__
 from physlit_aug.cache import SceneCache, cache_key
 from physlit_aug.image_types import to_batch
-from physlit_aug.lighting import RelightParams, sample_relight_params
+from physlit_aug.lighting import RelightParams
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.relighting import fit_lighting
@@ -203,9 +203,7 @@ class RelitDataset(Dataset):
         variants, drawn = [], []
         context = self.transform.prepare(rgb, scene, lighting)
         for _ in range(self.num_variants):
-            params = sample_relight_params(scene, self.transform.severity, generator,
-                                           self.transform.p, points=context.points,
-                                           reference=context.reference)
+            params = self.transform.make_params(scene, context=context, generator=generator)
             variants.append(self.transform.transform(rgb, scene, params, context=context))
             drawn.append(params)
         item: dict[str, Any] = {"image": rgb[0], "variants": torch.cat(variants),

@@ -104,7 +104,7 @@ class RelightContext:
     points: Tensor | None = None
     shadow: ShadowGeometry | None = None
     meter: MeterGrid | None = None
-    meter_base: Tensor | None = None  # meter_luminance(base, meter): the draw does not change it
+    base_luminance: Tensor | None = None  # meter_luminance(base, meter): no draw changes it
     reference: Tensor | None = None  # reference_irradiance(scene): what new lights are sized by
 
 
@@ -283,17 +283,27 @@ class PhysicsRelight(nn.Module):
         return estimate(image, depth=depth_source, intrinsics=self.decomposer,
                         fov_deg=self.fov_deg, max_side=self.max_side)
 
-    def make_params(self, scene: SceneEstimate, points: Tensor | None = None,
-                    reference: Tensor | None = None) -> RelightParams:
-        """Draw parameters for a batch (the 'sample' half); ``points`` and ``reference`` are the
-        scene's camera points and reference irradiance if already computed
-        (``RelightContext.points``, ``RelightContext.reference``)."""
-        params = sample_relight_params(scene, self.severity, self.generator, self.p,
-                                       points=points, reference=reference)
+    def make_params(self, scene: SceneEstimate, context: RelightContext | None = None,
+                    generator: torch.Generator | None = None) -> RelightParams:
+        """Draw parameters for a batch (the 'sample' half): the severity's physical draw and,
+        with ``directions=``, an environment from the bank's lighting prior.
+
+        Args:
+            scene: the batch's scene estimate.
+            context: :meth:`prepare` of the same scene, if at hand (its camera points and
+                reference irradiance are then not computed again).
+            generator: draw from this CPU generator instead of the transform's own (what
+                :class:`~physlit_aug.datasets.RelitDataset` does for per-item streams).
+        """
+        generator = self.generator if generator is None else generator
+        params = sample_relight_params(
+            scene, self.severity, generator, self.p,
+            points=None if context is None else context.points,
+            reference=None if context is None else context.reference)
         if self.lighting_prior is not None:  # environments from the direction bank's prior
             from physlit_aug.latent.relight import sample_prior_sh
 
-            environment = sample_prior_sh(self.lighting_prior, params.batch_size, self.generator,
+            environment = sample_prior_sh(self.lighting_prior, params.batch_size, generator,
                                           dtype=scene.normals.dtype)
             params = dataclasses.replace(params, environment=environment.to(scene.normals.device))
         return params
@@ -353,7 +363,7 @@ class PhysicsRelight(nn.Module):
             meter = meter_grid(scene, batch_image, base, srgb=True) if self.auto_exposure else None
             return RelightContext(image=batch_image, scene=scene, base=base,
                                   mean_basis=mean_basis, prepared=None, shadow=shadow,
-                                  meter=meter, meter_base=self._meter_base(base, meter),
+                                  meter=meter, base_luminance=self._base_luminance(base, meter),
                                   reference=reference_irradiance(scene))
         linear = srgb_to_linear(batch_image)
         # One SH basis serves the fit, the metering and the ratio shading.
@@ -373,11 +383,11 @@ class PhysicsRelight(nn.Module):
         return RelightContext(image=batch_image, scene=scene, base=base,
                               mean_basis=mean_basis, prepared=prepared,
                               points=prepared.points.view(b, 3, height, width), shadow=shadow,
-                              meter=meter, meter_base=self._meter_base(base, meter),
+                              meter=meter, base_luminance=self._base_luminance(base, meter),
                               reference=reference_irradiance(scene))
 
     @staticmethod
-    def _meter_base(base: Lighting, meter: MeterGrid | None) -> Tensor | None:
+    def _base_luminance(base: Lighting, meter: MeterGrid | None) -> Tensor | None:
         return None if meter is None else meter_luminance(base, meter)
 
     @staticmethod
@@ -419,13 +429,13 @@ class PhysicsRelight(nn.Module):
         # A lamp or sun that is off in the whole batch adds nothing: it is not shaded at all.
         lighting, lit = lit_lights_only(relit_lighting(base, params, context.mean_basis), params)
         if self.auto_exposure:
-            meter, reference = context.meter, context.meter_base
+            meter, base_luminance = context.meter, context.base_luminance
             if meter is None:  # a context prepared while auto_exposure was off
                 meter = meter_grid(context.scene, context.image, context.base, srgb=True)
-                reference = None
+                base_luminance = None
             if base is not context.base:  # the draw carries its own environment
-                reference = None
-            lighting = auto_expose(lighting, base, params, meter, base_luminance=reference)
+                base_luminance = None
+            lighting = auto_expose(lighting, base, params, meter, base_luminance=base_luminance)
         visibility = None
         # Visibility multiplies only lights that are on; with none on it is skipped (exactly 1).
         if self.shadows and lit:
@@ -480,8 +490,7 @@ class PhysicsRelight(nn.Module):
                              f"{rgb.shape[0]}")
         context = self._prepare(rgb, scene, None, key=key, checked=True)
         if params is None:
-            params = self.make_params(scene, points=context.points,
-                                      reference=context.reference)
+            params = self.make_params(scene, context=context)
         self.last_params = params
         out = self.transform(rgb, scene, params, context=context)
         del rgb, context  # not needed for the conversion back (peak memory of huge images)

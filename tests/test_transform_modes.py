@@ -61,6 +61,22 @@ def test_prior_environments_are_drawn_replayed_and_serialised(tmp_path: Path) ->
     assert not torch.allclose(plain(image, scene=scene, params=plain.last_params), out)
 
 
+def test_relit_dataset_draws_from_the_transforms_prior(tmp_path: Path) -> None:
+    # RelitDataset draws its variants with the transform's own make_params, so a transform made
+    # with directions= gives every variant an environment from the bank's prior.
+    image, _ = _scene()
+    depth = torch.full((1, 24, 24), 3.0)
+    base = [{"image": image[i], "depth": depth} for i in range(2)]
+    t = pa.PhysicsRelight(severity=3, seed=1, directions=_bank_file(tmp_path, _generator()),
+                          shadows=False)
+    item = pa.RelitDataset(base, transform=t, num_variants=2, depth_key="depth")[1]
+    assert item["params"].environment is not None
+    assert item["params"].environment.shape == (2, 9, 3)
+    plain = pa.PhysicsRelight(severity=3, seed=1, shadows=False)
+    item = pa.RelitDataset(base, transform=plain, num_variants=2, depth_key="depth")[1]
+    assert item["params"].environment is None
+
+
 def test_metered_environment_keeps_the_view_brightness() -> None:
     _, scene = _scene()
     basis = mean_sh_basis(scene)
