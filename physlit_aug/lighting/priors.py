@@ -13,6 +13,7 @@ can be replayed exactly (``PhysicsRelight(params=...)``).
 from __future__ import annotations
 
 import copy
+import functools
 import math
 from dataclasses import dataclass, fields, replace
 
@@ -177,7 +178,22 @@ def _scaled(uniform: Tensor, low: float, high: float) -> Tensor:
     return low + (high - low) * uniform
 
 
-_NEUTRAL_RGB: dict[tuple[torch.dtype, torch.device], Tensor] = {}
+@functools.lru_cache(maxsize=8)
+def _constant(name: str, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """Constants of this module, built once per dtype and device as normal tensors (outside
+    ``torch.inference_mode`` even when first asked for inside it, so autograd can use them
+    later, as :func:`physlit_aug.physics.color._cmf_quadrature` does): ``"neutral"`` the colour
+    of the neutral black body, ``"zonal"`` ``A_l / pi`` per coefficient ``(9,)``, ``"sphere"``
+    the shading weights at :data:`_SPHERE` ``(D,9)``."""
+    with torch.inference_mode(False), torch.no_grad():
+        if name == "neutral":
+            return kelvin_to_rgb(torch.tensor(NEUTRAL_KELVIN, dtype=dtype, device=device))
+        zonal = torch.tensor([SH_ZONAL_A[band] / math.pi for band in SH_BAND], dtype=dtype,
+                             device=device)
+        if name == "zonal":
+            return zonal
+        assert name == "sphere", name
+        return sh_basis(_SPHERE.to(device=device, dtype=dtype)) * zonal
 
 
 def white_balanced_rgb(temperature_k: Tensor) -> Tensor:
@@ -191,11 +207,7 @@ def white_balanced_rgb(temperature_k: Tensor) -> Tensor:
         >>> white_balanced_rgb(torch.tensor([NEUTRAL_KELVIN])).round(decimals=5)
         tensor([[1., 1., 1.]])
     """
-    key = (temperature_k.dtype, temperature_k.device)
-    neutral = _NEUTRAL_RGB.get(key)
-    if neutral is None:
-        neutral = kelvin_to_rgb(torch.tensor(NEUTRAL_KELVIN, dtype=key[0], device=key[1]))
-        _NEUTRAL_RGB[key] = neutral
+    neutral = _constant("neutral", temperature_k.dtype, temperature_k.device)
     rgb = kelvin_to_rgb(temperature_k) / neutral
     return rgb / luminance(rgb, dim=-1)
 
@@ -370,17 +382,9 @@ def mean_sh_basis(scene: SceneEstimate, basis: Tensor | None = None,
     return total / count.clamp_min(1.0)
 
 
-_ZONAL: dict[tuple[torch.dtype, torch.device], Tensor] = {}
-_SPHERE_BASIS: dict[tuple[torch.dtype, torch.device], Tensor] = {}
-
-
 def _zonal(like: Tensor) -> Tensor:
     """``A_l / pi`` per coefficient ``(9,)`` (shading from radiance), cached per dtype/device."""
-    key = (like.dtype, like.device)
-    if key not in _ZONAL:
-        _ZONAL[key] = torch.tensor([SH_ZONAL_A[band] / math.pi for band in SH_BAND],
-                                   dtype=like.dtype, device=like.device)
-    return _ZONAL[key]
+    return _constant("zonal", like.dtype, like.device)
 
 
 def _mean_shading(sh: Tensor, mean_basis: Tensor) -> Tensor:
@@ -403,10 +407,7 @@ _SPHERE = _sphere_directions()
 
 def _min_shading(sh: Tensor) -> Tensor:
     """Smallest luminance of the shading ``E(n)/pi`` over all normal directions, ``(B,)``."""
-    key = (sh.dtype, sh.device)
-    if key not in _SPHERE_BASIS:  # (D,9), shading weights at the lattice directions
-        _SPHERE_BASIS[key] = sh_basis(_SPHERE.to(device=sh.device, dtype=sh.dtype)) * _zonal(sh)
-    shading = torch.matmul(_SPHERE_BASIS[key], sh)  # (B,D,3)
+    shading = torch.matmul(_constant("sphere", sh.dtype, sh.device), sh)  # (B,D,3)
     return luminance(shading, dim=-1)[..., 0].amin(dim=1)
 
 

@@ -363,3 +363,22 @@ def test_a_draw_takes_a_fixed_count_of_numbers_from_the_generator() -> None:
     reference = torch.Generator().manual_seed(5)
     torch.rand(_DRAWS, scene.batch_size, generator=reference)
     assert torch.equal(torch.rand(4, generator=generator), torch.rand(4, generator=reference))
+
+
+def test_cached_constants_first_built_under_inference_mode_still_allow_autograd() -> None:
+    # The trainer differentiates through ambient_floor and the white balance; a constant cached
+    # as an inference tensor (first use inside torch.inference_mode) would break its backward.
+    from physlit_aug.lighting import priors
+    from physlit_aug.lighting.priors import white_balanced_rgb
+
+    priors._constant.cache_clear()
+    sh = torch.randn(2, 9, 3, generator=torch.Generator().manual_seed(0))
+    basis = torch.rand(2, 9)
+    with torch.inference_mode():
+        ambient_floor(pa.Lighting(sh=sh), basis)
+        white_balanced_rgb(torch.tensor([3000.0]))
+    sh = sh.clone().requires_grad_(True)
+    kelvin = torch.tensor([3000.0], requires_grad=True)
+    (ambient_floor(pa.Lighting(sh=sh), basis).sh.sum()
+     + white_balanced_rgb(kelvin).sum()).backward()
+    assert sh.grad is not None and kelvin.grad is not None
