@@ -6,15 +6,19 @@ All contenders run in one process, on the same 256x256 images, with 1 and 2 thre
 * ``physlit cached``: :func:`physlit_aug.physics.cached.relight_prepared` + sRGB encoding, the
   scene's lighting-independent buffers prepared once (what every epoch after the first costs),
   on the whole batch at once and one image at a time;
-* ``physlit cached compiled``: the same function under ``torch.compile`` (exact: the test
-  compares it with eager; compile time reported apart, it is paid once per process);
+* ``physlit cached compiled``: :func:`~physlit_aug.physics.cached.relight_prepared_pixelwise` (the
+  same value, arranged as one loop over pixels) + sRGB encoding under ``torch.compile``, with
+  float output and with 8-bit output (like the albumentations contenders); checked against
+  eager here and in tests/physics/test_cached.py; compile time reported apart, it is paid once
+  per process;
 * ``A.Illumination``, ``A.RandomShadow``, ``A.PlanckianJitter`` on HWC uint8 arrays, one at a time;
 * ``kornia RandomLinearIllumination`` on the float batch.
 
 Our lighting is an SH environment + 2 point lights with Cook-Torrance specular (glossy scene).
 
 Usage:
-    python benchmarks/bench_shading.py [--batch 16] [--size 256] [--compile] [--out PATH]
+    python benchmarks/bench_shading.py [--batch 16] [--size 256] [--compile] [--rounds 5]
+        [--out PATH]
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import statistics
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -35,7 +40,12 @@ import torch
 
 import physlit_aug as pa
 from physlit_aug.physics import shading
-from physlit_aug.physics.cached import PreparedRelight, prepare_relight, relight_prepared
+from physlit_aug.physics.cached import (
+    PreparedRelight,
+    prepare_relight,
+    relight_prepared,
+    relight_prepared_pixelwise,
+)
 from physlit_aug.physics.color import linear_to_srgb, srgb_to_linear
 from physlit_aug.physics.geometry import depth_to_normals, depth_to_points, intrinsics_from_fov
 
@@ -78,8 +88,8 @@ def make_lighting(batch: int, seed: int) -> pa.Lighting:
     ))
 
 
-def per_image_ms(fn: Callable[[], object], images: int, min_seconds: float = 1.0) -> float:
-    fn()
+def per_image_ms(fn: Callable[[], object], images: int, min_seconds: float = 0.3) -> float:
+    """Milliseconds per image of ``fn`` (which handles ``images`` images), over >= min_seconds."""
     fn()
     runs, start = 0, time.perf_counter()
     while True:
@@ -90,7 +100,22 @@ def per_image_ms(fn: Callable[[], object], images: int, min_seconds: float = 1.0
             return elapsed / runs / images * 1e3
 
 
-def run(batch: int, size: int, use_compile: bool, threads: int) -> dict[str, float]:
+def interleaved_ms(contenders: dict[str, tuple[Callable[[], object], int]],
+                   rounds: int) -> dict[str, float]:
+    """Median over ``rounds`` of each contender's per-image time, the contenders taking turns.
+
+    Taking turns spreads a shared machine's slow spells over everyone instead of landing them
+    on whoever happens to run then.
+    """
+    times: dict[str, list[float]] = {name: [] for name in contenders}
+    for _ in range(rounds):
+        for name, (fn, images) in contenders.items():
+            times[name].append(per_image_ms(fn, images))
+    return {name: statistics.median(values) for name, values in times.items()}
+
+
+def run(batch: int, size: int, use_compile: bool, threads: int, rounds: int = 5
+        ) -> dict[str, float]:
     torch.set_num_threads(threads)
     cv2.setNumThreads(threads)
     scene, image = make_scene(batch, size)
@@ -107,30 +132,44 @@ def run(batch: int, size: int, use_compile: bool, threads: int) -> dict[str, flo
     def encode(prep: PreparedRelight, light: pa.Lighting) -> torch.Tensor:
         return linear_to_srgb(relight_prepared(prep, light).clamp(0.0, 1.0))
 
+    def encode_pixelwise(prep: PreparedRelight, light: pa.Lighting) -> torch.Tensor:
+        return linear_to_srgb(relight_prepared_pixelwise(prep, light).clamp(0.0, 1.0))
+
+    def encode_uint8(prep: PreparedRelight, light: pa.Lighting) -> torch.Tensor:
+        return (encode_pixelwise(prep, light) * 255.0 + 0.5).to(torch.uint8)
+
     with torch.inference_mode():
-        results["physlit reference (batch)"] = per_image_ms(
-            lambda: shading.relight(image, lighting, scene), batch)
-        results["physlit cached (batch)"] = per_image_ms(lambda: encode(prepared, lighting), batch)
-        results["physlit cached (per image)"] = per_image_ms(
-            lambda: [encode(p, light) for p, light in singles], batch)
+        contenders: dict[str, tuple[Callable[[], object], int]] = {
+            "physlit reference (batch)": (lambda: shading.relight(image, lighting, scene), batch),
+            "physlit cached (batch)": (lambda: encode(prepared, lighting), batch),
+            "physlit cached (per image)": (
+                lambda: [encode(p, light) for p, light in singles], batch),
+        }
         if use_compile:
-            compiled = torch.compile(encode)
+            compiled = torch.compile(encode_pixelwise)
             start = time.perf_counter()
             compiled(*singles[0])
             results["torch.compile seconds (once)"] = time.perf_counter() - start
-            results["physlit cached compiled (per image)"] = per_image_ms(
-                lambda: [compiled(p, light) for p, light in singles], batch)
             torch.testing.assert_close(compiled(*singles[1]), encode(*singles[1]), atol=1e-5,
                                        rtol=1e-5)
+            compiled8 = torch.compile(encode_uint8)
+            compiled8(*singles[0])
+            assert (compiled8(*singles[1]).int() - encode_uint8(*singles[1]).int()).abs().max() <= 1
+            contenders["physlit cached compiled (per image)"] = (
+                lambda: [compiled(p, light) for p, light in singles], batch)
+            contenders["physlit cached compiled uint8 (per image)"] = (
+                lambda: [compiled8(p, light) for p, light in singles], batch)
         for name, transform in (("A.Illumination", A.Illumination(p=1.0)),
                                 ("A.RandomShadow", A.RandomShadow(p=1.0)),
                                 ("A.PlanckianJitter", A.PlanckianJitter(p=1.0))):
-            results[name] = per_image_ms(
-                lambda t=transform: [t(image=a)["image"] for a in arrays], batch)
+            contenders[name] = (lambda t=transform: [t(image=a)["image"] for a in arrays], batch)
         linear_illumination = KA.RandomLinearIllumination(p=1.0)
-        results["kornia RandomLinearIllumination (batch)"] = per_image_ms(
+        contenders["kornia RandomLinearIllumination (batch)"] = (
             lambda: linear_illumination(image), batch)
-    best = "physlit cached compiled (per image)" if use_compile else "physlit cached (per image)"
+        results.update(interleaved_ms(contenders, rounds))
+    # Like for like: 8-bit images out, as A.Illumination returns them.
+    best = ("physlit cached compiled uint8 (per image)" if use_compile
+            else "physlit cached (per image)")
     results["best physlit / A.Illumination"] = results[best] / results["A.Illumination"]
     return results
 
@@ -147,11 +186,14 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--size", type=int, default=256)
     parser.add_argument("--compile", action="store_true", help="also time torch.compile")
+    parser.add_argument("--rounds", type=int, default=5,
+                        help="the contenders take turns this many times; medians reported")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results"
                                              / "bench_shading.json"))
     args = parser.parse_args()
     report = {
-        "what": f"per-image milliseconds at {args.size}x{args.size}, batch {args.batch}",
+        "what": f"per-image milliseconds at {args.size}x{args.size}, batch {args.batch}, median "
+            f"of {args.rounds} interleaved rounds",
         "lighting": "SH order 2 + 2 point lights, Cook-Torrance specular (roughness 0.35)",
         "machine": {"cpu_count": torch.get_num_threads(), "platform": platform.platform(),
                     "torch": torch.__version__, "albumentations": A.__version__,
@@ -159,7 +201,8 @@ def main() -> None:
         "threads": {},
     }
     for threads in (1, 2):
-        report["threads"][str(threads)] = run(args.batch, args.size, args.compile, threads)
+        report["threads"][str(threads)] = run(args.batch, args.size, args.compile, threads,
+                                                  args.rounds)
         print(f"threads={threads}")
         for name, value in report["threads"][str(threads)].items():
             print(f"  {name:36s} {value:9.3f}")

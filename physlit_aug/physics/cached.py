@@ -38,7 +38,7 @@ from physlit_aug.physics.brdf import MIN_ROUGHNESS
 from physlit_aug.physics.geometry import depth_to_points
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
-from physlit_aug.physics.sh import SH_BAND, SH_ZONAL_A, sh_basis
+from physlit_aug.physics.sh import SH_BAND, SH_ZONAL_A, sh_basis, sh_basis_terms
 from physlit_aug.physics.shading import EPS, ratio_trust, unclipped_diffuse
 
 
@@ -129,6 +129,17 @@ def _zonal_scaled(sh: Tensor) -> Tensor:
     return sh * factors[None, :, None]
 
 
+def _lamp_terms(x_norm2: Tensor, n_dot_x: Tensor, inv_x_norm: Tensor, p_norm2: Tensor,
+                p_dot_x: Tensor, n_dot_p: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``n.l``, ``l.v`` and ``1/|p - x|^2`` of lamps at ``p`` from ``|p|^2``, ``p.x`` and ``n.p``.
+
+    Elementwise; ``|x|^2``, ``n.x`` and ``1/|x|`` are the surface point's.
+    """
+    inv_dist = torch.rsqrt((p_norm2 - 2.0 * p_dot_x + x_norm2).clamp_min(EPS))
+    return ((n_dot_p - n_dot_x) * inv_dist, (x_norm2 - p_dot_x) * inv_dist * inv_x_norm,
+            inv_dist * inv_dist)
+
+
 def _light_geometry(prepared: PreparedRelight, lighting: Lighting
                     ) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
     """Per light and pixel: ``n.l``, ``l.v``, scalar irradiance factor, and the light colours.
@@ -142,11 +153,11 @@ def _light_geometry(prepared: PreparedRelight, lighting: Lighting
         p_dot_x = torch.bmm(position, prepared.points)
         n_dot_p = torch.bmm(position, prepared.normals)
         p_norm2 = (position * position).sum(dim=-1)[:, :, None]
-        inv_dist2 = 1.0 / (p_norm2 - 2.0 * p_dot_x + prepared.x_norm2).clamp_min(EPS)
-        inv_dist = inv_dist2.sqrt()
-        n_dot_l.append((n_dot_p - prepared.n_dot_x) * inv_dist)
-        l_dot_v.append((prepared.x_norm2 - p_dot_x) * inv_dist * prepared.inv_x_norm)
-        scale.append(inv_dist2)
+        terms = _lamp_terms(prepared.x_norm2, prepared.n_dot_x, prepared.inv_x_norm, p_norm2,
+                            p_dot_x, n_dot_p)
+        n_dot_l.append(terms[0])
+        l_dot_v.append(terms[1])
+        scale.append(terms[2])
         colours.append(lighting.point_lights.intensity.to(dtype))
     if lighting.directional_lights is not None and lighting.directional_lights.count > 0:
         direction = lighting.directional_lights.direction.to(dtype)
@@ -157,6 +168,30 @@ def _light_geometry(prepared: PreparedRelight, lighting: Lighting
     if not colours:
         return None
     return torch.cat(n_dot_l, 1), torch.cat(l_dot_v, 1), torch.cat(scale, 1), torch.cat(colours, 1)
+
+
+def _specular_lobe(alpha2: Tensor, n_dot_v: Tensor, view_term: Tensor, n_dot_l: Tensor,
+                   l_dot_v: Tensor, scale: Tensor) -> tuple[Tensor, Tensor]:
+    """Cook-Torrance lobe ``D G1(n.l) G1(n.v) E / (4 n.v)`` and Schlick's ``(1 - v.h)^5``.
+
+    Elementwise: the per-pixel maps (``alpha2``, ``n.v``, ``view_term``) broadcast against the
+    per-light ones (all lights at once ``(B,K,HW)``, or one light).
+    """
+    inv_half = torch.rsqrt((2.0 + 2.0 * l_dot_v).clamp_min(EPS * EPS))
+    n_dot_h = (n_dot_l + n_dot_v) * inv_half
+    v_dot_h = ((1.0 + l_dot_v) * inv_half).clamp(0.0, 1.0)
+    cos_h = n_dot_h.clamp(0.0, 1.0)
+    denominator = cos_h * cos_h * (alpha2 - 1.0) + 1.0
+    cos_l = n_dot_l.clamp_min(EPS)
+    # D = alpha2 / (pi den^2) and G1(n.l) = 2 cos_l / (cos_l + sqrt(...)), one division for both;
+    # (n.l) cancels against the 1/(4 n.l n.v) of the BRDF: the lobe takes `scale`.
+    lobe = (2.0 / math.pi) * alpha2 * cos_l * view_term * scale / (
+        denominator * denominator
+        * (cos_l + torch.sqrt(alpha2 + (1.0 - alpha2) * cos_l * cos_l)))
+    lobe = torch.where((n_dot_l > 0.0) & (n_dot_h > 0.0), lobe, torch.zeros_like(lobe))
+    rest = 1.0 - v_dot_h
+    rest2 = rest * rest
+    return lobe, rest2 * rest2 * rest
 
 
 def relight_prepared(prepared: PreparedRelight, lighting: Lighting,
@@ -186,19 +221,8 @@ def relight_prepared(prepared: PreparedRelight, lighting: Lighting,
         shading = shading.baddbmm_(colours_t / math.pi, irradiance)
         if prepared.alpha2 is not None:
             assert prepared.n_dot_v is not None and prepared.view_term is not None
-            alpha2 = prepared.alpha2
-            inv_half = torch.rsqrt((2.0 + 2.0 * l_dot_v).clamp_min(EPS * EPS))
-            n_dot_h = (n_dot_l + prepared.n_dot_v) * inv_half
-            v_dot_h = ((1.0 + l_dot_v) * inv_half).clamp(0.0, 1.0)
-            cos_h = n_dot_h.clamp(0.0, 1.0)
-            denominator = cos_h * cos_h * (alpha2 - 1.0) + 1.0
-            distribution = alpha2 / (math.pi * denominator * denominator)
-            cos_l = n_dot_l.clamp_min(EPS)
-            g1_l = 2.0 * cos_l / (cos_l + torch.sqrt(alpha2 + (1.0 - alpha2) * cos_l * cos_l))
-            # (n.l) cancels against the 1/(4 n.l n.v) of the BRDF: the lobe takes `scale`.
-            lobe = distribution * g1_l * prepared.view_term * scale
-            lobe = torch.where((n_dot_l > 0.0) & (n_dot_h > 0.0), lobe, torch.zeros_like(lobe))
-            grazing = (1.0 - v_dot_h) ** 5
+            lobe, grazing = _specular_lobe(prepared.alpha2, prepared.n_dot_v, prepared.view_term,
+                                           n_dot_l, l_dot_v, scale)
     out = shading.clamp_min_(0.0).mul_(prepared.effective_albedo).add_(prepared.kept)
     if lobe is not None and grazing is not None and colours_t is not None:
         assert prepared.f0 is not None
@@ -206,3 +230,79 @@ def relight_prepared(prepared: PreparedRelight, lighting: Lighting,
         at_grazing = torch.bmm(colours_t, lobe * grazing)
         out = out.addcmul_(prepared.f0, total - at_grazing).add_(at_grazing)
     return out.view(batch, 3, height, width)
+
+
+def relight_prepared_pixelwise(prepared: PreparedRelight, lighting: Lighting,
+                               visibility: Tensor | None = None) -> Tensor:
+    """:func:`relight_prepared` arranged for ``torch.compile``: one loop over pixels.
+
+    The same value (tested against it), written with per-pixel scalar maps only: the SH basis
+    from the normals, one light at a time, one colour channel at a time. Inductor then emits a
+    single loop that reads the prepared maps once and writes the three channels, where the
+    matrix products of :func:`relight_prepared` (external calls, their outputs round-tripping
+    through memory) split it into several passes. Eager, it is slower than
+    :func:`relight_prepared` (many small kernels); compiled, faster
+    (``benchmarks/bench_shading.py``). Arguments and result as :func:`relight_prepared`.
+    """
+    batch, height, width = prepared.batch_size, prepared.height, prepared.width
+    dtype = prepared.basis.dtype
+    normals = prepared.normals.split(1, dim=1)  # (B,1,HW) each
+    points = prepared.points.split(1, dim=1)
+    # Recomputed from normals and points (a few multiply-adds) rather than read: the loop is
+    # bound by how much it reads.
+    x_norm2 = points[0] * points[0] + points[1] * points[1] + points[2] * points[2]
+    inv_x_norm = torch.rsqrt(x_norm2.clamp_min(EPS * EPS))
+    n_dot_x = normals[0] * points[0] + normals[1] * points[1] + normals[2] * points[2]
+    basis = sh_basis_terms(*normals)
+    sh = _zonal_scaled(lighting.sh.to(dtype))  # (B,9,3)
+    channels = []
+    for c in range(3):
+        channel = sh[:, 0, c, None, None] * basis[0]
+        for j in range(1, 9):
+            channel = channel + sh[:, j, c, None, None] * basis[j]
+        channels.append(channel)
+    specular: list[Tensor] | None = None
+    at_grazing: list[Tensor] | None = None
+    lights: list[tuple[Tensor, Tensor, Tensor, Tensor]] = []  # (n.l, l.v, scale, colour (B,3))
+    if lighting.point_lights is not None:
+        for position, intensity in zip(lighting.point_lights.position.to(dtype).unbind(1),
+                                       lighting.point_lights.intensity.to(dtype).unbind(1),
+                                       strict=True):
+            p = [position[:, i, None, None] for i in range(3)]  # (B,1,1)
+            p_dot_x = p[0] * points[0] + p[1] * points[1] + p[2] * points[2]
+            n_dot_p = p[0] * normals[0] + p[1] * normals[1] + p[2] * normals[2]
+            p_norm2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2]
+            lights.append((*_lamp_terms(x_norm2, n_dot_x, inv_x_norm, p_norm2, p_dot_x, n_dot_p),
+                           intensity))
+    if lighting.directional_lights is not None:
+        for direction, irradiance in zip(
+                lighting.directional_lights.direction.to(dtype).unbind(1),
+                lighting.directional_lights.irradiance.to(dtype).unbind(1), strict=True):
+            d = [direction[:, i, None, None] for i in range(3)]
+            n_dot_l = d[0] * normals[0] + d[1] * normals[1] + d[2] * normals[2]
+            l_dot_v = -(d[0] * points[0] + d[1] * points[1] + d[2] * points[2]) * inv_x_norm
+            lights.append((n_dot_l, l_dot_v, torch.ones_like(n_dot_l), irradiance))
+    seen = None if visibility is None else visibility.to(dtype).flatten(2).split(1, dim=1)
+    for index, (n_dot_l, l_dot_v, scale, colour) in enumerate(lights):
+        if seen is not None:
+            scale = scale * seen[index]
+        irradiance = n_dot_l.clamp_min(0.0) * scale / math.pi
+        channels = [channels[c] + colour[:, c, None, None] * irradiance for c in range(3)]
+        if prepared.alpha2 is not None:
+            assert prepared.view_term is not None
+            lobe, grazing = _specular_lobe(prepared.alpha2, -n_dot_x * inv_x_norm,
+                                           prepared.view_term, n_dot_l, l_dot_v, scale)
+            lobe_grazing = lobe * grazing
+            specular = [colour[:, c, None, None] * lobe + (0.0 if specular is None else specular[c])
+                        for c in range(3)]
+            at_grazing = [colour[:, c, None, None] * lobe_grazing
+                          + (0.0 if at_grazing is None else at_grazing[c]) for c in range(3)]
+    albedo = prepared.effective_albedo.split(1, dim=1)
+    kept = prepared.kept.split(1, dim=1)
+    out = [channels[c].clamp_min(0.0) * albedo[c] + kept[c] for c in range(3)]
+    if specular is not None and at_grazing is not None:
+        assert prepared.f0 is not None
+        f0 = prepared.f0.split(1, dim=1)
+        out = [out[c] + f0[c] * (specular[c] - at_grazing[c]) + at_grazing[c] for c in range(3)]
+    # stack, not cat: inductor lowers a cat to one loop per piece, a stack to one loop.
+    return torch.stack(out, dim=1).view(batch, 3, height, width)

@@ -204,8 +204,40 @@ def linear_to_srgb(linear: Tensor) -> Tensor:
     """
     linear = linear.clamp_min(0.0)
     low = linear * SRGB_LINEAR_SLOPE
-    high = (1.0 + SRGB_OFFSET) * _power(linear.clamp_min(SRGB_ENCODE_BREAKPOINT), 1.0 / SRGB_GAMMA)
-    return torch.where(linear <= SRGB_ENCODE_BREAKPOINT, low, high - SRGB_OFFSET)
+    above = linear.clamp_min(SRGB_ENCODE_BREAKPOINT)
+    if torch.compiler.is_compiling() and linear.dtype != torch.float64:
+        high = _srgb_encode_polynomial(above)
+    else:
+        high = (1.0 + SRGB_OFFSET) * _power(above, 1.0 / SRGB_GAMMA) - SRGB_OFFSET
+    return torch.where(linear <= SRGB_ENCODE_BREAKPOINT, low, high)
+
+
+# ``1.055 x^(1/2.4) - 0.055`` on [0.0031308, 1] as a degree-6 polynomial in
+# ``u = (x^(1/8) - SRGB_POLY_CENTRE) / SRGB_POLY_HALF_WIDTH`` in [-1, 1], where the curve is
+# ``1.055 t^(10/3) - 0.055`` of ``t = x^(1/8)`` and smooth. Least squares on 4000 Chebyshev
+# nodes in u (float64); the fit is within 2e-8 of the curve, and evaluated in float32 within
+# 5e-7 (tests/physics/test_color.py). Coefficients from degree 0 up.
+SRGB_POLY_CENTRE = (SRGB_ENCODE_BREAKPOINT ** 0.125 + 1.0) / 2.0
+SRGB_POLY_HALF_WIDTH = (1.0 - SRGB_ENCODE_BREAKPOINT ** 0.125) / 2.0
+SRGB_POLY_COEFFICIENTS = (0.33725168600196587, 0.45183464810377005, 0.1821639516153432,
+                          0.02797838165435506, 0.0008055955849267796, -3.7975610870418284e-05,
+                          3.7198975435013243e-06)
+
+
+def _srgb_encode_polynomial(linear: Tensor) -> Tensor:
+    """The power branch of :func:`linear_to_srgb` for ``linear >= 0.0031308``, without a power.
+
+    Three square roots and six multiply-adds, all of which ``torch.compile`` fuses into the loop
+    that computes ``linear``; ``exp2``/``log2`` cost about three times as much there. Eager, the
+    extra passes over memory make it no faster, so :func:`linear_to_srgb` uses it only while
+    compiling (float32 and below; float64 keeps the power). Beyond 1 it extrapolates: callers
+    clip to [0, 1] first (an 8-bit or display image).
+    """
+    u = (linear.sqrt().sqrt().sqrt() - SRGB_POLY_CENTRE) * (1.0 / SRGB_POLY_HALF_WIDTH)
+    out = u * SRGB_POLY_COEFFICIENTS[-1] + SRGB_POLY_COEFFICIENTS[-2]
+    for coefficient in SRGB_POLY_COEFFICIENTS[-3::-1]:
+        out = out * u + coefficient
+    return out
 
 
 def luminance(linear_rgb: Tensor, dim: int = -3) -> Tensor:

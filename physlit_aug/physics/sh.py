@@ -83,21 +83,26 @@ def sh_basis(directions: Tensor, dim: int = -1) -> Tensor:
         >>> [round(v, 6) for v in sh_basis(torch.tensor([0.0, 0.0, 1.0])).tolist()[:3]]
         [0.282095, 0.0, 0.488603]
     """
-    x, y, z = directions.unbind(dim=dim)
-    return torch.stack(
-        [
-            torch.full_like(x, SH_C00),
-            SH_C1 * y,
-            SH_C1 * z,
-            SH_C1 * x,
-            SH_C2 * x * y,
-            SH_C2 * y * z,
-            SH_C20 * (3.0 * z * z - 1.0),
-            SH_C2 * x * z,
-            SH_C22 * (x * x - y * y),
-        ],
-        dim=dim,
-    )
+    return torch.stack(sh_basis_terms(*directions.unbind(dim=dim)), dim=dim)
+
+
+def sh_basis_terms(x: Tensor, y: Tensor, z: Tensor) -> list[Tensor]:
+    """The 9 basis values of :func:`sh_basis` as separate tensors, from the components.
+
+    For code that consumes the terms one by one (``torch.compile`` then never materialises the
+    stacked basis).
+    """
+    return [
+        torch.full_like(x, SH_C00),
+        SH_C1 * y,
+        SH_C1 * z,
+        SH_C1 * x,
+        SH_C2 * x * y,
+        SH_C2 * y * z,
+        SH_C20 * (3.0 * z * z - 1.0),
+        SH_C2 * x * z,
+        SH_C22 * (x * x - y * y),
+    ]
 
 
 def sh_irradiance(normals: Tensor, sh: Tensor) -> Tensor:

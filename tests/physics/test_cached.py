@@ -1,31 +1,46 @@
 """The cached fast path equals the reference relight (fast path against reference path)."""
 
+from collections.abc import Callable
+
 import pytest
 import torch
 
 import physlit_aug as pa
 from physlit_aug.physics import shading
-from physlit_aug.physics.cached import prepare_relight, relight_prepared
-from physlit_aug.physics.color import srgb_to_linear
+from physlit_aug.physics.cached import (
+    PreparedRelight,
+    prepare_relight,
+    relight_prepared,
+    relight_prepared_pixelwise,
+)
+from physlit_aug.physics.color import linear_to_srgb, srgb_to_linear
 from physlit_aug.relighting import sh_basis_maps
 
 from .test_shading import _lighting, _observed, _sphere_scene
 
 
+@pytest.mark.parametrize("arrangement", [relight_prepared, relight_prepared_pixelwise])
 @pytest.mark.parametrize("materials", [False, True])
 @pytest.mark.parametrize("with_visibility", [False, True])
-def test_cached_relight_equals_reference(materials: bool, with_visibility: bool) -> None:
+def test_cached_relight_equals_reference(arrangement: Callable[..., torch.Tensor],
+                                         materials: bool, with_visibility: bool) -> None:
     scene = _sphere_scene(size=20, dtype=torch.float64, materials=materials)
     seen, image = _observed(scene, _lighting(seed=0))
-    target = _lighting(seed=3)
+    target = _lighting(seed=3)  # SH + a lamp + a sun
     visibility = None
     if with_visibility:
         gen = torch.Generator().manual_seed(5)
         visibility = torch.rand(1, 2, *scene.size, generator=gen, dtype=torch.float64)
     linear = srgb_to_linear(image)
     reference = shading.relight_linear(linear, seen, target, visibility)
-    fast = relight_prepared(prepare_relight(linear, seen), target, visibility)
+    fast = arrangement(prepare_relight(linear, seen), target, visibility)
     torch.testing.assert_close(fast, reference, atol=1e-10, rtol=1e-9)
+    no_lights = pa.Lighting(sh=target.sh)
+    torch.testing.assert_close(arrangement(prepare_relight(linear, seen), no_lights),
+                               shading.relight_linear(linear, seen, no_lights),
+                               atol=1e-10, rtol=1e-9)
+    if arrangement is not relight_prepared:
+        return
     # A basis computed beforehand (the transform's fit uses it too) is the buffer itself.
     basis = sh_basis_maps(seen.normals)
     prepared = prepare_relight(linear, seen, basis=basis)
@@ -43,5 +58,23 @@ def test_cached_relight_float32_batch() -> None:
                            intensity=light.point_lights.intensity.expand(2, -1, -1)))  # type: ignore[union-attr]
     image = torch.rand(2, 3, 16, 16, generator=torch.Generator().manual_seed(0))
     reference = shading.relight_linear(image, scene, both)
-    fast = relight_prepared(prepare_relight(image, scene), both)
-    torch.testing.assert_close(fast, reference, atol=1e-5, rtol=1e-5)
+    prepared = prepare_relight(image, scene)
+    torch.testing.assert_close(relight_prepared(prepared, both), reference, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(relight_prepared_pixelwise(prepared, both), reference, atol=1e-5,
+                               rtol=1e-5)
+
+
+def test_compiled_pixelwise_relight_and_encoding_equal_eager() -> None:
+    # What benchmarks/bench_shading.py times: the pixelwise arrangement and the sRGB encoding
+    # under torch.compile (inductor picks the polynomial sRGB branch there) against eager.
+    scene = _sphere_scene(size=16, dtype=torch.float32, materials=True)
+    seen, image = _observed(scene, _lighting(dtype=torch.float32, seed=0))
+    target = _lighting(dtype=torch.float32, seed=3)
+    prepared = prepare_relight(srgb_to_linear(image), seen)
+
+    def encode(prep: PreparedRelight, lighting: pa.Lighting) -> torch.Tensor:
+        return linear_to_srgb(relight_prepared_pixelwise(prep, lighting).clamp(0.0, 1.0))
+
+    compiled = torch.compile(encode, fullgraph=True)
+    expected = linear_to_srgb(relight_prepared(prepared, target).clamp(0.0, 1.0))
+    torch.testing.assert_close(compiled(prepared, target), expected, atol=2e-6, rtol=0)

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from physlit_aug.physics.color import (
+    _srgb_encode_polynomial,
     apply_exposure,
     blackbody_xyz,
     kelvin_to_mired,
@@ -25,6 +26,17 @@ F64 = torch.float64
 
 
 # ----------------------------------------------------------------------------- sRGB transfer
+
+
+def test_srgb_polynomial_branch_matches_the_power_in_float32() -> None:
+    # The branch linear_to_srgb uses under torch.compile, against the float64 curve, densely
+    # over [0.0031308, 1] (uniform and log-spaced float32 values).
+    gen = torch.Generator().manual_seed(0)
+    x = torch.cat([torch.rand(1_000_000, generator=gen) * (1 - 0.0031308) + 0.0031308,
+                   torch.logspace(math.log10(0.0031308), 0.0, 200_001)]).float()
+    exact = 1.055 * x.double() ** (1 / 2.4) - 0.055
+    error = (_srgb_encode_polynomial(x).double() - exact).abs()
+    assert float(error.max()) < 5e-7
 
 
 def test_srgb_round_trip_float64() -> None:
