@@ -132,11 +132,19 @@ def main() -> None:
 
     array = (image[0].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
     pixels = photos[0]["image"]
+    # compiled=True: the first calls compile (each light combination they meet, once).
+    compiled = pa.PhysicsRelight(severity=3, seed=0, compiled=True)
+    start = time.perf_counter()
+    for _ in range(12):
+        compiled(pixels, scene=scene)
+    report["compiled=True: first 12 calls, seconds (compiling)"] = time.perf_counter() - start
     timings = {
         "PhysicsRelight, cached scene (draw + fit-free relight + shadows)": per_image_ms(
             relight_cached, 1),
         "PhysicsRelight(uint8 image, scene=scene) (the call users make)": per_image_ms(
             lambda: transform(pixels, scene=scene), 1),
+        "PhysicsRelight(uint8 image, scene=scene), compiled=True": per_image_ms(
+            lambda: compiled(pixels, scene=scene), 1),
         f"shadow trace, one sun, {SHADOW_STEPS} steps at the shadow resolution "
         f"({geometry.depth.shape[-1]}x{geometry.depth.shape[-2]})": per_image_ms(trace_sun, 1),
         "A.Illumination": per_image_ms(lambda: A.Illumination(p=1.0)(image=array), 1),

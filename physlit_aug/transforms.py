@@ -22,6 +22,7 @@ when the DataLoader is seeded (``torch.manual_seed`` or ``DataLoader(generator=.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import os
 from dataclasses import dataclass
@@ -57,7 +58,12 @@ from physlit_aug.lighting import (
     severity_level,
     shadow_geometry,
 )
-from physlit_aug.physics.cached import PreparedRelight, prepare_relight, relight_prepared
+from physlit_aug.physics.cached import (
+    PreparedRelight,
+    prepare_relight,
+    relight_prepared,
+    relight_prepared_pixelwise,
+)
 from physlit_aug.physics.color import linear_to_srgb, srgb_to_linear
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
@@ -123,6 +129,28 @@ class _CachedContext:
                 and torch.equal(self.image, image))
 
 
+def shade_srgb(prepared: PreparedRelight, lighting: Lighting,
+               visibility: Tensor | None = None) -> Tensor:
+    """The per-pixel stage of a relight: shading from the cached buffers, clipped, in sRGB.
+
+    Eager it uses :func:`~physlit_aug.physics.cached.relight_prepared`; under ``torch.compile``
+    (``PhysicsRelight(compiled=True)``) the pixelwise arrangement, which inductor fuses with the
+    encoding into one loop over pixels.
+    """
+    if torch.compiler.is_compiling():
+        relit = relight_prepared_pixelwise(prepared, lighting, visibility)
+    else:
+        relit = relight_prepared(prepared, lighting, visibility)
+    return linear_to_srgb(relit.clamp_(0.0, 1.0))
+
+
+@functools.cache
+def _compiled_shade_srgb() -> Any:
+    """:func:`shade_srgb` under ``torch.compile`` (one per process, shared by all transforms;
+    dynamic shapes, so new image and batch sizes do not recompile)."""
+    return torch.compile(shade_srgb, dynamic=True)
+
+
 def _bank_prior(directions: Any) -> dict[str, Any]:
     """The lighting prior of a direction bank (object or file), checked to be present."""
     from physlit_aug.latent.directions import DirectionBank
@@ -168,6 +196,11 @@ class PhysicsRelight(nn.Module):
             (None: the bundled one).
         generator: latent mode: the bank's generator (None: the embedded one).
         alpha_range: latent mode: range of the edit strength.
+        compiled: shade with the per-pixel stage (relight + sRGB encoding) compiled by
+            ``torch.compile`` (:func:`shade_srgb`): faster per call once compiled, the same
+            image to float rounding (sRGB within 5e-7). Needs what inductor needs (a C++
+            compiler on CPU, Triton on CUDA); each process compiles on its first calls (seconds,
+            less with inductor's disk cache warm), and again for new light combinations.
 
     Images smaller than 16 pixels on a side are refused when the scene is estimated (also with
     ``depth=``; see :mod:`physlit_aug.estimators.api`); with ``scene=`` any size from 1 x 1 works.
@@ -198,7 +231,7 @@ class PhysicsRelight(nn.Module):
                  depth: Any = None, intrinsics: Any = None, fov_deg: float | None = None,
                  shadows: bool = True, max_side: int = 512, *, auto_exposure: bool = True,
                  mode: str = "physics", directions: Any = None, generator: Any = None,
-                 alpha_range: tuple[float, float] | None = None) -> None:
+                 alpha_range: tuple[float, float] | None = None, compiled: bool = False) -> None:
         super().__init__()
         severity_level(severity)
         if mode not in ("physics", "latent"):
@@ -218,6 +251,9 @@ class PhysicsRelight(nn.Module):
         self.shadows = shadows
         self.max_side = max_side
         self.auto_exposure = bool(auto_exposure)
+        if not isinstance(compiled, bool):
+            raise TypeError(f"compiled must be a bool, got {type(compiled).__name__}")
+        self.compiled = compiled
         self.last_params: Any = None  # RelightParams (physics) or LatentParams (latent mode)
         self._depth_estimator: DepthEstimator | None = None
         self._decomposer: IntrinsicDecomposer | None = None
@@ -237,7 +273,8 @@ class PhysicsRelight(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"severity={self.severity}, p={self.p}, seed={self.seed}, shadows={self.shadows}, "
-                f"auto_exposure={self.auto_exposure}")
+                f"auto_exposure={self.auto_exposure}"
+                + (", compiled=True" if self.compiled else ""))
 
     @property
     def generator(self) -> torch.Generator:
@@ -402,9 +439,8 @@ class PhysicsRelight(nn.Module):
             part = scene_rows(scene, rows)
             ratio = ratio_scene(part, context.base, basis=sh_basis_maps(part.normals))
             prepared = prepare_relight(srgb_to_linear(image[:, :, rows]), ratio)
-            relit = relight_prepared(prepared, lighting,
-                                     None if visibility is None else visibility[:, :, rows])
-            out[:, :, rows] = linear_to_srgb(relit.clamp_(0.0, 1.0))
+            out[:, :, rows] = shade_srgb(prepared, lighting,
+                                         None if visibility is None else visibility[:, :, rows])
         return out
 
     def transform(self, image: Tensor, scene: SceneEstimate, params: RelightParams,
@@ -444,9 +480,10 @@ class PhysicsRelight(nn.Module):
                 visibility = visibility[:, lit]
         if context.prepared is None:
             out = self._relight_strips(context, lighting, visibility)
+        elif self.compiled:
+            out = _compiled_shade_srgb()(context.prepared, lighting, visibility)
         else:
-            relit = relight_prepared(context.prepared, lighting, visibility)
-            out = linear_to_srgb(relit.clamp_(0.0, 1.0))
+            out = shade_srgb(context.prepared, lighting, visibility)
         if bool(params.applied.all()):
             return out
         return torch.where(params.applied.view(-1, 1, 1, 1), out, image)

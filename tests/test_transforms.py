@@ -320,3 +320,25 @@ def test_a_4096_image_with_a_given_scene_stays_within_the_stated_memory_bound() 
     assert report["changed"]
     bound = max(transforms.MEMORY_FLOOR_BYTES, transforms.MEMORY_BYTES_PER_PIXEL * size * size)
     assert 0 < report["growth_bytes"] < bound, report
+
+
+def test_compiled_shading_gives_the_eager_image() -> None:
+    # PhysicsRelight(compiled=True): the per-pixel stage under torch.compile (the pixelwise
+    # arrangement and the polynomial sRGB branch) against the eager transform, same draw.
+    from physlit_aug import transforms
+
+    eager, compiled = _transform(severity=4), _transform(severity=4, compiled=True)
+    image = _image(batch=2)
+    scene = eager.estimate_scene(image, _depth(2))
+    expected = eager(image, scene=scene)
+    params = eager.last_params
+    assert bool(params.lamp_on.any() | params.sun_on.any())  # shading with a light, not SH only
+    torch.testing.assert_close(compiled(image, scene=scene, params=params), expected,
+                               atol=2e-6, rtol=0)
+    assert transforms._compiled_shade_srgb.cache_info().currsize == 1  # it did run compiled
+    pixels = (image * 255).round().to(torch.uint8)
+    codes = compiled(pixels, scene=scene, params=params).int() - eager(
+        pixels, scene=scene, params=params).int()
+    assert int(codes.abs().max()) <= 1
+    with pytest.raises(TypeError, match="compiled"):
+        _transform(compiled="yes")

@@ -133,6 +133,8 @@ class PhysicsRelight(ImageOnlyTransform):
         p: probability of applying the transform (albumentations' convention, default 0.5).
         auto_exposure: re-expose after an added lamp or sun (see
             :class:`physlit_aug.PhysicsRelight`).
+        compiled: shade with the ``torch.compile``'d per-pixel stage (see
+            :class:`physlit_aug.PhysicsRelight`).
 
     Targets:
         image (volume and images: each slice or image with the same parameters)
@@ -171,13 +173,15 @@ class PhysicsRelight(ImageOnlyTransform):
         max_side: int = Field(default=512, ge=16, strict=True)
         depth_holes: Literal["error", "fill"] = "fill"
         auto_exposure: bool = Field(default=True, strict=True)
+        compiled: bool = Field(default=False, strict=True)
 
     def __init__(self, severity: int = 3, depth: Any = None, intrinsics: Any = None,
                  fov_deg: float | None = None, shadows: bool = True, max_side: int = 512,
                  depth_holes: Literal["error", "fill"] = "fill", p: float = 0.5,
-                 auto_exposure: bool = True) -> None:
+                 auto_exposure: bool = True, compiled: bool = False) -> None:
         super().__init__(p=p)
         self.auto_exposure = auto_exposure
+        self.compiled = compiled
         self.severity = severity
         self.depth = _unbox(depth)
         self.intrinsics = _unbox(intrinsics)
@@ -190,13 +194,13 @@ class PhysicsRelight(ImageOnlyTransform):
         self._relight = core.PhysicsRelight(severity=severity, p=1.0, seed=0, depth=self.depth,
                                             intrinsics=self.intrinsics, fov_deg=fov_deg,
                                             shadows=shadows, max_side=max_side,
-                                            auto_exposure=auto_exposure)
+                                            auto_exposure=auto_exposure, compiled=compiled)
         # The scene estimated for the draw, reused by apply() when it receives the same array.
         self._scene_cache: tuple[np.ndarray, SceneEstimate] | None = None
 
     def get_transform_init_args_names(self) -> tuple[str, ...]:
         return ("severity", "depth", "intrinsics", "fov_deg", "shadows", "max_side",
-                "depth_holes", "auto_exposure")
+                "depth_holes", "auto_exposure", "compiled")
 
     def _scene(self, image: np.ndarray, depth: np.ndarray | None) -> SceneEstimate:
         rgb, _, _ = to_batch("image", image)

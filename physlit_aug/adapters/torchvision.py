@@ -261,6 +261,8 @@ class PhysicsRelight(v2.Transform):
             in the scene's ``mask``) or ``"error"``.
         auto_exposure: re-expose after an added lamp or sun (see
             :class:`physlit_aug.PhysicsRelight`).
+        compiled: shade with the ``torch.compile``'d per-pixel stage (see
+            :class:`physlit_aug.PhysicsRelight`).
 
     Example:
         >>> import torch
@@ -280,14 +282,14 @@ class PhysicsRelight(v2.Transform):
     def __init__(self, severity: int = 3, p: float = 1.0, seed: int | None = None,
                  depth: Any = None, intrinsics: Any = None, fov_deg: float | None = None,
                  shadows: bool = True, max_side: int = 512, depth_holes: str = "fill", *,
-                 auto_exposure: bool = True) -> None:
+                 auto_exposure: bool = True, compiled: bool = False) -> None:
         super().__init__()
         if depth_holes not in HOLE_POLICIES:
             raise ValueError(f"depth_holes must be one of {HOLE_POLICIES}, got {depth_holes!r}")
         self.relight = core.PhysicsRelight(severity=severity, p=p, seed=seed, depth=depth,
                                            intrinsics=intrinsics, fov_deg=fov_deg,
                                            shadows=shadows, max_side=max_side,
-                                           auto_exposure=auto_exposure)
+                                           auto_exposure=auto_exposure, compiled=compiled)
         self.depth_holes = depth_holes
         self.last_params: RelightParams | None = None
         self._replay_params: RelightParams | None = None

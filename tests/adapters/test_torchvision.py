@@ -213,6 +213,7 @@ def test_hyperparameters_are_forwarded() -> None:
     t = _relight(severity=2, p=0.25, seed=9, shadows=False, auto_exposure=False)
     assert (t.severity, t.p, t.seed, t.relight.shadows) == (2, 0.25, 9, False)
     assert not t.relight.auto_exposure and _relight().relight.auto_exposure
+    assert _relight(compiled=True).relight.compiled and not t.relight.compiled
     assert "severity=2" in repr(t) and "depth_holes='fill'" in repr(t)
     with pytest.raises(ValueError):
         _relight(severity=7)
