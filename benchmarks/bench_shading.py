@@ -46,7 +46,7 @@ from physlit_aug.physics.cached import (
     relight_prepared,
     relight_prepared_pixelwise,
 )
-from physlit_aug.physics.color import linear_to_srgb, srgb_to_linear
+from physlit_aug.physics.color import linear_to_srgb, linear_to_srgb_clipped, srgb_to_linear
 from physlit_aug.physics.geometry import depth_to_normals, depth_to_points, intrinsics_from_fov
 
 Y00 = 0.282095
@@ -130,10 +130,10 @@ def run(batch: int, size: int, use_compile: bool, threads: int, rounds: int = 5
     results: dict[str, float] = {}
 
     def encode(prep: PreparedRelight, light: pa.Lighting) -> torch.Tensor:
-        return linear_to_srgb(relight_prepared(prep, light).clamp(0.0, 1.0))
+        return linear_to_srgb_clipped(relight_prepared(prep, light))
 
     def encode_pixelwise(prep: PreparedRelight, light: pa.Lighting) -> torch.Tensor:
-        return linear_to_srgb(relight_prepared_pixelwise(prep, light).clamp(0.0, 1.0))
+        return linear_to_srgb_clipped(relight_prepared_pixelwise(prep, light))
 
     def encode_uint8(prep: PreparedRelight, light: pa.Lighting) -> torch.Tensor:
         return (encode_pixelwise(prep, light) * 255.0 + 0.5).to(torch.uint8)

@@ -64,7 +64,7 @@ from physlit_aug.physics.cached import (
     relight_prepared,
     relight_prepared_pixelwise,
 )
-from physlit_aug.physics.color import linear_to_srgb, srgb_to_linear
+from physlit_aug.physics.color import linear_to_srgb_clipped, srgb_to_linear
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.relighting import (
@@ -141,7 +141,7 @@ def shade_srgb(prepared: PreparedRelight, lighting: Lighting,
         relit = relight_prepared_pixelwise(prepared, lighting, visibility)
     else:
         relit = relight_prepared(prepared, lighting, visibility)
-    return linear_to_srgb(relit.clamp_(0.0, 1.0))
+    return linear_to_srgb_clipped(relit)
 
 
 @functools.cache

@@ -204,12 +204,36 @@ def linear_to_srgb(linear: Tensor) -> Tensor:
     """
     linear = linear.clamp_min(0.0)
     low = linear * SRGB_LINEAR_SLOPE
-    above = linear.clamp_min(SRGB_ENCODE_BREAKPOINT)
-    if torch.compiler.is_compiling() and linear.dtype != torch.float64:
-        high = _srgb_encode_polynomial(above)
-    else:
-        high = (1.0 + SRGB_OFFSET) * _power(above, 1.0 / SRGB_GAMMA) - SRGB_OFFSET
-    return torch.where(linear <= SRGB_ENCODE_BREAKPOINT, low, high)
+    high = (1.0 + SRGB_OFFSET) * _power(linear.clamp_min(SRGB_ENCODE_BREAKPOINT), 1.0 / SRGB_GAMMA)
+    return torch.where(linear <= SRGB_ENCODE_BREAKPOINT, low, high - SRGB_OFFSET)
+
+
+def linear_to_srgb_clipped(linear: Tensor) -> Tensor:
+    """``linear_to_srgb(linear.clamp(0, 1))``: the encoding of a display (or 8-bit) image.
+
+    Eager, exactly that. Under ``torch.compile``, for float32 and narrower types, the power is
+    replaced by a polynomial (:func:`_srgb_encode_polynomial`, within 5e-7 of the curve), which
+    inductor fuses into the loop that computes ``linear``; float64 keeps the power.
+
+    Args:
+        linear: linear RGB values, any shape, floating point.
+
+    Returns:
+        sRGB-encoded values in [0, 1], same shape, dtype and device.
+
+    Shape:
+        any -> same.
+
+    Example:
+        >>> out = linear_to_srgb_clipped(torch.tensor([-1.0, 0.0, 1.0, 2.0]))
+        >>> [round(v, 6) for v in out.tolist()]
+        [0.0, 0.0, 1.0, 1.0]
+    """
+    linear = linear.clamp(0.0, 1.0)
+    if not torch.compiler.is_compiling() or linear.dtype == torch.float64:
+        return linear_to_srgb(linear)
+    high = _srgb_encode_polynomial(linear.clamp_min(SRGB_ENCODE_BREAKPOINT))
+    return torch.where(linear <= SRGB_ENCODE_BREAKPOINT, linear * SRGB_LINEAR_SLOPE, high)
 
 
 # ``1.055 x^(1/2.4) - 0.055`` on [0.0031308, 1] as a degree-6 polynomial in
@@ -225,13 +249,12 @@ SRGB_POLY_COEFFICIENTS = (0.33725168600196587, 0.45183464810377005, 0.1821639516
 
 
 def _srgb_encode_polynomial(linear: Tensor) -> Tensor:
-    """The power branch of :func:`linear_to_srgb` for ``linear >= 0.0031308``, without a power.
+    """The power branch of :func:`linear_to_srgb` on [0.0031308, 1], without a power.
 
     Three square roots and six multiply-adds, all of which ``torch.compile`` fuses into the loop
     that computes ``linear``; ``exp2``/``log2`` cost about three times as much there. Eager, the
-    extra passes over memory make it no faster, so :func:`linear_to_srgb` uses it only while
-    compiling (float32 and below; float64 keeps the power). Beyond 1 it extrapolates: callers
-    clip to [0, 1] first (an 8-bit or display image).
+    extra passes over memory make it no faster, so :func:`linear_to_srgb_clipped` uses it only
+    while compiling. Beyond 1 it does not follow the curve (hence "clipped").
     """
     u = (linear.sqrt().sqrt().sqrt() - SRGB_POLY_CENTRE) * (1.0 / SRGB_POLY_HALF_WIDTH)
     out = u * SRGB_POLY_COEFFICIENTS[-1] + SRGB_POLY_COEFFICIENTS[-2]

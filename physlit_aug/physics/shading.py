@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 
 from physlit_aug.physics.brdf import cook_torrance
-from physlit_aug.physics.color import linear_to_srgb, srgb_to_linear
+from physlit_aug.physics.color import linear_to_srgb_clipped, srgb_to_linear
 from physlit_aug.physics.geometry import depth_to_points
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
@@ -222,4 +222,4 @@ def relight(image: Tensor, lighting: Lighting, scene: SceneEstimate,
         image: ``(B,3,H,W)`` sRGB in [0, 1]; output ``(B,3,H,W)``.
     """
     linear = relight_linear(srgb_to_linear(image), scene, lighting, visibility)
-    return linear_to_srgb(linear.clamp(0.0, 1.0))
+    return linear_to_srgb_clipped(linear)

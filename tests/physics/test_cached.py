@@ -13,7 +13,7 @@ from physlit_aug.physics.cached import (
     relight_prepared,
     relight_prepared_pixelwise,
 )
-from physlit_aug.physics.color import linear_to_srgb, srgb_to_linear
+from physlit_aug.physics.color import linear_to_srgb_clipped, srgb_to_linear
 from physlit_aug.relighting import sh_basis_maps
 
 from .test_shading import _lighting, _observed, _sphere_scene
@@ -66,15 +66,15 @@ def test_cached_relight_float32_batch() -> None:
 
 def test_compiled_pixelwise_relight_and_encoding_equal_eager() -> None:
     # What benchmarks/bench_shading.py times: the pixelwise arrangement and the sRGB encoding
-    # under torch.compile (inductor picks the polynomial sRGB branch there) against eager.
+    # under torch.compile (linear_to_srgb_clipped then takes its polynomial branch) vs eager.
     scene = _sphere_scene(size=16, dtype=torch.float32, materials=True)
     seen, image = _observed(scene, _lighting(dtype=torch.float32, seed=0))
     target = _lighting(dtype=torch.float32, seed=3)
     prepared = prepare_relight(srgb_to_linear(image), seen)
 
     def encode(prep: PreparedRelight, lighting: pa.Lighting) -> torch.Tensor:
-        return linear_to_srgb(relight_prepared_pixelwise(prep, lighting).clamp(0.0, 1.0))
+        return linear_to_srgb_clipped(relight_prepared_pixelwise(prep, lighting))
 
     compiled = torch.compile(encode, fullgraph=True)
-    expected = linear_to_srgb(relight_prepared(prepared, target).clamp(0.0, 1.0))
+    expected = linear_to_srgb_clipped(relight_prepared(prepared, target))
     torch.testing.assert_close(compiled(prepared, target), expected, atol=2e-6, rtol=0)

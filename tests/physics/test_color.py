@@ -15,6 +15,7 @@ from physlit_aug.physics.color import (
     kelvin_to_mired,
     kelvin_to_rgb,
     linear_to_srgb,
+    linear_to_srgb_clipped,
     luminance,
     mired_to_kelvin,
     srgb_to_linear,
@@ -37,6 +38,19 @@ def test_srgb_polynomial_branch_matches_the_power_in_float32() -> None:
     exact = 1.055 * x.double() ** (1 / 2.4) - 0.055
     error = (_srgb_encode_polynomial(x).double() - exact).abs()
     assert float(error.max()) < 5e-7
+
+
+def test_compiled_encodings_clipped_uses_the_polynomial_and_unclipped_stays_exact() -> None:
+    def both(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return linear_to_srgb_clipped(x), linear_to_srgb(x)
+
+    x = torch.linspace(-0.5, 4.0, 100_001)
+    clipped, unclipped = torch.compile(both, fullgraph=True)(x)
+    exact = linear_to_srgb(x.double().clamp(0.0, 1.0))
+    assert float((clipped.double() - exact).abs().max()) < 5e-7
+    assert float(clipped.max()) <= 1.0
+    # Values above 1 (allowed by linear_to_srgb) keep the power when compiled, too.
+    torch.testing.assert_close(unclipped, linear_to_srgb(x), atol=1e-6, rtol=1e-6)
 
 
 def test_srgb_round_trip_float64() -> None:
