@@ -4,7 +4,7 @@ transforms timed in the same run on the same images.
 
 Usage:
     python benchmarks/bench_relight.py [--n 32] [--size 256] [--variants 2] [--workers 2]
-                                       [--out benchmarks/results/bench_relight.json]
+                                       [--rounds 5] [--out benchmarks/results/bench_relight.json]
 
 Images are crops of the scikit-image photos (real photographs). Depth comes from the default
 estimator when it is available, otherwise from a synthetic floor plane (reported in the JSON).
@@ -26,6 +26,7 @@ import kornia.augmentation as KA
 import numpy as np
 import torch
 from skimage import data
+from timing import interleaved_ms
 
 import physlit_aug as pa
 from physlit_aug.estimators.api import DEFAULT_DEPTH_ESTIMATOR
@@ -69,17 +70,6 @@ class Photos(torch.utils.data.Dataset):
         return item
 
 
-def per_image_ms(fn: object, images: int, min_seconds: float = 1.0) -> float:
-    fn()  # type: ignore[operator]
-    runs, start = 0, time.perf_counter()
-    while True:
-        fn()  # type: ignore[operator]
-        runs += 1
-        elapsed = time.perf_counter() - start
-        if elapsed >= min_seconds and runs >= 3:
-            return elapsed / runs / images * 1e3
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=32)
@@ -87,6 +77,9 @@ def main() -> None:
     parser.add_argument("--variants", type=int, default=2)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=5,
+                        help="per-image timings: the contenders take turns this many times "
+                             "(medians reported)")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results"
                                              / "bench_relight.json"))
     args = parser.parse_args()
@@ -100,7 +93,8 @@ def main() -> None:
     transform = pa.PhysicsRelight(severity=3, seed=0)
     report: dict[str, object] = {
         "what": f"{args.n} photo crops at {args.size}x{args.size}, {args.variants} variants, "
-                f"{args.workers} DataLoader workers, {args.threads} torch threads",
+                f"{args.workers} DataLoader workers, {args.threads} torch threads; per-image "
+                f"times: medians of {args.rounds} interleaved rounds",
         "depth": "synthetic plane (default estimator unavailable)" if plane
                  else transform.estimator_identity(),
         "machine": {"platform": platform.platform(), "torch": torch.__version__,
@@ -138,21 +132,20 @@ def main() -> None:
     for _ in range(12):
         compiled(pixels, scene=scene)
     report["compiled=True: first 12 calls, seconds (compiling)"] = time.perf_counter() - start
-    timings = {
-        "PhysicsRelight, cached scene (draw + fit-free relight + shadows)": per_image_ms(
-            relight_cached, 1),
-        "PhysicsRelight(uint8 image, scene=scene) (the call users make)": per_image_ms(
+    timings = interleaved_ms({
+        "PhysicsRelight, cached scene (draw + fit-free relight + shadows)": (relight_cached, 1),
+        "PhysicsRelight(uint8 image, scene=scene) (the call users make)": (
             lambda: transform(pixels, scene=scene), 1),
-        "PhysicsRelight(uint8 image, scene=scene), compiled=True": per_image_ms(
+        "PhysicsRelight(uint8 image, scene=scene), compiled=True": (
             lambda: compiled(pixels, scene=scene), 1),
         f"shadow trace, one sun, {SHADOW_STEPS} steps at the shadow resolution "
-        f"({geometry.depth.shape[-1]}x{geometry.depth.shape[-2]})": per_image_ms(trace_sun, 1),
-        "A.Illumination": per_image_ms(lambda: A.Illumination(p=1.0)(image=array), 1),
-        "A.RandomShadow": per_image_ms(lambda: A.RandomShadow(p=1.0)(image=array), 1),
-        "A.PlanckianJitter": per_image_ms(lambda: A.PlanckianJitter(p=1.0)(image=array), 1),
-        "kornia RandomLinearIllumination": per_image_ms(
+        f"({geometry.depth.shape[-1]}x{geometry.depth.shape[-2]})": (trace_sun, 1),
+        "A.Illumination": (lambda: A.Illumination(p=1.0)(image=array), 1),
+        "A.RandomShadow": (lambda: A.RandomShadow(p=1.0)(image=array), 1),
+        "A.PlanckianJitter": (lambda: A.PlanckianJitter(p=1.0)(image=array), 1),
+        "kornia RandomLinearIllumination": (
             lambda: KA.RandomLinearIllumination(p=1.0)(image), 1),
-    }
+    }, args.rounds)
     report["per image ms"] = timings
 
     # 2. DataLoader throughput, cache cold (estimation) then warm (shading only).

@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import statistics
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -37,6 +36,7 @@ import kornia
 import kornia.augmentation as KA
 import numpy as np
 import torch
+from timing import interleaved_ms
 
 import physlit_aug as pa
 from physlit_aug.physics import shading
@@ -86,32 +86,6 @@ def make_lighting(batch: int, seed: int) -> pa.Lighting:
         position=position.expand(batch, 2, 3).contiguous(),
         intensity=torch.tensor([[4.0, 3.5, 3.0], [2.0, 2.0, 2.5]]).expand(batch, 2, 3).contiguous(),
     ))
-
-
-def per_image_ms(fn: Callable[[], object], images: int, min_seconds: float = 0.3) -> float:
-    """Milliseconds per image of ``fn`` (which handles ``images`` images), over >= min_seconds."""
-    fn()
-    runs, start = 0, time.perf_counter()
-    while True:
-        fn()
-        runs += 1
-        elapsed = time.perf_counter() - start
-        if elapsed >= min_seconds and runs >= 3:
-            return elapsed / runs / images * 1e3
-
-
-def interleaved_ms(contenders: dict[str, tuple[Callable[[], object], int]],
-                   rounds: int) -> dict[str, float]:
-    """Median over ``rounds`` of each contender's per-image time, the contenders taking turns.
-
-    Taking turns spreads a shared machine's slow spells over everyone instead of landing them
-    on whoever happens to run then.
-    """
-    times: dict[str, list[float]] = {name: [] for name in contenders}
-    for _ in range(rounds):
-        for name, (fn, images) in contenders.items():
-            times[name].append(per_image_ms(fn, images))
-    return {name: statistics.median(values) for name, values in times.items()}
 
 
 def run(batch: int, size: int, use_compile: bool, threads: int, rounds: int = 5

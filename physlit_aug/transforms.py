@@ -146,9 +146,13 @@ def shade_srgb(prepared: PreparedRelight, lighting: Lighting,
 
 @functools.cache
 def _compiled_shade_srgb() -> Any:
-    """:func:`shade_srgb` under ``torch.compile`` (one per process, shared by all transforms;
-    dynamic shapes, so new image and batch sizes do not recompile)."""
-    return torch.compile(shade_srgb, dynamic=True)
+    """:func:`shade_srgb` under ``torch.compile``, one per process, shared by all transforms.
+
+    Shapes are left to torch's default: the first size compiles a kernel for that size, a second
+    one recompiles with dynamic sizes. (``dynamic=True`` from the start compiled five times
+    slower and ran 30% slower at 256 x 256 here.)
+    """
+    return torch.compile(shade_srgb)
 
 
 def _bank_prior(directions: Any) -> dict[str, Any]:
