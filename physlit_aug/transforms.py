@@ -204,9 +204,9 @@ class PhysicsRelight(nn.Module):
             ``torch.compile`` (:func:`shade_srgb`): faster per call once compiled, the same
             image to float rounding (sRGB within 5e-7). Needs what inductor needs (a C++
             compiler on CPU, Triton on CUDA); each process compiles on its first calls (seconds,
-            less with inductor's disk cache warm), and again for new light combinations. In a
-            ``DataLoader``, pass ``persistent_workers=True``: new workers each epoch would
-            compile again (tens of seconds per epoch on a 2-core CPU).
+            less with inductor's disk cache warm), again for new light combinations, and once
+            more, for any size, when a second image size comes. In a ``DataLoader``, pass
+            ``persistent_workers=True``: new workers each epoch would compile again.
 
     Images smaller than 16 pixels on a side are refused when the scene is estimated (also with
     ``depth=``; see :mod:`physlit_aug.estimators.api`); with ``scene=`` any size from 1 x 1 works.
