@@ -65,6 +65,7 @@ from physlit_aug.physics.cached import (
     relight_prepared_pixelwise,
 )
 from physlit_aug.physics.color import linear_to_srgb_clipped, srgb_to_linear
+from physlit_aug.physics.compiling import is_compiling
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.relighting import (
@@ -137,7 +138,7 @@ def shade_srgb(prepared: PreparedRelight, lighting: Lighting,
     (``PhysicsRelight(compiled=True)``) the pixelwise arrangement, which inductor fuses with the
     encoding into one loop over pixels.
     """
-    if torch.compiler.is_compiling():
+    if is_compiling():
         relit = relight_prepared_pixelwise(prepared, lighting, visibility)
     else:
         relit = relight_prepared(prepared, lighting, visibility)

@@ -15,6 +15,8 @@ from typing import overload
 import torch
 from torch import Tensor
 
+from physlit_aug.physics.compiling import is_compiling
+
 # IEC 61966-2-1:1999 sRGB transfer function (with the 0.04045 decode breakpoint of the standard).
 SRGB_DECODE_BREAKPOINT = 0.04045
 SRGB_ENCODE_BREAKPOINT = 0.0031308
@@ -230,7 +232,7 @@ def linear_to_srgb_clipped(linear: Tensor) -> Tensor:
         [0.0, 0.0, 1.0, 1.0]
     """
     linear = linear.clamp(0.0, 1.0)
-    if not torch.compiler.is_compiling() or linear.dtype == torch.float64:
+    if not is_compiling() or linear.dtype == torch.float64:
         return linear_to_srgb(linear)
     high = _srgb_encode_polynomial(linear.clamp_min(SRGB_ENCODE_BREAKPOINT))
     return torch.where(linear <= SRGB_ENCODE_BREAKPOINT, linear * SRGB_LINEAR_SLOPE, high)
