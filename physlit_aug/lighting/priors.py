@@ -324,6 +324,11 @@ def _clear_lamp(position: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
     :data:`LAMP_CLEARANCE` of the median distance; returns the positions and their median
     distances ``(B,)`` to the points. A lamp almost touching a wall would otherwise burn a white
     blob into it (inverse-square falloff), which no room lamp does."""
+    # Most draws keep the first candidate: try it alone before measuring all of them.
+    distance = length(points - position[:, :, None], dim=1, keepdim=False)  # (B,P)
+    median = distance.median(dim=1).values
+    if bool((distance.amin(dim=1) >= LAMP_CLEARANCE * median).all()):
+        return position * LAMP_PULL[0], median
     pull = torch.tensor(LAMP_PULL, dtype=position.dtype, device=position.device)
     candidates = position[:, None, :] * pull[None, :, None]  # (B,C,3)
     distance = length(points[:, None] - candidates[..., None], dim=2, keepdim=False)  # (B,C,P)

@@ -319,6 +319,34 @@ def test_lamps_keep_their_distance_from_every_surface() -> None:
     assert bool((nearest >= 0.9 * LAMP_CLEARANCE * median).all()), nearest / median
 
 
+def test_clear_lamp_keeps_a_clear_lamp_and_pulls_one_at_a_wall() -> None:
+    # A wall z = 4 (a 21 x 21 patch of points): a lamp at z = 2 is clear; one at z = 3.99 is
+    # pulled toward the camera to the first factor of LAMP_PULL that clears it. Both alone
+    # (the first-candidate shortcut) and in one batch (every candidate measured).
+    from physlit_aug.lighting.priors import LAMP_PULL, _clear_lamp
+
+    u, v = torch.meshgrid(torch.linspace(-2, 2, 21), torch.linspace(-2, 2, 21), indexing="ij")
+    wall = torch.stack([u, v, torch.full_like(u, 4.0)]).flatten(1)[None]  # (1,3,P)
+    clear_lamp, near_wall = torch.tensor([[0.0, 0.0, 2.0]]), torch.tensor([[0.0, 0.0, 3.99]])
+
+    def expected(lamp: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        for factor in LAMP_PULL:
+            distance = (wall[0] - factor * lamp[0, :, None]).norm(dim=0)
+            if float(distance.min()) >= LAMP_CLEARANCE * float(distance.median()):
+                break
+        return factor * lamp[0], distance.median()
+
+    for lamp in (clear_lamp, near_wall):
+        position, median = _clear_lamp(lamp, wall)
+        want_position, want_median = expected(lamp)
+        torch.testing.assert_close(position[0], want_position)
+        torch.testing.assert_close(median[0], want_median)
+    assert float(_clear_lamp(near_wall, wall)[0][0, 2]) < 3.99  # it was pulled
+    both, _ = _clear_lamp(torch.cat([clear_lamp, near_wall]), wall.expand(2, -1, -1))
+    torch.testing.assert_close(both, torch.cat([_clear_lamp(clear_lamp, wall)[0],
+                                                _clear_lamp(near_wall, wall)[0]]))
+
+
 def test_lights_off_in_the_whole_batch_are_dropped_without_changing_a_pixel() -> None:
     scene, image = _rooms(size=48)
     base = ambient_floor(pa.fit_lighting(image, scene), mean_sh_basis(scene))
