@@ -322,11 +322,19 @@ def test_a_4096_image_with_a_given_scene_stays_within_the_stated_memory_bound() 
     assert 0 < report["growth_bytes"] < bound, report
 
 
-def test_compiled_shading_gives_the_eager_image() -> None:
+def test_compiled_shading_gives_the_eager_image(monkeypatch: pytest.MonkeyPatch) -> None:
     # PhysicsRelight(compiled=True): the per-pixel stage under torch.compile (the pixelwise
     # arrangement and the polynomial sRGB branch) against the eager transform, same draw.
     from physlit_aug import transforms
 
+    calls = []
+    compiled_stage = transforms._compiled_shade_srgb()
+
+    def counted(*args: object) -> torch.Tensor:
+        calls.append(1)
+        return compiled_stage(*args)
+
+    monkeypatch.setattr(transforms, "_compiled_shade_srgb", lambda: counted)
     eager, compiled = _transform(severity=4), _transform(severity=4, compiled=True)
     image = _image(batch=2)
     scene = eager.estimate_scene(image, _depth(2))
@@ -335,7 +343,7 @@ def test_compiled_shading_gives_the_eager_image() -> None:
     assert bool(params.lamp_on.any() | params.sun_on.any())  # shading with a light, not SH only
     torch.testing.assert_close(compiled(image, scene=scene, params=params), expected,
                                atol=2e-6, rtol=0)
-    assert transforms._compiled_shade_srgb.cache_info().currsize == 1  # it did run compiled
+    assert calls  # the compiled stage shaded it, not the eager one
     pixels = (image * 255).round().to(torch.uint8)
     codes = compiled(pixels, scene=scene, params=params).int() - eager(
         pixels, scene=scene, params=params).int()

@@ -153,11 +153,11 @@ def _light_geometry(prepared: PreparedRelight, lighting: Lighting
         p_dot_x = torch.bmm(position, prepared.points)
         n_dot_p = torch.bmm(position, prepared.normals)
         p_norm2 = (position * position).sum(dim=-1)[:, :, None]
-        terms = _lamp_terms(prepared.x_norm2, prepared.n_dot_x, prepared.inv_x_norm, p_norm2,
-                            p_dot_x, n_dot_p)
-        n_dot_l.append(terms[0])
-        l_dot_v.append(terms[1])
-        scale.append(terms[2])
+        lamp_n_dot_l, lamp_l_dot_v, lamp_scale = _lamp_terms(
+            prepared.x_norm2, prepared.n_dot_x, prepared.inv_x_norm, p_norm2, p_dot_x, n_dot_p)
+        n_dot_l.append(lamp_n_dot_l)
+        l_dot_v.append(lamp_l_dot_v)
+        scale.append(lamp_scale)
         colours.append(lighting.point_lights.intensity.to(dtype))
     if lighting.directional_lights is not None and lighting.directional_lights.count > 0:
         direction = lighting.directional_lights.direction.to(dtype)
@@ -261,8 +261,8 @@ def relight_prepared_pixelwise(prepared: PreparedRelight, lighting: Lighting,
         for j in range(1, 9):
             channel = channel + sh[:, j, c, None, None] * basis[j]
         channels.append(channel)
-    specular: list[Tensor] | None = None
-    at_grazing: list[Tensor] | None = None
+    specular: list[Tensor] = []  # per channel, summed over lights: sum_k c_k lobe_k
+    at_grazing: list[Tensor] = []  # sum_k c_k lobe_k (1 - v.h)^5
     lights: list[tuple[Tensor, Tensor, Tensor, Tensor]] = []  # (n.l, l.v, scale, colour (B,3))
     if lighting.point_lights is not None:
         for position, intensity in zip(lighting.point_lights.position.to(dtype).unbind(1),
@@ -293,14 +293,15 @@ def relight_prepared_pixelwise(prepared: PreparedRelight, lighting: Lighting,
             lobe, grazing = _specular_lobe(prepared.alpha2, -n_dot_x * inv_x_norm,
                                            prepared.view_term, n_dot_l, l_dot_v, scale)
             lobe_grazing = lobe * grazing
-            specular = [colour[:, c, None, None] * lobe + (0.0 if specular is None else specular[c])
-                        for c in range(3)]
-            at_grazing = [colour[:, c, None, None] * lobe_grazing
-                          + (0.0 if at_grazing is None else at_grazing[c]) for c in range(3)]
+            lit = [colour[:, c, None, None] * lobe for c in range(3)]
+            lit_grazing = [colour[:, c, None, None] * lobe_grazing for c in range(3)]
+            specular = [a + b for a, b in zip(specular, lit, strict=True)] if specular else lit
+            at_grazing = ([a + b for a, b in zip(at_grazing, lit_grazing, strict=True)]
+                          if at_grazing else lit_grazing)
     albedo = prepared.effective_albedo.split(1, dim=1)
     kept = prepared.kept.split(1, dim=1)
     out = [channels[c].clamp_min(0.0) * albedo[c] + kept[c] for c in range(3)]
-    if specular is not None and at_grazing is not None:
+    if specular:
         assert prepared.f0 is not None
         f0 = prepared.f0.split(1, dim=1)
         out = [out[c] + f0[c] * (specular[c] - at_grazing[c]) + at_grazing[c] for c in range(3)]

@@ -231,9 +231,9 @@ def linear_to_srgb_clipped(linear: Tensor) -> Tensor:
         >>> [round(v, 6) for v in out.tolist()]
         [0.0, 0.0, 1.0, 1.0]
     """
-    linear = linear.clamp(0.0, 1.0)
     if not is_compiling() or linear.dtype == torch.float64:
-        return linear_to_srgb(linear)
+        return linear_to_srgb(linear.clamp_max(1.0))  # it clamps at 0 itself
+    linear = linear.clamp(0.0, 1.0)
     high = _srgb_encode_polynomial(linear.clamp_min(SRGB_ENCODE_BREAKPOINT))
     return torch.where(linear <= SRGB_ENCODE_BREAKPOINT, linear * SRGB_LINEAR_SLOPE, high)
 

@@ -28,10 +28,10 @@ DEFAULT_BIAS = 0.02
 # A sample counts as behind the depth buffer only beyond this relative depth margin.
 DEPTH_MARGIN = 0.002
 # Steps are marched together while they hold at most this many samples: few and small maps are
-# overhead-bound, large ones bandwidth-bound (one step at a time is fastest there). Measured at
-# the 128 x 128 shadow resolution, 16 steps, one process: one ray set (all 16 steps in one pass)
-# 2.8 ms for a lamp and a sun against 4.8 ms at 1 << 14; 8 ray sets the same at 1 << 14 and
-# 1 << 18 (11 ms), 21 ms at 1 << 20.
+# overhead-bound, large ones bandwidth-bound (one step at a time is fastest there). At 1 << 18
+# the 16 steps of one ray set at the 128 x 128 shadow resolution go in one pass (the shadow line
+# of benchmarks/bench_relight.py: one sun 1.3-1.5 ms, 2.5 ms at the earlier 1 << 14); much larger
+# budgets slowed batches of ray sets down again.
 CHUNK_SAMPLES = 1 << 18
 
 

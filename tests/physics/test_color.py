@@ -30,8 +30,8 @@ F64 = torch.float64
 
 
 def test_srgb_polynomial_branch_matches_the_power_in_float32() -> None:
-    # The branch linear_to_srgb uses under torch.compile, against the float64 curve, densely
-    # over [0.0031308, 1] (uniform and log-spaced float32 values).
+    # The branch linear_to_srgb_clipped takes under torch.compile, against the float64 curve,
+    # densely over [0.0031308, 1] (uniform and log-spaced float32 values).
     gen = torch.Generator().manual_seed(0)
     x = torch.cat([torch.rand(1_000_000, generator=gen) * (1 - 0.0031308) + 0.0031308,
                    torch.logspace(math.log10(0.0031308), 0.0, 200_001)]).float()
