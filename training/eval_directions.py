@@ -60,7 +60,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from physlit_aug.latent import scene_latent
-from physlit_aug.latent.directions import DirectionBank
+from physlit_aug.latent.directions import DirectionBank, lighting_change, scene_centre
 from physlit_aug.latent.inversion import ssim_map
 from physlit_aug.latent.loaders import DEFAULT_GENERATOR_PATH, load_generator
 from physlit_aug.latent.stylegan2 import Generator
@@ -106,14 +106,16 @@ def sh_residual(image: Tensor, albedo: Tensor, normals: Tensor) -> Tensor:
 
 
 def _bank_edits(bank: DirectionBank, G: Generator, ws: Tensor, alpha: float,
-                target_sh: Tensor) -> tuple[Tensor | None, Tensor]:
-    """The light-conditioned edit (or None) and the ``K`` one-hot edits ``(K,B,3,H,W)``."""
+                held_out: dict[str, Any]) -> tuple[Tensor | None, Tensor]:
+    """The light-conditioned edit (or None) and the ``K`` one-hot edits ``(K,B,3,H,W)``; the
+    edit reads the target in the form the bank is conditioned on (``bank.condition``)."""
     def synth(w: Tensor) -> Tensor:
         return ((G.synthesis(w, noise_mode="const") + 1.0) * 0.5).clamp(0.0, 1.0)
 
     conditioned = bool(bank.training_config.get("config", {}).get("method", {}).get(
         "light_conditioned", False))
-    light = synth(bank.apply(ws, target_sh, alpha)) if conditioned else None
+    condition = held_out["target_change" if bank.condition == "change" else "target_sh"]
+    light = synth(bank.apply(ws, condition, alpha)) if conditioned else None
     per_k = torch.stack([synth(ws + alpha * bank.delta(k)) for k in range(bank.num_directions)])
     return light, per_k
 
@@ -164,8 +166,10 @@ class HeldOutTargets:
         relighter.generator.manual_seed(first)  # the same target draws for every bank
         params = td.target_params(relighter, scene, self.config.physics)
         context = relighter.prepare(image, scene)
-        out = {"z": z, "ws": ws, "image": image, "scene": scene,
-               "target_sh": relit_lighting(context.base, params, context.mean_basis).sh,
+        lighting = relit_lighting(context.base, params, context.mean_basis)
+        out = {"z": z, "ws": ws, "image": image, "scene": scene, "target_sh": lighting.sh,
+               "target_change": lighting_change(lighting, context.base,
+                                                scene_centre(scene.depth, scene.K)),
                "target": relighter.transform(image, scene, params, context=context)}
         if self.embedded:
             render = scene_latent.render_latent(z, size=self.G.img_resolution)
@@ -315,14 +319,14 @@ def evaluate_bank(path: Path, G: Generator, seeds: int, severity: int, alpha: fl
         held_out = targets.chunk(start, min(seeds, start + CHUNK))
         ws, image, target = held_out["ws"], held_out["image"], held_out["target"]
         chunk = image.shape[0]
-        light, per_k = _bank_edits(bank, G, ws, alpha, held_out["target_sh"])
+        light, per_k = _bank_edits(bank, G, ws, alpha, held_out)
         if light is None:  # oracle choice among the K directions
             scores = torch.stack([psnr(e, target) for e in per_k])  # (K,B)
             best = scores.argmax(0)
             edit = per_k[best, torch.arange(chunk)]
         else:
             edit = light
-        _, ref_k = _bank_edits(reference, G, ws, alpha, held_out["target_sh"])
+        _, ref_k = _bank_edits(reference, G, ws, alpha, held_out)
         values = edit_metrics(edit, held_out, decomposer)
         lum = luminance(srgb_to_linear(image))
         ref_strength = (luminance(srgb_to_linear(ref_k)) - lum).abs().flatten(2).mean(

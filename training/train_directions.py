@@ -72,7 +72,13 @@ from torch import Tensor, nn
 
 from physlit_aug.estimators.api import estimate
 from physlit_aug.estimators.base import get_decomposer
-from physlit_aug.latent.directions import DirectionBank, generator_identity
+from physlit_aug.latent.directions import (
+    CONDITIONS,
+    WEIGHTINGS,
+    DirectionBank,
+    generator_identity,
+    scene_centre,
+)
 from physlit_aug.latent.loaders import load_generator, save_generator
 from physlit_aug.latent.stylegan2 import Generator
 from physlit_aug.lighting import RelightParams, relit_lighting, scale_change
@@ -95,6 +101,8 @@ DIFFERENCE_GAIN = 4.0
 """Amplification of difference maps in the sample grids."""
 PRIOR_SAMPLES = 1024
 """Latents whose light-encoder outputs define the saved lighting prior."""
+CONDITION_PRIOR_DRAWS = 256
+"""Target draws (on generated images) whose conditions define a ``change`` bank's prior."""
 VALIDATION_SEED = 4_000_000
 """Generator seed of the fixed validation latents (disjoint from training draws)."""
 CURVE_TERMS = ("total", "photometric", "distinction", "albedo", "perceptual")
@@ -112,6 +120,8 @@ class MethodConfig:
     mid_layers: tuple[int, int] | None = None
     hidden_features: int = 64
     init_std: float = 0.05
+    weighting: str = "softmax"        # softmax (convex combination) | linear (w(L) in R^K)
+    condition: str = "lighting"       # lighting (target SH) | change (whole-lighting SH change)
     light_encoder: bool = True
     train_generator: bool = False
 
@@ -202,6 +212,12 @@ def validate_config(config: Config) -> None:
 
     require(m.kind in KINDS, f"method.kind must be one of {KINDS}, got {m.kind!r}")
     require(m.num_directions >= 2, "method.num_directions must be >= 2")
+    require(m.weighting in WEIGHTINGS,
+            f"method.weighting must be one of {WEIGHTINGS}, got {m.weighting!r}")
+    require(m.condition in CONDITIONS,
+            f"method.condition must be one of {CONDITIONS}, got {m.condition!r}")
+    require(not (m.condition == "change" and not m.light_conditioned),
+            "method.condition change needs method.light_conditioned: true")
     require(e.normals in ("bundled", "sobel"), "estimators.normals must be bundled or sobel")
     require(e.intrinsics in ("bundled", "retinex"),
             "estimators.intrinsics must be bundled or retinex")
@@ -283,7 +299,8 @@ class DirectionModel(nn.Module):
         self.G = G
         self.G.requires_grad_(m.train_generator)
         self.bank = DirectionBank(m.num_directions, G.num_ws, G.w_dim, m.coarse_layers,
-                                  m.mid_layers, m.hidden_features, m.init_std)
+                                  m.mid_layers, m.hidden_features, m.init_std,
+                                  weighting=m.weighting, condition=m.condition)
         if not m.light_conditioned:
             self.bank.encoder.requires_grad_(False)  # one-hot edits only
         self.classifier = DirectionClassifier(m.num_directions)
@@ -462,7 +479,8 @@ def draw_batch(model: DirectionModel, estimators: Estimators, config: Config,
         lighting = relit_lighting(context.base, params, context.mean_basis)
         target = relighter.transform(image, scene, scale_change(params, strength),
                                      context=context)
-        batch["target_sh"] = lighting.sh
+        batch["target_sh"] = model.bank.condition_of(lighting, context.base,
+                                                     scene_centre(scene.depth, scene.K))
         batch["target"] = target
         batch["target_shading"] = image_shading(target, scene.albedo)
     if m.direction_targets:  # each sample's direction has its own fixed lighting change
@@ -608,11 +626,42 @@ def lighting_prior(model: DirectionModel, seed: int, device: torch.device) -> di
         return {}
     z = torch.randn(PRIOR_SAMPLES, model.G.z_dim,
                     generator=torch.Generator().manual_seed(seed)).to(device)
-    sh = model.light_encoder(z).flatten(1).double().cpu()
-    mean = sh.mean(0)
-    cov = torch.cov(sh.T) + 1e-8 * torch.eye(sh.shape[1], dtype=sh.dtype)
-    return {"kind": "gaussian_sh", "samples": PRIOR_SAMPLES, "shape": [9, 3],
-            "mean": mean.tolist(), "cholesky": torch.linalg.cholesky(cov).tolist()}
+    return gaussian_sh(model.light_encoder(z))
+
+
+def gaussian_sh(sh: Tensor) -> dict[str, Any]:
+    """The ``gaussian_sh`` prior (mean and Cholesky factor of the covariance) of SH samples
+    ``(N,9,3)``, as :func:`physlit_aug.latent.relight.sample_prior_sh` reads it."""
+    flat = sh.flatten(1).double().cpu()
+    cov = torch.cov(flat.T) + 1e-8 * torch.eye(flat.shape[1], dtype=flat.dtype)
+    return {"kind": "gaussian_sh", "samples": int(flat.shape[0]), "shape": [9, 3],
+            "mean": flat.mean(0).tolist(), "cholesky": torch.linalg.cholesky(cov).tolist()}
+
+
+@torch.no_grad()
+def condition_prior(model: DirectionModel, estimators: Estimators, config: Config,
+                    device: torch.device) -> dict[str, Any]:
+    """A ``change`` bank's prior: the conditions of :data:`CONDITION_PRIOR_DRAWS` target draws
+    on generated images (fixed seeds; the relighter's random stream is left as it was)."""
+    if model.bank.condition != "change":
+        return {}
+    gen = torch.Generator().manual_seed(config.seed + 98)
+    stream = estimators.relighter.generator
+    state = stream.get_state()
+    stream.manual_seed(config.seed + 97)
+    conditions = []
+    for _ in range(CONDITION_PRIOR_DRAWS // 32):
+        z = torch.randn(32, model.G.z_dim, generator=gen).to(device)
+        image = model.synthesize(model.G.mapping(z, truncation_psi=config.train.truncation_psi))
+        image = image.clamp(0.0, 1.0)
+        scene = estimators.scene(image, config.physics)
+        context = estimators.relighter.prepare(image, scene)
+        params = target_params(estimators.relighter, scene, config.physics)
+        lighting = relit_lighting(context.base, params, context.mean_basis)
+        conditions.append(model.bank.condition_of(lighting, context.base,
+                                                  scene_centre(scene.depth, scene.K)))
+    stream.set_state(state)
+    return gaussian_sh(torch.cat(conditions))
 
 
 @torch.no_grad()
@@ -901,6 +950,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                                 "fixed_lights": lights.tolist() if lights is not None else None}
         bank.metrics = metrics
         bank.lighting_prior = lighting_prior(model, config.seed + 99, device)
+        bank.condition_prior = condition_prior(model, estimators, config, device)
         bank.save(out / "directions.safetensors")
         log(f"wrote {out / 'directions.safetensors'}; metrics {metrics}")
     if log_file is not None:

@@ -2,20 +2,38 @@
 
 A bank holds ``K`` directions made of coarse-layer offsets ``D_k^c (L_c, w_dim)`` and mid-layer
 offsets ``D_k^f (L_f, w_dim)`` placed on configured W+ layer ranges, zeros elsewhere. A light
-encoder maps SH lighting ``L (B,9,3)`` to softmax weights ``w(L)`` over the ``K`` directions and
+encoder maps SH lighting ``L (B,9,3)`` to weights ``w(L)`` over the ``K`` directions and
 
     Delta W+(L) = sum_k w_k(L) [D_k^c || D_k^f || 0],      W+_alpha = W+_base + alpha Delta W+(L)
 
 (the seed document, Sec. 5.5; single fixed directions as in StyLitGAN are the one-hot case).
 
+Two choices are recorded with the bank (``encoder`` in the metadata):
+
+* ``weighting``: ``"softmax"`` (a convex combination of the directions) or ``"linear"`` (any
+  ``w(L)`` in ``R^K``, as the seed writes it: edits can be stronger than one direction, or
+  negative along one).
+* ``condition``: what ``L`` is. ``"lighting"``: the target's SH environment. ``"change"``: the
+  change of the *whole* lighting seen from the scene's centre, target minus the image's own
+  (:func:`lighting_change`: lamps and sun projected as distant lights), so the encoder learns a
+  relative operator and knows where added light comes from; such a bank also carries
+  ``condition_prior``, the distribution of changes it was trained on, which the latent mode
+  samples.
+
 File format: ``name.safetensors`` (the tensors) + ``name.json``::
 
-    {"format": "physlit_aug.direction_bank", "format_version": 1,
+    {"format": "physlit_aug.direction_bank", "format_version": 2,
      "generator": {"sha256", "num_ws", "w_dim", "z_dim", "img_resolution", "img_channels"},
      "num_directions": K, "num_ws", "w_dim", "coarse_layers": [start, stop],
-     "mid_layers": [start, stop], "encoder": {"hidden_features": H},
+     "mid_layers": [start, stop],
+     "encoder": {"hidden_features": H, "weighting": "softmax"|"linear",
+                 "condition": "lighting"|"change"},
      "training": {...}, "metrics": {...}, "source": {...}, "lighting_prior": {...},
-     "weights_sha256": "..."}
+     "condition_prior": {...}, "weights_sha256": "..."}
+
+Version 1 files (written before ``weighting``, ``condition`` and ``condition_prior`` existed) are
+read as ``"softmax"`` and ``"lighting"`` banks; readers of version 1 refuse version 2 files rather
+than misread a ``"change"`` bank.
 
 Loading with ``generator=G`` refuses a bank whose recorded generator differs from ``G``.
 
@@ -52,16 +70,20 @@ from physlit_aug.latent.loaders import (
     write_json_atomic,
 )
 from physlit_aug.latent.stylegan2 import Generator
-from physlit_aug.physics.lights import Lighting
+from physlit_aug.physics.geometry import depth_to_points
+from physlit_aug.physics.lights import Lighting, lighting_as_sh
 from physlit_aug.physics.sh import SH_COEFFICIENTS
 
 BANK_FORMAT = "physlit_aug.direction_bank"
-BANK_FORMAT_VERSION = 1
+BANK_FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 SH_FEATURES = SH_COEFFICIENTS * 3
 DEFAULT_HIDDEN_FEATURES = 64
 DEFAULT_INIT_STD = 0.01
 DEFAULT_COARSE_STOP = 4  # W+ layers 0..3: the 4x4 and 8x8 blocks (layout, light placement)
 DEFAULT_MID_STOP = 8
+WEIGHTINGS = ("softmax", "linear")
+CONDITIONS = ("lighting", "change")
 IDENTITY_KEYS = ("sha256", "num_ws", "w_dim", "z_dim", "img_resolution", "img_channels")
 
 LayerRange = tuple[int, int]
@@ -104,6 +126,32 @@ def _describe(identity: Mapping[str, Any] | None) -> str:
             f"resolution={identity.get('img_resolution')})")
 
 
+def scene_centre(depth: Tensor, K: Tensor) -> Tensor:
+    """Mean camera-frame point ``(B,3)`` of each depth map ``(B,1,H,W)`` with intrinsics ``K``.
+
+    Example:
+        >>> K = torch.tensor([[[2.0, 0.0, 1.5], [0.0, 2.0, 1.5], [0.0, 0.0, 1.0]]])
+        >>> scene_centre(torch.full((1, 1, 4, 4), 3.0), K).tolist()
+        [[0.0, 0.0, 3.0]]
+    """
+    return depth_to_points(depth, K).flatten(2).mean(2)
+
+
+def lighting_change(target: Lighting, own: Lighting, centre: Tensor) -> Tensor:
+    """SH change ``(B,9,3)`` from ``own`` to ``target`` lighting, each whole lighting seen from
+    ``centre (B,3)`` (:func:`~physlit_aug.physics.lights.lighting_as_sh`): what a ``"change"``
+    bank is conditioned on.
+
+    Example:
+        >>> own = Lighting(sh=torch.zeros(1, 9, 3))
+        >>> brighter = Lighting(sh=torch.ones(1, 9, 3))
+        >>> lighting_change(brighter, own, torch.zeros(1, 3)).sum().item()
+        27.0
+    """
+    return lighting_as_sh(target, centre) - lighting_as_sh(own.to(target.sh.device,
+                                                                  target.sh.dtype), centre)
+
+
 class DirectionBank(nn.Module):
     """``K`` light directions in W+ (coarse + mid layers) and a light encoder over them.
 
@@ -123,6 +171,10 @@ class DirectionBank(nn.Module):
         lighting_prior: JSON-serialisable distribution of SH lighting learnt with the bank
             (``{"kind": "gaussian_sh", "mean": [27], "cholesky": [27][27], ...}``: the SH
             coefficients the trainer's light encoder ``g(z)`` produces), or empty.
+        weighting: ``"softmax"`` or ``"linear"`` weights ``w(L)`` (module docstring).
+        condition: ``"lighting"`` (target SH) or ``"change"`` (:func:`lighting_change`).
+        condition_prior: for a ``"change"`` bank, the distribution of the changes it was trained
+            on (same form as ``lighting_prior``), or empty.
 
     Parameters: ``coarse (K, L_c, w_dim)``, ``mid (K, L_f, w_dim)``, ``encoder.*``.
 
@@ -139,8 +191,14 @@ class DirectionBank(nn.Module):
                  training: Mapping[str, Any] | None = None,
                  metrics: Mapping[str, Any] | None = None,
                  source: Mapping[str, Any] | None = None,
-                 lighting_prior: Mapping[str, Any] | None = None) -> None:
+                 lighting_prior: Mapping[str, Any] | None = None,
+                 weighting: str = "softmax", condition: str = "lighting",
+                 condition_prior: Mapping[str, Any] | None = None) -> None:
         super().__init__()
+        if weighting not in WEIGHTINGS:
+            raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {weighting!r}")
+        if condition not in CONDITIONS:
+            raise ValueError(f"condition must be one of {CONDITIONS}, got {condition!r}")
         if num_directions < 1 or num_ws < 1 or w_dim < 1 or hidden_features < 1:
             raise ValueError("num_directions, num_ws, w_dim and hidden_features must be >= 1, "
                              f"got {num_directions}, {num_ws}, {w_dim}, {hidden_features}")
@@ -171,6 +229,9 @@ class DirectionBank(nn.Module):
         self.metrics: dict[str, Any] = dict(metrics or {})
         self.source: dict[str, Any] = dict(source or {})
         self.lighting_prior: dict[str, Any] = dict(lighting_prior or {})
+        self.weighting = weighting
+        self.condition = condition
+        self.condition_prior: dict[str, Any] = dict(condition_prior or {})
 
     # ---------------------------------------------------------------------------------------
 
@@ -182,12 +243,25 @@ class DirectionBank(nn.Module):
         return full
 
     def light_weights(self, sh: Tensor) -> Tensor:
-        """Softmax weights over the ``K`` directions from SH lighting ``(B,9,3)`` -> ``(B,K)``."""
+        """Weights over the ``K`` directions from SH ``(B,9,3)`` (the bank's ``condition``)
+        -> ``(B,K)``: softmax or linear (the bank's ``weighting``)."""
         sh = checks.check_tensor("sh", sh)
         checks.check_floating("sh", sh)
         checks.check_shape("sh", sh, ("B", SH_COEFFICIENTS, 3))
-        dtype = self.coarse.dtype
-        return F.softmax(self.encoder(sh.to(dtype).flatten(1)), dim=-1)
+        weights = self.encoder(sh.to(self.coarse.dtype).flatten(1))
+        return F.softmax(weights, dim=-1) if self.weighting == "softmax" else weights
+
+    def condition_of(self, target: Lighting, own: Lighting | None = None,
+                     centre: Tensor | None = None) -> Tensor:
+        """The SH ``(B,9,3)`` this bank is conditioned on for a relighting from ``own`` to
+        ``target``: ``target.sh`` (``"lighting"``), or :func:`lighting_change` (``"change"``,
+        which needs ``own`` and the scenes' ``centre (B,3)``, e.g. :func:`scene_centre`)."""
+        if self.condition == "lighting":
+            return target.sh
+        if own is None or centre is None:
+            raise TypeError("a bank conditioned on the lighting change needs the image's own "
+                            "lighting and the scene centre (own=, centre=)")
+        return lighting_change(target, own, centre)
 
     def _weights(self, lighting_or_k: Lighting | Tensor | int) -> Tensor:
         if isinstance(lighting_or_k, Lighting):
@@ -272,9 +346,10 @@ class DirectionBank(nn.Module):
                 "generator": self.generator_identity, "num_directions": self.num_directions,
                 "num_ws": self.num_ws, "w_dim": self.w_dim,
                 "coarse_layers": list(self.coarse_layers), "mid_layers": list(self.mid_layers),
-                "encoder": {"hidden_features": self.hidden_features},
+                "encoder": {"hidden_features": self.hidden_features,
+                            "weighting": self.weighting, "condition": self.condition},
                 "training": self.training_config, "metrics": self.metrics, "source": self.source,
-                "lighting_prior": self.lighting_prior,
+                "lighting_prior": self.lighting_prior, "condition_prior": self.condition_prior,
                 "weights_sha256": state_dict_sha256(self.state_dict())}
 
     def save(self, path: str | os.PathLike[str]) -> Path:
@@ -309,12 +384,12 @@ class DirectionBank(nn.Module):
         meta = read_json(json_path, f"metadata of the direction bank {path.name}")
         required = {"format", "format_version", "generator", "num_directions", "num_ws", "w_dim",
                     "coarse_layers", "mid_layers", "encoder", "weights_sha256"}
-        check_keys(meta, required, {"training", "metrics", "source", "lighting_prior"},
-                   json_path)
-        if meta["format"] != BANK_FORMAT or meta["format_version"] != BANK_FORMAT_VERSION:
+        check_keys(meta, required, {"training", "metrics", "source", "lighting_prior",
+                                    "condition_prior"}, json_path)
+        if meta["format"] != BANK_FORMAT or meta["format_version"] not in READABLE_VERSIONS:
             raise CheckpointError(f"{json_path}: format {meta['format']!r} version "
                                   f"{meta['format_version']!r}; expected {BANK_FORMAT!r} version "
-                                  f"{BANK_FORMAT_VERSION}")
+                                  f"{' or '.join(map(str, READABLE_VERSIONS))}")
         if generator is not None:
             actual = generator_identity(generator)
             _check_identity(meta["generator"], actual, path)
@@ -330,8 +405,11 @@ class DirectionBank(nn.Module):
                        hidden_features=int(meta["encoder"]["hidden_features"]),
                        generator=meta["generator"], training=meta.get("training"),
                        metrics=meta.get("metrics"), source=meta.get("source"),
-                       lighting_prior=meta.get("lighting_prior"))
-        except (TypeError, ValueError, KeyError) as error:
+                       lighting_prior=meta.get("lighting_prior"),
+                       weighting=str(meta["encoder"].get("weighting", "softmax")),
+                       condition=str(meta["encoder"].get("condition", "lighting")),
+                       condition_prior=meta.get("condition_prior"))
+        except (TypeError, ValueError, KeyError, AttributeError) as error:
             raise CheckpointError(f"{json_path}: invalid bank metadata ({error})") from error
         state = load_tensors(path, "direction bank tensors")
         if state_dict_sha256(state) != meta["weights_sha256"]:

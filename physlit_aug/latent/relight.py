@@ -1,13 +1,16 @@
 """Relighting in W+ with a trained direction bank: the latent mode of the product.
 
 ``LatentRelight(directions, generator)`` edits latents ``ws`` (or in-domain images, inverted to
-W+ first) by ``ws + alpha Delta W+(L)`` with a target SH lighting ``L`` drawn from the bank's
-learnt lighting prior (:func:`sample_prior_sh`) and ``alpha`` drawn from ``alpha_range``;
-``GeneratedRelit`` is a map-style dataset of generated scenes, each with ``K`` relit variants.
+W+ first) by ``ws + alpha Delta W+(L)`` with the bank's condition ``L`` drawn from the bank's
+learnt prior (:func:`sample_prior_sh`, :func:`bank_prior`) and ``alpha`` drawn from
+``alpha_range``; ``GeneratedRelit`` is a map-style dataset of generated scenes, each with ``K``
+relit variants.
 
-The lighting prior is what the trainer's light encoder ``g(z)`` produces over ``z ~ N(0, I)``:
-a Gaussian over the 27 SH coefficients, stored in the bank's metadata
-(``bank.lighting_prior``: ``mean`` and ``cholesky``).
+A bank conditioned on the target lighting (``condition == "lighting"``) samples its lighting
+prior, what the trainer's light encoder ``g(z)`` produces over ``z ~ N(0, I)``; a bank
+conditioned on the lighting change (``"change"``) samples the distribution of changes it was
+trained on (``bank.condition_prior``). Both are Gaussians over 27 SH coefficients stored in the
+bank's metadata (``mean`` and ``cholesky``).
 """
 
 from __future__ import annotations
@@ -60,6 +63,17 @@ def sample_prior_sh(prior: Mapping[str, Any], count: int, generator: torch.Gener
     return (mean + noise @ cholesky.T).view(count, SH_COEFFICIENTS, 3).to(dtype)
 
 
+def bank_prior(bank: DirectionBank) -> dict[str, Any]:
+    """The prior of what ``bank`` is conditioned on: its ``condition_prior`` for a ``"change"``
+    bank, its ``lighting_prior`` otherwise (refused when the bank has none)."""
+    if bank.condition == "change":
+        if not bank.condition_prior:
+            raise ValueError("the direction bank is conditioned on the lighting change but carries "
+                             "no condition_prior (train it with training/train_directions.py)")
+        return dict(bank.condition_prior)
+    return dict(bank.lighting_prior)
+
+
 def load_bank(directions: str | os.PathLike[str] | DirectionBank | None,
               generator: Generator) -> DirectionBank:
     """A bank object, or the bank file at ``directions`` checked against ``generator`` (None:
@@ -77,7 +91,8 @@ def load_bank(directions: str | os.PathLike[str] | DirectionBank | None,
 
 @dataclass(frozen=True)
 class LatentParams:
-    """A latent relighting draw: target SH ``(B,9,3)`` and strengths ``alpha (B,)``."""
+    """A latent relighting draw: the bank's condition ``sh (B,9,3)`` (target SH or SH change)
+    and strengths ``alpha (B,)``."""
 
     sh: Tensor
     alpha: Tensor
@@ -125,8 +140,8 @@ class LatentRelight(nn.Module):
         self.last_params: LatentParams | None = None
 
     def make_params(self, batch: int) -> LatentParams:
-        """Draw target lightings from the bank's prior and strengths from ``alpha_range``."""
-        sh = sample_prior_sh(self.bank.lighting_prior, batch, self._generator)
+        """Draw the bank's condition from its prior and strengths from ``alpha_range``."""
+        sh = sample_prior_sh(bank_prior(self.bank), batch, self._generator)
         low, high = self.alpha_range
         alpha = low + (high - low) * torch.rand(batch, generator=self._generator)
         return LatentParams(sh=sh, alpha=alpha)
@@ -188,7 +203,7 @@ class GeneratedRelit(Dataset):
         z = torch.randn(1, G.z_dim, generator=gen)
         ws = G.mapping(z)
         original = ((G.synthesis(ws, noise_mode="const") + 1.0) * 0.5).clamp(0.0, 1.0)
-        sh = sample_prior_sh(self.relight.bank.lighting_prior, self.num_variants, gen)
+        sh = sample_prior_sh(bank_prior(self.relight.bank), self.num_variants, gen)
         low, high = self.relight.alpha_range
         alpha = low + (high - low) * torch.rand(self.num_variants, generator=gen)
         variants = self.relight(ws=ws.expand(self.num_variants, -1, -1),
@@ -202,6 +217,7 @@ __all__ = [
     "GeneratedRelit",
     "LatentParams",
     "LatentRelight",
+    "bank_prior",
     "load_bank",
     "sample_prior_sh",
 ]

@@ -21,6 +21,7 @@ import torch
 from torch import Tensor
 
 from physlit_aug import checks
+from physlit_aug.physics.sh import sh_project_directional
 
 SH_COEFFICIENTS = 9
 
@@ -151,3 +152,44 @@ class Lighting:
                 direction=suns.direction.to(device=device, dtype=dtype),
                 irradiance=suns.irradiance.to(device=device, dtype=dtype)),
         )
+
+
+def lighting_as_sh(lighting: Lighting, point: Tensor) -> Tensor:
+    """The whole lighting seen from one point as SH radiance: the environment plus every light
+    projected as a distant (delta) light, :func:`~physlit_aug.physics.sh.sh_project_directional`.
+
+    A point light at ``p`` delivers ``I / |p - x|^2`` from direction ``(p - x) / |p - x|`` at
+    ``x = point``; a directional light delivers its irradiance from its direction. Order-2 SH
+    blur each light to a smooth lobe (the band limit of ``sh_project_directional``), so this is
+    a summary of where light comes from, not a shading model.
+
+    Args:
+        lighting: a :class:`Lighting` of batch ``B``.
+        point: ``(B,3)`` camera-frame points (e.g. the centre of each scene).
+
+    Returns:
+        ``(B,9,3)`` SH radiance coefficients.
+
+    Example:
+        >>> lamp = PointLights(position=torch.tensor([[[0.0, 0.0, 1.0]]]),
+        ...                    intensity=torch.ones(1, 1, 3))
+        >>> light = Lighting(sh=torch.zeros(1, 9, 3), point_lights=lamp)
+        >>> round(lighting_as_sh(light, torch.tensor([[0.0, 0.0, 3.0]]))[0, 0, 0].item(), 6)
+        0.070524
+    """
+    batch = lighting.batch_size
+    point = checks.check_tensor("point", point)
+    checks.check_floating("point", point)
+    checks.check_shape("point", point, (batch, 3))
+    checks.check_finite("point", point)
+    sh = lighting.sh
+    points = lighting.point_lights
+    if points is not None and points.count:
+        offset = points.position - point.to(points.position)[:, None, :]
+        distance2 = (offset * offset).sum(-1, keepdim=True).clamp_min(1e-12)
+        direction = offset * distance2.rsqrt()
+        sh = sh + sh_project_directional(direction, points.intensity / distance2).sum(1)
+    suns = lighting.directional_lights
+    if suns is not None and suns.count:
+        sh = sh + sh_project_directional(suns.direction, suns.irradiance).sum(1)
+    return sh

@@ -9,9 +9,16 @@ import torch
 from torch import nn
 
 import physlit_aug as pa
-from physlit_aug.latent.directions import DirectionBank, default_layer_ranges, generator_identity
+from physlit_aug.latent.directions import (
+    DirectionBank,
+    default_layer_ranges,
+    generator_identity,
+    lighting_change,
+    scene_centre,
+)
 from physlit_aug.latent.loaders import CheckpointError
 from physlit_aug.latent.stylegan2 import Generator
+from physlit_aug.physics.lights import Lighting, PointLights
 
 W_DIM = 16
 
@@ -128,12 +135,65 @@ def test_save_load_roundtrip(tmp_path: Path) -> None:
     bank = _bank(training={"steps": 500, "lr": 1e-3}, metrics={"albedo_l1": 0.02}).bind(G)
     json_path = bank.save(tmp_path / "bank.safetensors")
     meta = json.loads(json_path.read_text())
-    assert meta["format_version"] == 1 and meta["generator"] == generator_identity(G)
+    assert meta["format_version"] == 2 and meta["generator"] == generator_identity(G)
+    assert meta["encoder"]["weighting"] == "softmax" and meta["encoder"]["condition"] == "lighting"
     assert meta["coarse_layers"] == [0, 4] and meta["training"]["steps"] == 500
     loaded = DirectionBank.load(tmp_path / "bank.safetensors", generator=G)
     assert loaded.metrics == {"albedo_l1": 0.02} and loaded.generator_identity == meta["generator"]
     ws, sh = _ws(), _sh()
     assert torch.equal(loaded.apply(ws, sh, 0.3), bank.apply(ws, sh, 0.3))
+
+
+def test_linear_weighting_and_change_condition_roundtrip(tmp_path: Path) -> None:
+    prior = {"kind": "gaussian_sh", "mean": [0.0] * 27, "cholesky": torch.eye(27).tolist()}
+    bank = _bank(weighting="linear", condition="change", condition_prior=prior)
+    sh = _sh()
+    weights = bank.light_weights(sh)
+    assert not torch.allclose(weights.sum(1), torch.ones(2))  # not a convex combination
+    assert torch.allclose(weights, bank.encoder(sh.flatten(1)))
+    bank.save(tmp_path / "bank.safetensors")
+    loaded = DirectionBank.load(tmp_path / "bank.safetensors")
+    assert (loaded.weighting, loaded.condition, loaded.condition_prior) == (
+        "linear", "change", prior)
+    assert torch.equal(loaded.apply(_ws(), sh, 0.5), bank.apply(_ws(), sh, 0.5))
+    with pytest.raises(ValueError, match="condition must be one of"):
+        DirectionBank(3, 6, W_DIM, condition="target")
+
+
+def test_version_1_files_read_as_softmax_lighting_banks(tmp_path: Path) -> None:
+    bank = _bank()
+    json_path = bank.save(tmp_path / "bank.safetensors")
+    meta = json.loads(json_path.read_text())
+    meta["format_version"] = 1
+    meta["encoder"] = {"hidden_features": meta["encoder"]["hidden_features"]}
+    del meta["condition_prior"]
+    json_path.write_text(json.dumps(meta))
+    loaded = DirectionBank.load(tmp_path / "bank.safetensors")
+    assert (loaded.weighting, loaded.condition) == ("softmax", "lighting")
+    assert torch.allclose(loaded.light_weights(_sh()).sum(1), torch.ones(2))
+
+
+def test_condition_of_a_change_bank_is_the_whole_lighting_change() -> None:
+    K = torch.tensor([[[4.0, 0.0, 1.5], [0.0, 4.0, 1.5], [0.0, 0.0, 1.0]]]).expand(2, 3, 3)
+    depth = torch.full((2, 1, 4, 4), 2.0)
+    centre = scene_centre(depth, K)
+    assert torch.allclose(centre, torch.tensor([[0.0, 0.0, 2.0]] * 2))
+    own = Lighting(sh=_sh())
+    lamp = PointLights(position=torch.tensor([[[0.0, -1.0, 2.0]]] * 2),
+                       intensity=torch.full((2, 1, 3), 2.0))
+    target = Lighting(sh=own.sh * 0.5, point_lights=lamp)
+    change = DirectionBank(3, 6, W_DIM, condition="change").condition_of(target, own, centre)
+    # The lamp 1 unit above the centre (-y): a distant light of irradiance 2 from (0, -1, 0);
+    # Sloan's basis there (DESIGN order): Y00, Y1-1 = 0.488603 y, Y20 = 0.315392 (3 z^2 - 1),
+    # Y22 = 0.546274 (x^2 - y^2), the others 0.
+    expected = -0.5 * own.sh
+    for index, basis in ((0, 0.282095), (1, -0.488603), (6, -0.315392), (8, -0.546274)):
+        expected[:, index] += 2.0 * basis
+    assert torch.allclose(change, expected, atol=1e-5)
+    assert torch.allclose(lighting_change(target, own, centre), change)
+    with pytest.raises(TypeError, match="own lighting and the scene centre"):
+        DirectionBank(3, 6, W_DIM, condition="change").condition_of(target)
+    assert torch.equal(DirectionBank(3, 6, W_DIM).condition_of(target), target.sh)
 
 
 def test_load_refuses_a_bank_for_another_generator(tmp_path: Path) -> None:
@@ -164,8 +224,15 @@ def test_load_bad_files(tmp_path: Path) -> None:
     (tmp_path / "a.json").write_text(json.dumps({**meta, "notes": "x"}))
     with pytest.raises(CheckpointError, match=r"a.json: .*unknown \['notes'\]"):
         DirectionBank.load(a)
-    (tmp_path / "a.json").write_text(json.dumps({**meta, "format_version": 2}))
-    with pytest.raises(CheckpointError, match=r"version 2; expected"):
+    (tmp_path / "a.json").write_text(json.dumps({**meta, "format_version": 3}))
+    with pytest.raises(CheckpointError, match=r"version 3; expected .* version 1 or 2"):
+        DirectionBank.load(a)
+    (tmp_path / "a.json").write_text(json.dumps({**meta, "encoder": {
+        **meta["encoder"], "weighting": "sigmoid"}}))
+    with pytest.raises(CheckpointError, match=r"invalid bank metadata .*weighting"):
+        DirectionBank.load(a)
+    (tmp_path / "a.json").write_text(json.dumps({**meta, "encoder": [64]}))
+    with pytest.raises(CheckpointError, match=r"invalid bank metadata"):
         DirectionBank.load(a)
     (tmp_path / "a.json").write_text(json.dumps(meta)[:40])
     with pytest.raises(CheckpointError, match=r"a.json: unreadable or truncated JSON"):

@@ -15,6 +15,7 @@ from physlit_aug.latent.relight import (
     GeneratedRelit,
     LatentParams,
     LatentRelight,
+    bank_prior,
     sample_prior_sh,
 )
 from physlit_aug.latent.stylegan2 import Generator
@@ -76,6 +77,22 @@ def test_latent_relight_is_reproducible_and_replays(tmp_path: Path) -> None:
     original = ((G.synthesis(ws) + 1) * 0.5).clamp(0, 1)
     assert torch.equal(first(ws=ws, params=still), original)  # alpha 0: no edit
     assert not torch.equal(out, original)
+
+
+def test_a_change_bank_samples_its_condition_prior(tmp_path: Path) -> None:
+    G = _generator()
+    bank = DirectionBank(3, G.num_ws, G.w_dim, init_std=0.5, weighting="linear",
+                         condition="change").bind(G)
+    bank.lighting_prior = {**_prior(0), "cov": None}
+    with pytest.raises(ValueError, match="lighting change but carries no condition_prior"):
+        bank_prior(bank)
+    changes = _prior(1)
+    changes.pop("cov")
+    bank.condition_prior = changes
+    assert bank_prior(bank) == changes
+    drawn = LatentRelight(bank, G, seed=3).make_params(4).sh
+    expected = sample_prior_sh(changes, 4, torch.Generator().manual_seed(3))
+    assert torch.equal(drawn, expected)
 
 
 def test_latent_relight_refuses_another_generator_and_bad_latents(tmp_path: Path) -> None:

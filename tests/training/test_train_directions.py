@@ -94,6 +94,18 @@ def test_unknown_keys_and_inconsistent_configs_are_errors(tmp_path: Path) -> Non
     path.write_text(yaml.safe_dump(raw))
     with pytest.raises(ConfigError, match="train.lr_schedule must be constant or cosine"):
         td.load_config(path)
+    for key, value, message in (("weighting", "sigmoid", "method.weighting must be one of"),
+                                ("condition", "target", "method.condition must be one of")):
+        raw = yaml.safe_load((CONFIGS / "impl2.yaml").read_text())
+        raw["method"][key] = value
+        path.write_text(yaml.safe_dump(raw))
+        with pytest.raises(ConfigError, match=message):
+            td.load_config(path)
+    raw = yaml.safe_load((CONFIGS / "impl2.yaml").read_text())
+    raw["method"].update(condition="change", light_conditioned=False)
+    path.write_text(yaml.safe_dump(raw))
+    with pytest.raises(ConfigError, match="condition change needs method.light_conditioned"):
+        td.load_config(path)
 
 
 def test_learning_rate_schedules() -> None:
@@ -296,6 +308,11 @@ def test_tiny_run_writes_outputs_and_resumes(tmp_path: Path, generator_path: Pat
     assert bank.num_directions == 3 and bank.metrics["iterations"] == 3.0
     prior = bank.lighting_prior
     assert prior["kind"] == "gaussian_sh" and len(prior["mean"]) == 27
+    # impl2 conditions on the whole lighting change: its bank carries the prior of changes.
+    assert (bank.weighting, bank.condition) == ("linear", "change")
+    changes = bank.condition_prior
+    assert changes["samples"] == td.CONDITION_PRIOR_DRAWS and len(changes["mean"]) == 27
+    assert changes["mean"] != prior["mean"]
     assert bank.training_config["config"]["method"]["kind"] == "impl2"
     meta = json.loads((out / "directions.json").read_text())
     assert meta["generator"]["sha256"] == bank.generator_identity["sha256"]

@@ -17,6 +17,8 @@ method:
   mid_layers: null           # null: [4, 8)
   hidden_features: 64
   init_std: 0.05
+  weighting: linear          # w(L) in R^K (the seed's Sec. 5.5), not a convex combination
+  condition: change          # the encoder reads the whole lighting change seen from the scene
   light_encoder: true
   train_generator: false
 estimators:
@@ -44,12 +46,12 @@ train:
   sample_every: 250
   validation_batches: 4      # fixed held-out batches: val_* metrics (photometric reduction)
 loss:
-  albedo: 1.0
+  albedo: 0.3                # the estimator's albedo drifts under true relighting too
   geometric: 0.1
   photometric: 1.0
   perceptual: 1.0
   distinction: 0.2
-  diversity: 0.2
+  diversity: 0.02            # the targets' own effects correlate (rotations of one light)
   magnitude: 0.01
   saturation: 1.0
   lighting: 1.0
