@@ -43,6 +43,10 @@ best of ``--oracle-relightings`` true relightings by the generator itself (the l
 block replaced, :func:`evaluate_oracle`). Its photometric reduction is the ceiling of an edit that
 stays within the lighting the generator learnt; a bank near it has learnt what there is to learn.
 
+A **fitted** row (``--fitted-seeds``, the first latents only) bounds any bank on the layers banks
+edit: a W+ offset on the coarse + mid layers optimised for each image against its own target
+(:func:`fit_offsets`). A bank sees only the lighting, never the target, so it stays below this.
+
 Outputs: ``eval.json`` and ``eval.md`` in ``--out``.
 """
 
@@ -60,7 +64,12 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from physlit_aug.latent import scene_latent
-from physlit_aug.latent.directions import DirectionBank, lighting_change, scene_centre
+from physlit_aug.latent.directions import (
+    DirectionBank,
+    default_layer_ranges,
+    lighting_change,
+    scene_centre,
+)
 from physlit_aug.latent.inversion import ssim_map
 from physlit_aug.latent.loaders import DEFAULT_GENERATOR_PATH, load_generator
 from physlit_aug.latent.stylegan2 import Generator
@@ -83,6 +92,10 @@ CENTROID_SIZE = 16
 ORACLE_SEED = 8_500_000
 """Seed of the oracle's lighting blocks."""
 ORACLE_RELIGHTINGS = 64
+FITTED_SEEDS = 32
+"""Latents of the fitted-offset row (its optimisation is the slow part of an evaluation)."""
+FIT_STEPS = 150
+FIT_LR = 0.02
 WITH_ERROR = ("psnr_db", "physics_residual")
 """Columns shown with the standard error of their mean."""
 
@@ -283,6 +296,45 @@ def evaluate_oracle(G: Generator, seeds: int, severity: int, relightings: int,
     return metrics
 
 
+def fit_offsets(G: Generator, ws: Tensor, target: Tensor, albedo: Tensor,
+                layers: tuple[int, int], steps: int = FIT_STEPS, lr: float = FIT_LR) -> Tensor:
+    """Images ``G(ws + d)`` with one offset ``d`` per image on W+ layers ``[start, stop)``, fitted
+    by Adam (``steps``, ``lr``, from 0) to the photometric loss against ``target``."""
+    start, stop = layers
+    offset = torch.zeros_like(ws[:, start:stop]).requires_grad_(True)
+    optimiser = torch.optim.Adam([offset], lr=lr)
+
+    def edited() -> Tensor:
+        return torch.cat([ws[:, :start], ws[:, start:stop] + offset, ws[:, stop:]], 1)
+
+    with torch.enable_grad():
+        for _ in range(steps):
+            loss = photometric(_synth(G, edited()), target, albedo).mean()
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+    with torch.no_grad():
+        return _synth(G, edited())
+
+
+def evaluate_fitted(G: Generator, targets: HeldOutTargets, seeds: int,
+                    log: Any = print) -> dict[str, float]:
+    """The fitted-offset row: :func:`fit_offsets` on the default coarse + mid layers for the
+    first ``seeds`` held-out latents, scored like a bank's edits."""
+    coarse, mid = default_layer_ranges(G.num_ws)
+    G.requires_grad_(False)
+    per_image: dict[str, list[Tensor]] = {}
+    for start in range(0, seeds, CHUNK):
+        held_out = targets.chunk(start, min(seeds, start + CHUNK))
+        edit = fit_offsets(G, held_out["ws"], held_out["target"], held_out["scene"].albedo,
+                           (coarse[0], mid[1]))
+        _collect(per_image, edit_metrics(edit, held_out, targets.estimators.decomposer))
+        log(f"fitted offsets: {min(seeds, start + CHUNK)}/{seeds} latents")
+    metrics = _means(per_image)
+    metrics["latents"] = float(seeds)
+    return metrics
+
+
 @torch.no_grad()
 def evaluate_targets(targets: HeldOutTargets, seeds: int) -> dict[str, float]:
     """The physics targets themselves scored as edits: how strong and (on the embedded
@@ -388,7 +440,9 @@ def markdown(results: dict[str, dict[str, float]], setup: dict[str, Any]) -> str
              "row is the best (lowest photometric loss) of "
              f"{setup.get('oracle_relightings', 0)} true relightings of each room by the "
              "generator itself: what an edit within the generator's own lighting can reach; "
-             "the targets row scores the physics targets as if they were edits. "
+             "the targets row scores the physics targets as if they were edits; the fitted row "
+             "(its first latents only) fits a W+ offset on the banks' layers to each image's "
+             "own target: a bound for any bank. "
              "± : standard error of the mean over latents.",
              "",
              "| bank | " + " | ".join(c[1] for c in columns) + " |",
@@ -419,6 +473,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--oracle-relightings", type=int, default=ORACLE_RELIGHTINGS,
                         help="true relightings per room for the oracle row (embedded generator "
                              "only; 0: no oracle)")
+    parser.add_argument("--fitted-seeds", type=int, default=FITTED_SEEDS,
+                        help="latents of the fitted-offset row (0: no such row)")
     parser.add_argument("--out", default="runs/eval_directions")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
@@ -443,6 +499,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         results[f"oracle: best of {args.oracle_relightings} true relightings"] = evaluate_oracle(
             G, args.seeds, args.severity, args.oracle_relightings,
             keep_exposure=not args.vary_exposure, targets=targets)
+    fitted = min(args.fitted_seeds, args.seeds)
+    if fitted > 0:
+        results[f"fitted: a W+ offset optimised per image ({fitted} latents)"] = (
+            evaluate_fitted(G, targets, fitted))
     setup = {"latents": args.seeds, "severity": args.severity,
              "exposure": "varied" if args.vary_exposure else "kept",
              "generator": args.generator or "embedded",

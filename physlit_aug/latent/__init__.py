@@ -2,11 +2,17 @@
 
 ``G = load_generator(path)`` reads stylegan2-ada-pytorch ``.pkl`` snapshots (without executing
 pickled code), rosinality ``.pt`` checkpoints and our ``.safetensors`` + ``.json``; with no path
-it loads the embedded generator. ``DirectionBank`` edits ``ws = G.mapping(z)`` toward a lighting
-(``bank.apply(ws, lighting, alpha)``) and ``invert(image, G)`` brings in-domain photos to W+.
+it loads the embedded generator. ``DirectionBank`` edits ``ws = G.mapping(z)`` by a lighting
+(``bank.apply(ws, bank.condition_of(target, own, centre), alpha)``: the target SH, or the change of
+the whole lighting for a ``"change"`` bank) and ``invert(image, G)`` brings in-domain photos to W+.
 """
 
-from physlit_aug.latent.directions import DirectionBank, generator_identity
+from physlit_aug.latent.directions import (
+    DirectionBank,
+    generator_identity,
+    lighting_change,
+    scene_centre,
+)
 from physlit_aug.latent.inversion import VGGPerceptualLoss, invert, multiscale_ssim_loss
 from physlit_aug.latent.loaders import (
     CheckpointError,
@@ -33,8 +39,10 @@ __all__ = [
     "from_unit_range",
     "generator_identity",
     "invert",
+    "lighting_change",
     "load_generator",
     "multiscale_ssim_loss",
     "save_generator",
+    "scene_centre",
     "to_unit_range",
 ]

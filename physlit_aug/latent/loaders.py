@@ -474,10 +474,11 @@ def sidecar_path(path: str | os.PathLike[str]) -> Path:
 def write_json_atomic(path: Path, payload: Mapping[str, Any]) -> None:
     """Write JSON (strict: no NaN) through a temporary file and an atomic rename."""
     text = json.dumps(payload, indent=2, sort_keys=True, allow_nan=False)
-    _write_atomic(path, text.encode())
+    write_bytes_atomic(path, text.encode())
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
+def write_bytes_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` through a temporary file in the same folder and an atomic rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     try:
@@ -492,7 +493,7 @@ def _write_atomic(path: Path, data: bytes) -> None:
 def save_tensors_atomic(path: Path, tensors: Mapping[str, Tensor]) -> None:
     """Write a safetensors file through a temporary file and an atomic rename."""
     cpu = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
-    _write_atomic(path, safetensors.torch.save(cpu))
+    write_bytes_atomic(path, safetensors.torch.save(cpu))
 
 
 def save_generator(G: Generator, path: str | os.PathLike[str],

@@ -151,3 +151,20 @@ def test_oracle_evaluates_and_is_tabulated(tiny_bank: tuple[Path, Path]) -> None
     report = ed.markdown({"oracle": oracle}, {"latents": 3, "severity": 3, "generator": "tiny",
                                               "oracle_relightings": 2})
     assert "| oracle |" in report and "best (lowest photometric loss) of 2" in report
+
+
+def test_fitted_offsets_reach_a_reachable_target(tiny_bank: tuple[Path, Path]) -> None:
+    G = load_generator(tiny_bank[1]).requires_grad_(False)
+    ws = G.mapping(torch.randn(2, 12, generator=_gen(9)))
+    moved = ws.clone()
+    moved[:, :4] += 0.5 * torch.randn(2, 4, ws.shape[2], generator=_gen(10))
+    target = ed._synth(G, moved)  # an edit on the fitted layers exists that matches it
+    albedo = torch.full((2, 3, 32, 32), 0.5)
+    before = ed.photometric(ed._synth(G, ws), target, albedo)
+    fitted = ed.fit_offsets(G, ws, target, albedo, (0, 4), steps=60, lr=0.05)
+    after = ed.photometric(fitted, target, albedo)
+    assert torch.all(after < 0.3 * before)
+    row = ed.evaluate_fitted(G, ed.HeldOutTargets(G, severity=3, embedded=True,
+                                                  keep_exposure=True), seeds=3,
+                             log=lambda _: None)
+    assert 0.0 < row["photometric_reduction"] <= 1.0 and row["latents"] == 3.0
