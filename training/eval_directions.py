@@ -46,6 +46,10 @@ stays within the lighting the generator learnt; a bank near it has learnt what t
 A **fitted** row (``--fitted-seeds``, the first latents only) bounds any bank on the layers banks
 edit: a W+ offset on the coarse + mid layers optimised for each image against its own target
 (:func:`fit_offsets`). A bank sees only the lighting, never the target, so it stays below this.
+For each light-conditioned bank a second row on the same latents keeps the bank's directions and
+fits their weights per image instead (:func:`fit_weights`): the gap between the bank and that
+row is what its encoder leaves, the gap between that row and the fitted offsets what the span of
+its ``K`` directions leaves.
 
 Outputs: ``eval.json`` and ``eval.md`` in ``--out``.
 """
@@ -118,6 +122,12 @@ def sh_residual(image: Tensor, albedo: Tensor, normals: Tensor) -> Tensor:
         1).clamp_min(1)
 
 
+def light_conditioned(bank: DirectionBank) -> bool:
+    """Whether the bank was trained with light-conditioned weights (its training config)."""
+    return bool(bank.training_config.get("config", {}).get("method", {}).get(
+        "light_conditioned", False))
+
+
 def _bank_edits(bank: DirectionBank, G: Generator, ws: Tensor, alpha: float,
                 held_out: dict[str, Any]) -> tuple[Tensor | None, Tensor]:
     """The light-conditioned edit (or None) and the ``K`` one-hot edits ``(K,B,3,H,W)``; the
@@ -125,8 +135,7 @@ def _bank_edits(bank: DirectionBank, G: Generator, ws: Tensor, alpha: float,
     def synth(w: Tensor) -> Tensor:
         return ((G.synthesis(w, noise_mode="const") + 1.0) * 0.5).clamp(0.0, 1.0)
 
-    conditioned = bool(bank.training_config.get("config", {}).get("method", {}).get(
-        "light_conditioned", False))
+    conditioned = light_conditioned(bank)
     condition = held_out["target_change" if bank.condition == "change" else "target_sh"]
     light = synth(bank.apply(ws, condition, alpha)) if conditioned else None
     per_k = torch.stack([synth(ws + alpha * bank.delta(k)) for k in range(bank.num_directions)])
@@ -317,10 +326,58 @@ def fit_offsets(G: Generator, ws: Tensor, target: Tensor, albedo: Tensor,
         return _synth(G, edited())
 
 
+def fit_weights(bank: DirectionBank, G: Generator, ws: Tensor, condition: Tensor, alpha: float,
+                target: Tensor, albedo: Tensor, steps: int = FIT_STEPS,
+                lr: float = 2.5 * FIT_LR) -> Tensor:
+    """Images ``G(ws + alpha sum_k w_k D_k)`` with the bank's directions and weights ``w``
+    fitted per image by Adam (from the encoder's weights for ``condition``) to the photometric
+    loss against ``target``."""
+    with torch.no_grad():
+        directions = bank.directions()
+        weights = bank.light_weights(condition).clone()
+    weights.requires_grad_(True)
+    optimiser = torch.optim.Adam([weights], lr=lr)
+
+    def edited() -> Tensor:
+        return ws + alpha * torch.einsum("bk,klc->blc", weights, directions)
+
+    with torch.enable_grad():
+        for _ in range(steps):
+            loss = photometric(_synth(G, edited()), target, albedo).mean()
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+    with torch.no_grad():
+        return _synth(G, edited())
+
+
+def evaluate_fitted_weights(path: Path, G: Generator, targets: HeldOutTargets, seeds: int,
+                            alpha: float | None = None, log: Any = print) -> dict[str, float]:
+    """The bank at ``path`` with its weights fitted per image (:func:`fit_weights`) on the first
+    ``seeds`` held-out latents, scored like its own edits (``G`` is frozen)."""
+    bank = DirectionBank.load(path, generator=G).eval().requires_grad_(False)
+    if alpha is None:
+        low, high = bank.training_config.get("config", {}).get("train", {}).get("alpha", [1, 2])
+        alpha = 0.5 * (float(low) + float(high))
+    G.requires_grad_(False)
+    per_image: dict[str, list[Tensor]] = {}
+    for start in range(0, seeds, CHUNK):
+        held_out = targets.chunk(start, min(seeds, start + CHUNK))
+        condition = held_out["target_change" if bank.condition == "change" else "target_sh"]
+        edit = fit_weights(bank, G, held_out["ws"], condition, alpha, held_out["target"],
+                           held_out["scene"].albedo)
+        _collect(per_image, edit_metrics(edit, held_out, targets.estimators.decomposer))
+        log(f"{path.name} with fitted weights: {min(seeds, start + CHUNK)}/{seeds} latents")
+    metrics = _means(per_image)
+    metrics["latents"] = float(seeds)
+    return metrics
+
+
 def evaluate_fitted(G: Generator, targets: HeldOutTargets, seeds: int,
                     log: Any = print) -> dict[str, float]:
     """The fitted-offset row: :func:`fit_offsets` on the default coarse + mid layers for the
-    first ``seeds`` held-out latents, scored like a bank's edits."""
+    first ``seeds`` held-out latents, scored like a bank's edits (``G`` is frozen: only the
+    offsets get gradients)."""
     coarse, mid = default_layer_ranges(G.num_ws)
     G.requires_grad_(False)
     per_image: dict[str, list[Tensor]] = {}
@@ -501,6 +558,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             keep_exposure=not args.vary_exposure, targets=targets)
     fitted = min(args.fitted_seeds, args.seeds)
     if fitted > 0:
+        for bank_path in args.banks:
+            path = Path(bank_path)
+            name = path.parent.name if path.stem == "directions" else path.stem
+            if light_conditioned(DirectionBank.load(path, generator=G)):
+                results[f"{name}: its directions, weights fitted per image ({fitted} latents)"] = (
+                    evaluate_fitted_weights(path, G, targets, fitted, args.alpha))
         results[f"fitted: a W+ offset optimised per image ({fitted} latents)"] = (
             evaluate_fitted(G, targets, fitted))
     setup = {"latents": args.seeds, "severity": args.severity,

@@ -168,3 +168,15 @@ def test_fitted_offsets_reach_a_reachable_target(tiny_bank: tuple[Path, Path]) -
                                                   keep_exposure=True), seeds=3,
                              log=lambda _: None)
     assert 0.0 < row["photometric_reduction"] <= 1.0 and row["latents"] == 3.0
+
+
+def test_fitted_weights_do_no_worse_than_the_encoder(tiny_bank: tuple[Path, Path]) -> None:
+    bank_path, gen_path = tiny_bank
+    G = load_generator(gen_path)
+    targets = ed.HeldOutTargets(G, severity=3, embedded=True, keep_exposure=True)
+    own = ed.evaluate_bank(bank_path, G, seeds=3, severity=3, alpha=1.0, embedded=True,
+                           log=lambda _: None, targets=targets)
+    fitted = ed.evaluate_fitted_weights(bank_path, G, targets, seeds=3, alpha=1.0,
+                                        log=lambda _: None)
+    assert fitted["latents"] == 3.0
+    assert fitted["photometric"] < own["photometric"]  # Adam from the encoder's weights
