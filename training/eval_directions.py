@@ -59,7 +59,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -305,17 +305,10 @@ def evaluate_oracle(G: Generator, seeds: int, severity: int, relightings: int,
     return metrics
 
 
-def fit_offsets(G: Generator, ws: Tensor, target: Tensor, albedo: Tensor,
-                layers: tuple[int, int], steps: int = FIT_STEPS, lr: float = FIT_LR) -> Tensor:
-    """Images ``G(ws + d)`` with one offset ``d`` per image on W+ layers ``[start, stop)``, fitted
-    by Adam (``steps``, ``lr``, from 0) to the photometric loss against ``target``."""
-    start, stop = layers
-    offset = torch.zeros_like(ws[:, start:stop]).requires_grad_(True)
-    optimiser = torch.optim.Adam([offset], lr=lr)
-
-    def edited() -> Tensor:
-        return torch.cat([ws[:, :start], ws[:, start:stop] + offset, ws[:, stop:]], 1)
-
+def _fit(G: Generator, parameter: Tensor, edited: Callable[[], Tensor], target: Tensor,
+         albedo: Tensor, steps: int, lr: float) -> Tensor:
+    """Adam on ``parameter`` against the photometric loss of ``G(edited())``; the final images."""
+    optimiser = torch.optim.Adam([parameter], lr=lr)
     with torch.enable_grad():
         for _ in range(steps):
             loss = photometric(_synth(G, edited()), target, albedo).mean()
@@ -324,6 +317,19 @@ def fit_offsets(G: Generator, ws: Tensor, target: Tensor, albedo: Tensor,
             optimiser.step()
     with torch.no_grad():
         return _synth(G, edited())
+
+
+def fit_offsets(G: Generator, ws: Tensor, target: Tensor, albedo: Tensor,
+                layers: tuple[int, int], steps: int = FIT_STEPS, lr: float = FIT_LR) -> Tensor:
+    """Images ``G(ws + d)`` with one offset ``d`` per image on W+ layers ``[start, stop)``, fitted
+    by Adam (``steps``, ``lr``, from 0) to the photometric loss against ``target``."""
+    start, stop = layers
+    offset = torch.zeros_like(ws[:, start:stop]).requires_grad_(True)
+
+    def edited() -> Tensor:
+        return torch.cat([ws[:, :start], ws[:, start:stop] + offset, ws[:, stop:]], 1)
+
+    return _fit(G, offset, edited, target, albedo, steps, lr)
 
 
 def fit_weights(bank: DirectionBank, G: Generator, ws: Tensor, condition: Tensor, alpha: float,
@@ -336,19 +342,11 @@ def fit_weights(bank: DirectionBank, G: Generator, ws: Tensor, condition: Tensor
         directions = bank.directions()
         weights = bank.light_weights(condition).clone()
     weights.requires_grad_(True)
-    optimiser = torch.optim.Adam([weights], lr=lr)
 
     def edited() -> Tensor:
         return ws + alpha * torch.einsum("bk,klc->blc", weights, directions)
 
-    with torch.enable_grad():
-        for _ in range(steps):
-            loss = photometric(_synth(G, edited()), target, albedo).mean()
-            optimiser.zero_grad()
-            loss.backward()
-            optimiser.step()
-    with torch.no_grad():
-        return _synth(G, edited())
+    return _fit(G, weights, edited, target, albedo, steps, lr)
 
 
 def evaluate_fitted_weights(path: Path, G: Generator, targets: HeldOutTargets, seeds: int,
