@@ -332,3 +332,14 @@ def test_torchrun_with_two_processes(tmp_path: Path, generator_path: Path) -> No
     assert (out / "directions.safetensors").is_file()
     state = torch.load(out / "checkpoint.pt", weights_only=True)
     assert len(state["rng"]) == 2  # one random stream per rank, resumable
+
+
+def test_the_bundled_bank_is_the_impl2_config_run() -> None:
+    from physlit_aug.latent.relight import DEFAULT_DIRECTIONS_PATH
+
+    bank = DirectionBank.load(DEFAULT_DIRECTIONS_PATH)
+    recorded = bank.training_config["config"]
+    shipped = td.as_dict(td.load_config(CONFIGS / "impl2.yaml"))
+    for section in ("method", "estimators", "physics", "train", "loss"):
+        assert recorded[section] == shipped[section], section
+    assert (bank.weighting, bank.condition) == ("linear", "change") and bank.condition_prior
