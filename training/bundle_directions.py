@@ -48,6 +48,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         raise SystemExit(f"{evaluation / 'eval.json'} has no impl2 row")
     meta = json.loads((runs / "impl2" / "directions.json").read_text())
     meta["metrics"]["eval"] = {
+        # eval_directions records its command line; reports written before it did get the
+        # README's command.
         "command": report["setup"].get("command", "python -m training.eval_directions "
                                        "runs/directions/*/directions.safetensors"),
         "setup": report["setup"],

@@ -58,6 +58,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
+import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -68,16 +70,10 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from physlit_aug.latent import scene_latent
-from physlit_aug.latent.directions import (
-    DirectionBank,
-    default_layer_ranges,
-    lighting_change,
-    scene_centre,
-)
+from physlit_aug.latent.directions import DirectionBank, default_layer_ranges
 from physlit_aug.latent.inversion import ssim_map
 from physlit_aug.latent.loaders import DEFAULT_GENERATOR_PATH, load_generator
 from physlit_aug.latent.stylegan2 import Generator
-from physlit_aug.lighting import relit_lighting
 from physlit_aug.physics.color import luminance, srgb_to_linear
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.sh import sh_fit
@@ -100,6 +96,8 @@ FITTED_SEEDS = 32
 """Latents of the fitted-offset row (its optimisation is the slow part of an evaluation)."""
 FIT_STEPS = 150
 FIT_LR = 0.02
+FIT_WEIGHTS_LR = 0.05
+"""Adam steps and rates of the fitted rows (offsets; weights, a few numbers per image)."""
 WITH_ERROR = ("psnr_db", "physics_residual")
 """Columns shown with the standard error of their mean."""
 
@@ -128,6 +126,24 @@ def light_conditioned(bank: DirectionBank) -> bool:
         "light_conditioned", False))
 
 
+def _condition(bank: DirectionBank, held_out: dict[str, Any]) -> Tensor:
+    """What ``bank`` reads of the chunk's target lighting (:meth:`DirectionBank.condition_of`)."""
+    return bank.condition_of(held_out["lighting"], held_out["own_lighting"], held_out["centre"])
+
+
+def _alpha(bank: DirectionBank, alpha: float | None) -> float:
+    """``alpha``, or the middle of the bank's training range of strengths."""
+    if alpha is not None:
+        return alpha
+    low, high = bank.training_config.get("config", {}).get("train", {}).get("alpha", [1, 2])
+    return 0.5 * (float(low) + float(high))
+
+
+def _name(path: Path) -> str:
+    """A bank's row name: its run folder for ``<run>/directions.safetensors``, else its stem."""
+    return path.parent.name if path.stem == "directions" else path.stem
+
+
 def _bank_edits(bank: DirectionBank, G: Generator, ws: Tensor, alpha: float,
                 held_out: dict[str, Any]) -> tuple[Tensor | None, Tensor]:
     """The light-conditioned edit (or None) and the ``K`` one-hot edits ``(K,B,3,H,W)``; the
@@ -135,9 +151,8 @@ def _bank_edits(bank: DirectionBank, G: Generator, ws: Tensor, alpha: float,
     def synth(w: Tensor) -> Tensor:
         return ((G.synthesis(w, noise_mode="const") + 1.0) * 0.5).clamp(0.0, 1.0)
 
-    conditioned = light_conditioned(bank)
-    condition = held_out["target_change" if bank.condition == "change" else "target_sh"]
-    light = synth(bank.apply(ws, condition, alpha)) if conditioned else None
+    light = synth(bank.apply(ws, _condition(bank, held_out), alpha)) if light_conditioned(
+        bank) else None
     per_k = torch.stack([synth(ws + alpha * bank.delta(k)) for k in range(bank.num_directions)])
     return light, per_k
 
@@ -186,12 +201,11 @@ class HeldOutTargets:
         scene = self.estimators.scene(image, self.config.physics)
         relighter = self.estimators.relighter
         relighter.generator.manual_seed(first)  # the same target draws for every bank
-        params = td.target_params(relighter, scene, self.config.physics)
-        context = relighter.prepare(image, scene)
-        lighting = relit_lighting(context.base, params, context.mean_basis)
-        out = {"z": z, "ws": ws, "image": image, "scene": scene, "target_sh": lighting.sh,
-               "target_change": lighting_change(lighting, context.base,
-                                                scene_centre(scene.depth, scene.K)),
+        context = relighter.prepare(image, scene)  # draws nothing: the target draws stay
+        params, lighting, centre = td.target_lighting(relighter, scene, context,
+                                                      self.config.physics)
+        out = {"z": z, "ws": ws, "image": image, "scene": scene, "lighting": lighting,
+               "own_lighting": context.base, "centre": centre,
                "target": relighter.transform(image, scene, params, context=context)}
         if self.embedded:
             render = scene_latent.render_latent(z, size=self.G.img_resolution)
@@ -334,7 +348,7 @@ def fit_offsets(G: Generator, ws: Tensor, target: Tensor, albedo: Tensor,
 
 def fit_weights(bank: DirectionBank, G: Generator, ws: Tensor, condition: Tensor, alpha: float,
                 target: Tensor, albedo: Tensor, steps: int = FIT_STEPS,
-                lr: float = 2.5 * FIT_LR) -> Tensor:
+                lr: float = FIT_WEIGHTS_LR) -> Tensor:
     """Images ``G(ws + alpha sum_k w_k D_k)`` with the bank's directions and weights ``w``
     fitted per image by Adam (from the encoder's weights for ``condition``) to the photometric
     loss against ``target``."""
@@ -349,23 +363,21 @@ def fit_weights(bank: DirectionBank, G: Generator, ws: Tensor, condition: Tensor
     return _fit(G, weights, edited, target, albedo, steps, lr)
 
 
-def evaluate_fitted_weights(path: Path, G: Generator, targets: HeldOutTargets, seeds: int,
-                            alpha: float | None = None, log: Any = print) -> dict[str, float]:
-    """The bank at ``path`` with its weights fitted per image (:func:`fit_weights`) on the first
-    ``seeds`` held-out latents, scored like its own edits (``G`` is frozen)."""
-    bank = DirectionBank.load(path, generator=G).eval().requires_grad_(False)
-    if alpha is None:
-        low, high = bank.training_config.get("config", {}).get("train", {}).get("alpha", [1, 2])
-        alpha = 0.5 * (float(low) + float(high))
+def evaluate_fitted_weights(bank: DirectionBank, G: Generator, targets: HeldOutTargets,
+                            seeds: int, alpha: float | None = None,
+                            log: Any = print) -> dict[str, float]:
+    """``bank`` with its weights fitted per image (:func:`fit_weights`) on the first ``seeds``
+    held-out latents, scored like its own edits (``G`` and the bank are frozen)."""
+    bank = bank.eval().requires_grad_(False)
+    alpha = _alpha(bank, alpha)
     G.requires_grad_(False)
     per_image: dict[str, list[Tensor]] = {}
     for start in range(0, seeds, CHUNK):
         held_out = targets.chunk(start, min(seeds, start + CHUNK))
-        condition = held_out["target_change" if bank.condition == "change" else "target_sh"]
-        edit = fit_weights(bank, G, held_out["ws"], condition, alpha, held_out["target"],
-                           held_out["scene"].albedo)
+        edit = fit_weights(bank, G, held_out["ws"], _condition(bank, held_out), alpha,
+                           held_out["target"], held_out["scene"].albedo)
         _collect(per_image, edit_metrics(edit, held_out, targets.estimators.decomposer))
-        log(f"{path.name} with fitted weights: {min(seeds, start + CHUNK)}/{seeds} latents")
+        log(f"fitted weights: {min(seeds, start + CHUNK)}/{seeds} latents")
     metrics = _means(per_image)
     metrics["latents"] = float(seeds)
     return metrics
@@ -413,9 +425,7 @@ def evaluate_bank(path: Path, G: Generator, seeds: int, severity: int, alpha: fl
     generator, severity and exposure) shares the held-out chunks between banks."""
     bank = DirectionBank.load(path, generator=G).eval()
     reference = _init_reference(bank, seed=1234)
-    if alpha is None:
-        low, high = bank.training_config.get("config", {}).get("train", {}).get("alpha", [1, 2])
-        alpha = 0.5 * (float(low) + float(high))
+    alpha = _alpha(bank, alpha)
     if targets is None:
         targets = HeldOutTargets(G, severity, embedded, keep_exposure)
     decomposer = targets.estimators.decomposer
@@ -546,9 +556,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     targets = HeldOutTargets(G, args.severity, embedded, keep_exposure=not args.vary_exposure)
     for bank_path in args.banks:
         path = Path(bank_path)
-        name = path.parent.name if path.stem == "directions" else path.stem
-        results[name] = evaluate_bank(path, G, args.seeds, args.severity, args.alpha, embedded,
-                                      keep_exposure=not args.vary_exposure, targets=targets)
+        results[_name(path)] = evaluate_bank(path, G, args.seeds, args.severity, args.alpha,
+                                             embedded, keep_exposure=not args.vary_exposure,
+                                             targets=targets)
     results["physics targets themselves"] = evaluate_targets(targets, args.seeds)
     if embedded and args.oracle_relightings > 0:
         results[f"oracle: best of {args.oracle_relightings} true relightings"] = evaluate_oracle(
@@ -557,14 +567,16 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     fitted = min(args.fitted_seeds, args.seeds)
     if fitted > 0:
         for bank_path in args.banks:
-            path = Path(bank_path)
-            name = path.parent.name if path.stem == "directions" else path.stem
-            if light_conditioned(DirectionBank.load(path, generator=G)):
-                results[f"{name}: its directions, weights fitted per image ({fitted} latents)"] = (
-                    evaluate_fitted_weights(path, G, targets, fitted, args.alpha))
+            bank = DirectionBank.load(bank_path, generator=G)
+            if light_conditioned(bank):
+                row = f"{_name(Path(bank_path))}: its directions, weights fitted per image"
+                results[f"{row} ({fitted} latents)"] = evaluate_fitted_weights(
+                    bank, G, targets, fitted, args.alpha)
         results[f"fitted: a W+ offset optimised per image ({fitted} latents)"] = (
             evaluate_fitted(G, targets, fitted))
-    setup = {"latents": args.seeds, "severity": args.severity,
+    command = ["python", "-m", "training.eval_directions",
+               *(sys.argv[1:] if argv is None else argv)]
+    setup = {"command": shlex.join(command), "latents": args.seeds, "severity": args.severity,
              "exposure": "varied" if args.vary_exposure else "kept",
              "generator": args.generator or "embedded",
              "oracle_relightings": args.oracle_relightings if embedded else 0,

@@ -84,8 +84,9 @@ from physlit_aug.latent.stylegan2 import Generator
 from physlit_aug.lighting import RelightParams, relit_lighting, scale_change
 from physlit_aug.physics.color import linear_to_srgb, srgb_to_linear
 from physlit_aug.physics.geometry import sobel_normals
+from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
-from physlit_aug.transforms import PhysicsRelight
+from physlit_aug.transforms import PhysicsRelight, RelightContext
 from training import losses
 from training.config import ConfigError, as_dict, parse_section, read_yaml
 from training.scalars import ScalarLog
@@ -431,6 +432,15 @@ def target_params(relighter: PhysicsRelight, scene: SceneEstimate,
     return params
 
 
+def target_lighting(relighter: PhysicsRelight, scene: SceneEstimate, context: RelightContext,
+                    physics: PhysicsConfig) -> tuple[RelightParams, Lighting, Tensor]:
+    """A physics target's draw (:func:`target_params`), the new lighting it makes and the
+    scenes' centres ``(B,3)`` (what a ``change`` bank's condition is measured from)."""
+    params = target_params(relighter, scene, physics)
+    return (params, relit_lighting(context.base, params, context.mean_basis),
+            scene_centre(scene.depth, scene.K))
+
+
 def lambert_phong(scene: SceneEstimate, light: Tensor, physics: PhysicsConfig
                   ) -> tuple[Tensor, Tensor]:
     """The seed's prototype renderer: ``S = k_a + I_L max(0, n.l)`` and the image
@@ -475,12 +485,10 @@ def draw_batch(model: DirectionModel, estimators: Estimators, config: Config,
     # middle of train.alpha), so the targets are consistent across the drawn strengths.
     strength = (alpha / (0.5 * (t.alpha[0] + t.alpha[1]))).to(device)
     if m.light_conditioned:
-        params = target_params(relighter, scene, config.physics)
-        lighting = relit_lighting(context.base, params, context.mean_basis)
+        params, lighting, centre = target_lighting(relighter, scene, context, config.physics)
         target = relighter.transform(image, scene, scale_change(params, strength),
                                      context=context)
-        batch["target_sh"] = model.bank.condition_of(lighting, context.base,
-                                                     scene_centre(scene.depth, scene.K))
+        batch["target_sh"] = model.bank.condition_of(lighting, context.base, centre)
         batch["target"] = target
         batch["target_shading"] = image_shading(target, scene.albedo)
     if m.direction_targets:  # each sample's direction has its own fixed lighting change
@@ -656,10 +664,9 @@ def condition_prior(model: DirectionModel, estimators: Estimators, config: Confi
         image = image.clamp(0.0, 1.0)
         scene = estimators.scene(image, config.physics)
         context = estimators.relighter.prepare(image, scene)
-        params = target_params(estimators.relighter, scene, config.physics)
-        lighting = relit_lighting(context.base, params, context.mean_basis)
-        conditions.append(model.bank.condition_of(lighting, context.base,
-                                                  scene_centre(scene.depth, scene.K)))
+        _, lighting, centre = target_lighting(estimators.relighter, scene, context,
+                                              config.physics)
+        conditions.append(model.bank.condition_of(lighting, context.base, centre))
     stream.set_state(state)
     return gaussian_sh(torch.cat(conditions))
 

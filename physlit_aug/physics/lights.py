@@ -21,9 +21,7 @@ import torch
 from torch import Tensor
 
 from physlit_aug import checks
-from physlit_aug.physics.sh import sh_project_directional
-
-SH_COEFFICIENTS = 9
+from physlit_aug.physics.sh import SH_COEFFICIENTS, sh_project_directional
 
 
 def _check_light_pair(kind: str, where_name: str, where: Tensor, power_name: str, power: Tensor,

@@ -22,7 +22,8 @@ def _runs(tmp_path: Path) -> tuple[Path, Path]:
     rows = {"impl2": {"photometric_reduction": 0.4}, "impl1": {"photometric_reduction": 0.1},
             "oracle: best of 64 true relightings": {"photometric_reduction": 0.16},
             "fitted: a W+ offset optimised per image (32 latents)": {"photometric_reduction": 0.9}}
-    (evaluation / "eval.json").write_text(json.dumps({"setup": {"latents": 200},
+    setup = {"latents": 200, "command": "python -m training.eval_directions a b"}
+    (evaluation / "eval.json").write_text(json.dumps({"setup": setup,
                                                       "results": rows}))
     (evaluation / "eval.md").write_text("| bank |")
     return runs, evaluation
@@ -36,6 +37,7 @@ def test_bundle_copies_the_bank_with_its_evaluation(tmp_path: Path) -> None:
     bank = DirectionBank.load(assets / "directions.safetensors")
     report = bank.metrics["eval"]
     assert report["impl2"]["photometric_reduction"] == 0.4 and "impl1" not in report
+    assert report["command"] == "python -m training.eval_directions a b"
     assert {key for key in report if key.startswith(("oracle", "fitted"))} == {
         "oracle: best of 64 true relightings",
         "fitted: a W+ offset optimised per image (32 latents)"}

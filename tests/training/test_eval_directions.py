@@ -10,6 +10,7 @@ import pytest
 import torch
 import yaml
 
+from physlit_aug.latent.directions import DirectionBank
 from physlit_aug.latent.loaders import load_generator, save_generator
 from physlit_aug.latent.stylegan2 import Generator
 from physlit_aug.physics.color import linear_to_srgb
@@ -176,7 +177,8 @@ def test_fitted_weights_do_no_worse_than_the_encoder(tiny_bank: tuple[Path, Path
     targets = ed.HeldOutTargets(G, severity=3, embedded=True, keep_exposure=True)
     own = ed.evaluate_bank(bank_path, G, seeds=3, severity=3, alpha=1.0, embedded=True,
                            log=lambda _: None, targets=targets)
-    fitted = ed.evaluate_fitted_weights(bank_path, G, targets, seeds=3, alpha=1.0,
+    fitted = ed.evaluate_fitted_weights(DirectionBank.load(bank_path, generator=G), G, targets,
+                                        seeds=3, alpha=1.0,
                                         log=lambda _: None)
     assert fitted["latents"] == 3.0
     assert fitted["photometric"] < own["photometric"]  # Adam from the encoder's weights
