@@ -128,7 +128,8 @@ def light_conditioned(bank: DirectionBank) -> bool:
 
 def _condition(bank: DirectionBank, held_out: dict[str, Any]) -> Tensor:
     """What ``bank`` reads of the chunk's target lighting (:meth:`DirectionBank.condition_of`)."""
-    return bank.condition_of(held_out["lighting"], held_out["own_lighting"], held_out["centre"])
+    return bank.condition_of(held_out["lighting"], held_out["own_lighting"], held_out["centre"],
+                             image=held_out["image"], relit=held_out["target"])
 
 
 def _alpha(bank: DirectionBank, alpha: float | None) -> float:
@@ -353,12 +354,11 @@ def fit_weights(bank: DirectionBank, G: Generator, ws: Tensor, condition: Tensor
     fitted per image by Adam (from the encoder's weights for ``condition``) to the photometric
     loss against ``target``."""
     with torch.no_grad():
-        directions = bank.directions()
         weights = bank.light_weights(condition).clone()
     weights.requires_grad_(True)
 
     def edited() -> Tensor:
-        return ws + alpha * torch.einsum("bk,klc->blc", weights, directions)
+        return ws + alpha * bank.combine(weights)
 
     return _fit(G, weights, edited, target, albedo, steps, lr)
 

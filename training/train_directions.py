@@ -75,13 +75,14 @@ from physlit_aug.estimators.base import get_decomposer
 from physlit_aug.latent.directions import (
     CONDITIONS,
     WEIGHTINGS,
+    WEIGHTS_PER,
     DirectionBank,
     generator_identity,
-    scene_centre,
 )
 from physlit_aug.latent.loaders import load_generator, save_generator
+from physlit_aug.latent.relight import physics_draw
 from physlit_aug.latent.stylegan2 import Generator
-from physlit_aug.lighting import RelightParams, relit_lighting, scale_change
+from physlit_aug.lighting import RelightParams, scale_change
 from physlit_aug.physics.color import linear_to_srgb, srgb_to_linear
 from physlit_aug.physics.geometry import sobel_normals
 from physlit_aug.physics.lights import Lighting
@@ -123,6 +124,7 @@ class MethodConfig:
     init_std: float = 0.05
     weighting: str = "softmax"        # softmax (convex combination) | linear (w(L) in R^K)
     condition: str = "lighting"       # lighting (target SH) | change (whole-lighting SH change)
+    weights_per: str = "direction"    # direction (w(L) in R^K) | layer (R^{K x layers})
     light_encoder: bool = True
     train_generator: bool = False
 
@@ -215,10 +217,12 @@ def validate_config(config: Config) -> None:
     require(m.num_directions >= 2, "method.num_directions must be >= 2")
     require(m.weighting in WEIGHTINGS,
             f"method.weighting must be one of {WEIGHTINGS}, got {m.weighting!r}")
+    require(m.weights_per in WEIGHTS_PER,
+            f"method.weights_per must be one of {WEIGHTS_PER}, got {m.weights_per!r}")
     require(m.condition in CONDITIONS,
             f"method.condition must be one of {CONDITIONS}, got {m.condition!r}")
-    require(not (m.condition == "change" and not m.light_conditioned),
-            "method.condition change needs method.light_conditioned: true")
+    require(m.condition == "lighting" or m.light_conditioned,
+            f"method.condition {m.condition} needs method.light_conditioned: true")
     require(e.normals in ("bundled", "sobel"), "estimators.normals must be bundled or sobel")
     require(e.intrinsics in ("bundled", "retinex"),
             "estimators.intrinsics must be bundled or retinex")
@@ -301,7 +305,8 @@ class DirectionModel(nn.Module):
         self.G.requires_grad_(m.train_generator)
         self.bank = DirectionBank(m.num_directions, G.num_ws, G.w_dim, m.coarse_layers,
                                   m.mid_layers, m.hidden_features, m.init_std,
-                                  weighting=m.weighting, condition=m.condition)
+                                  weighting=m.weighting, condition=m.condition,
+                                  weights_per=m.weights_per)
         if not m.light_conditioned:
             self.bank.encoder.requires_grad_(False)  # one-hot edits only
         self.classifier = DirectionClassifier(m.num_directions)
@@ -420,25 +425,12 @@ def direction_params(config: Config) -> RelightParams:
         mired_shift=level.mireds * (2.0 * torch.rand(k, generator=gen) - 1.0))
 
 
-def target_params(relighter: PhysicsRelight, scene: SceneEstimate,
-                  physics: PhysicsConfig) -> RelightParams:
-    """A draw from the product's lighting prior for the physics targets. With
-    ``physics.keep_exposure`` the draw keeps the image's exposure (stops 0): the embedded
-    generator renders auto-exposed rooms, so an exposure change lies outside what any edit of it
-    can make and would only set a floor under the photometric loss."""
-    params = relighter.make_params(scene)
-    if physics.keep_exposure:
-        params = dataclasses.replace(params, stops=torch.zeros_like(params.stops))
-    return params
-
-
 def target_lighting(relighter: PhysicsRelight, scene: SceneEstimate, context: RelightContext,
                     physics: PhysicsConfig) -> tuple[RelightParams, Lighting, Tensor]:
-    """A physics target's draw (:func:`target_params`), the new lighting it makes and the
-    scenes' centres ``(B,3)`` (what a ``change`` bank's condition is measured from)."""
-    params = target_params(relighter, scene, physics)
-    return (params, relit_lighting(context.base, params, context.mean_basis),
-            scene_centre(scene.depth, scene.K))
+    """A physics target's draw, the new lighting it makes and the scenes' centres: the
+    product's :func:`~physlit_aug.latent.relight.physics_draw` (what the latent mode of a
+    ``shading`` bank follows), exposure kept with ``physics.keep_exposure``."""
+    return physics_draw(relighter, scene, context, physics.keep_exposure)
 
 
 def lambert_phong(scene: SceneEstimate, light: Tensor, physics: PhysicsConfig
@@ -488,7 +480,11 @@ def draw_batch(model: DirectionModel, estimators: Estimators, config: Config,
         params, lighting, centre = target_lighting(relighter, scene, context, config.physics)
         target = relighter.transform(image, scene, scale_change(params, strength),
                                      context=context)
-        batch["target_sh"] = model.bank.condition_of(lighting, context.base, centre)
+        # A shading bank reads the whole change (strength 1), like its SH part: alpha scales it.
+        reference = (relighter.transform(image, scene, params, context=context)
+                     if model.bank.condition == "shading" else None)
+        batch["target_sh"] = model.bank.condition_of(lighting, context.base, centre,
+                                                     image=image, relit=reference)
         batch["target"] = target
         batch["target_shading"] = image_shading(target, scene.albedo)
     if m.direction_targets:  # each sample's direction has its own fixed lighting change

@@ -8,7 +8,7 @@ encoder maps SH lighting ``L (B,9,3)`` to weights ``w(L)`` over the ``K`` direct
 
 (the seed document, Sec. 5.5; single fixed directions as in StyLitGAN are the one-hot case).
 
-Two choices are recorded with the bank (``encoder`` in the metadata):
+Three choices are recorded with the bank (``encoder`` in the metadata):
 
 * ``weighting``: ``"softmax"`` (a convex combination of the directions) or ``"linear"`` (any
   ``w(L)`` in ``R^K``, as the seed writes it: edits can be stronger than one direction, or
@@ -19,21 +19,26 @@ Two choices are recorded with the bank (``encoder`` in the metadata):
   relative operator and knows where added light comes from; such a bank also carries
   ``condition_prior``, the distribution of changes it was trained on, which the latent mode
   samples.
+* ``weights_per``: ``"direction"`` (one weight per direction, the seed's ``w(L) in R^K``) or
+  ``"layer"`` (one weight per direction and W+ layer of the bank, ``w(L) in R^{K x n}``: the
+  coarse and mid parts of a direction, and each layer within them, are mixed separately,
+  a basis of ``K n`` single-layer offsets). A single direction ``k`` is the whole
+  ``[D_k^c || D_k^f]`` either way.
 
 File format: ``name.safetensors`` (the tensors) + ``name.json``::
 
-    {"format": "physlit_aug.direction_bank", "format_version": 2,
+    {"format": "physlit_aug.direction_bank", "format_version": 3,
      "generator": {"sha256", "num_ws", "w_dim", "z_dim", "img_resolution", "img_channels"},
      "num_directions": K, "num_ws", "w_dim", "coarse_layers": [start, stop],
      "mid_layers": [start, stop],
      "encoder": {"hidden_features": H, "weighting": "softmax"|"linear",
-                 "condition": "lighting"|"change"},
+                 "condition": "lighting"|"change", "weights_per": "direction"|"layer"},
      "training": {...}, "metrics": {...}, "source": {...}, "lighting_prior": {...},
      "condition_prior": {...}, "weights_sha256": "..."}
 
 Version 1 files (written before ``weighting``, ``condition`` and ``condition_prior`` existed) are
-read as ``"softmax"`` and ``"lighting"`` banks; readers of version 1 refuse version 2 files rather
-than misread a ``"change"`` bank.
+read as ``"softmax"`` and ``"lighting"`` banks, version 2 files (before ``weights_per``) as
+``"direction"`` banks; readers of an older version refuse newer files rather than misread them.
 
 Loading with ``generator=G`` refuses a bank whose recorded generator differs from ``G``.
 
@@ -70,20 +75,26 @@ from physlit_aug.latent.loaders import (
     write_json_atomic,
 )
 from physlit_aug.latent.stylegan2 import Generator
+from physlit_aug.physics.color import srgb_to_linear
 from physlit_aug.physics.geometry import depth_to_points
 from physlit_aug.physics.lights import Lighting, lighting_as_sh
 from physlit_aug.physics.sh import SH_COEFFICIENTS
 
 BANK_FORMAT = "physlit_aug.direction_bank"
-BANK_FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+BANK_FORMAT_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
 SH_FEATURES = SH_COEFFICIENTS * 3
 DEFAULT_HIDDEN_FEATURES = 64
 DEFAULT_INIT_STD = 0.01
 DEFAULT_COARSE_STOP = 4  # W+ layers 0..3: the 4x4 and 8x8 blocks (layout, light placement)
 DEFAULT_MID_STOP = 8
 WEIGHTINGS = ("softmax", "linear")
-CONDITIONS = ("lighting", "change")
+CONDITIONS = ("lighting", "change", "shading")
+SHADING_GRID = 4
+"""A ``"shading"`` bank reads the target's change of log linear RGB averaged over this grid."""
+LOG_EPS = 1e-3
+"""Added to linear RGB before the logarithm of :func:`shading_change`."""
+WEIGHTS_PER = ("direction", "layer")
 IDENTITY_KEYS = ("sha256", "num_ws", "w_dim", "z_dim", "img_resolution", "img_channels")
 
 LayerRange = tuple[int, int]
@@ -152,6 +163,22 @@ def lighting_change(target: Lighting, own: Lighting, centre: Tensor) -> Tensor:
                                                                   target.sh.dtype), centre)
 
 
+def shading_change(image: Tensor, relit: Tensor, grid: int = SHADING_GRID) -> Tensor:
+    """Where and how the light changes from ``image`` to ``relit`` (sRGB ``(B,3,H,W)``): the log
+    ratio of their linear RGB, ``log(relit + eps) - log(image + eps)`` (``eps``:
+    :data:`LOG_EPS`), averaged over a ``grid x grid`` grid of cells -> ``(B, 3 grid^2)``. Over
+    a fixed scene the ratio is the ratio of shadings (the albedo cancels).
+
+    Example:
+        >>> image = torch.full((1, 3, 8, 8), 0.5)
+        >>> shading_change(image, image).abs().max().item(), shading_change(image, image).shape
+        (0.0, torch.Size([1, 48]))
+    """
+    ratio = (torch.log(srgb_to_linear(relit.clamp(0.0, 1.0)) + LOG_EPS)
+             - torch.log(srgb_to_linear(image.clamp(0.0, 1.0)) + LOG_EPS))
+    return F.adaptive_avg_pool2d(ratio, grid).flatten(1)
+
+
 class DirectionBank(nn.Module):
     """``K`` light directions in W+ (coarse + mid layers) and a light encoder over them.
 
@@ -193,10 +220,13 @@ class DirectionBank(nn.Module):
                  source: Mapping[str, Any] | None = None,
                  lighting_prior: Mapping[str, Any] | None = None,
                  weighting: str = "softmax", condition: str = "lighting",
-                 condition_prior: Mapping[str, Any] | None = None) -> None:
+                 condition_prior: Mapping[str, Any] | None = None,
+                 weights_per: str = "direction") -> None:
         super().__init__()
         if weighting not in WEIGHTINGS:
             raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {weighting!r}")
+        if weights_per not in WEIGHTS_PER:
+            raise ValueError(f"weights_per must be one of {WEIGHTS_PER}, got {weights_per!r}")
         if condition not in CONDITIONS:
             raise ValueError(f"condition must be one of {CONDITIONS}, got {condition!r}")
         if num_directions < 1 or num_ws < 1 or w_dim < 1 or hidden_features < 1:
@@ -220,17 +250,22 @@ class DirectionBank(nn.Module):
         self.coarse = nn.Parameter(torch.randn(num_directions, coarse[1] - coarse[0], w_dim)
                                    * init_std)
         self.mid = nn.Parameter(torch.randn(num_directions, mid[1] - mid[0], w_dim) * init_std)
+        self.weights_per = weights_per
+        layers = list(range(*self.coarse_layers)) + list(range(*self.mid_layers))
+        self.register_buffer("_layers", torch.tensor(layers, dtype=torch.long),
+                             persistent=False)
+        per_direction = len(layers) if weights_per == "layer" else 1
+        self.condition = condition
         self.encoder = nn.Sequential(
-            nn.Linear(SH_FEATURES, hidden_features), nn.SiLU(),
+            nn.Linear(self.condition_features, hidden_features), nn.SiLU(),
             nn.Linear(hidden_features, hidden_features), nn.SiLU(),
-            nn.Linear(hidden_features, num_directions))
+            nn.Linear(hidden_features, num_directions * per_direction))
         self.generator_identity = dict(generator) if generator is not None else None
         self.training_config: dict[str, Any] = dict(training or {})
         self.metrics: dict[str, Any] = dict(metrics or {})
         self.source: dict[str, Any] = dict(source or {})
         self.lighting_prior: dict[str, Any] = dict(lighting_prior or {})
         self.weighting = weighting
-        self.condition = condition
         self.condition_prior: dict[str, Any] = dict(condition_prior or {})
 
     # ---------------------------------------------------------------------------------------
@@ -242,29 +277,68 @@ class DirectionBank(nn.Module):
         full[:, self.mid_layers[0]:self.mid_layers[1]] = self.mid
         return full
 
+    @property
+    def condition_features(self) -> int:
+        """Numbers the encoder reads: the 27 SH coefficients, and for a ``"shading"`` bank the
+        :func:`shading_change` after them."""
+        return SH_FEATURES + (3 * SHADING_GRID ** 2 if self.condition == "shading" else 0)
+
     def light_weights(self, sh: Tensor) -> Tensor:
-        """Weights over the ``K`` directions from SH ``(B,9,3)`` (the bank's ``condition``)
-        -> ``(B,K)``: softmax or linear (the bank's ``weighting``)."""
+        """Weights over the ``K`` directions from the bank's condition (:meth:`condition_of`:
+        SH ``(B,9,3)``, or ``(B, condition_features)`` for a ``"shading"`` bank) -> ``(B,K)``, or
+        ``(B,K,n)`` for a bank with ``weights_per="layer"`` (one weight per direction and W+
+        layer of the bank's ``n`` layers): softmax over the directions or linear (the bank's
+        ``weighting``)."""
         sh = checks.check_tensor("sh", sh)
         checks.check_floating("sh", sh)
-        checks.check_shape("sh", sh, ("B", SH_COEFFICIENTS, 3))
+        if self.condition == "shading":
+            checks.check_shape("sh", sh, ("B", self.condition_features))
+        else:
+            checks.check_shape("sh", sh, ("B", SH_COEFFICIENTS, 3))
         weights = self.encoder(sh.to(self.coarse.dtype).flatten(1))
-        return F.softmax(weights, dim=-1) if self.weighting == "softmax" else weights
+        if self.weights_per == "layer":
+            weights = weights.view(-1, self.num_directions, len(self._layers))
+        return F.softmax(weights, dim=1) if self.weighting == "softmax" else weights
+
+    def combine(self, weights: Tensor) -> Tensor:
+        """``Delta W+ (B, num_ws, w_dim)`` of weights ``(B,K)`` (each direction whole) or
+        ``(B,K,n)`` (per direction and bank layer, as :meth:`light_weights` gives them)."""
+        if weights.ndim == 2:
+            return torch.einsum("bk,klc->blc", weights, self.directions())
+        if weights.shape[1:] != (self.num_directions, len(self._layers)):
+            raise ValueError(f"per-layer weights must have shape (B, {self.num_directions}, "
+                             f"{len(self._layers)}), got {tuple(weights.shape)}")
+        layers = torch.einsum("bkl,klc->blc", weights, torch.cat([self.coarse, self.mid], 1))
+        full = layers.new_zeros(layers.shape[0], self.num_ws, self.w_dim)
+        full[:, self._layers] = layers
+        return full
 
     def condition_of(self, target: Lighting, own: Lighting | None = None,
-                     centre: Tensor | None = None) -> Tensor:
-        """The SH ``(B,9,3)`` this bank is conditioned on for a relighting from ``own`` to
-        ``target``: ``target.sh`` (``"lighting"``), or :func:`lighting_change` (``"change"``,
-        which needs ``own`` and the scenes' ``centre (B,3)``, e.g. :func:`scene_centre`)."""
+                     centre: Tensor | None = None, image: Tensor | None = None,
+                     relit: Tensor | None = None) -> Tensor:
+        """What this bank is conditioned on for a relighting from ``own`` to ``target``:
+        ``target.sh`` (``"lighting"``), :func:`lighting_change` (``"change"``, which needs
+        ``own`` and the scenes' ``centre (B,3)``, e.g. :func:`scene_centre`), or that change
+        flattened, followed by :func:`shading_change` from ``image`` to its physics relighting
+        ``relit`` (``"shading"``: ``(B, condition_features)``)."""
         if self.condition == "lighting":
             return target.sh
         if own is None or centre is None:
             raise TypeError("a bank conditioned on the lighting change needs the image's own "
                             "lighting and the scene centre (own=, centre=)")
-        return lighting_change(target, own, centre)
+        change = lighting_change(target, own, centre)
+        if self.condition == "change":
+            return change
+        if image is None or relit is None:
+            raise TypeError("a bank conditioned on the shading change needs the image and its "
+                            "physics relighting (image=, relit=)")
+        return torch.cat([change.flatten(1), shading_change(image, relit).to(change)], 1)
 
     def _weights(self, lighting_or_k: Lighting | Tensor | int) -> Tensor:
         if isinstance(lighting_or_k, Lighting):
+            if self.condition == "shading":
+                raise TypeError("a bank conditioned on the shading change reads "
+                                "condition_of(target, own, centre, image=, relit=), not a Lighting")
             return self.light_weights(lighting_or_k.sh.to(self.coarse.device))
         if isinstance(lighting_or_k, bool):
             raise TypeError("lighting_or_k must be a Lighting, an SH tensor or a direction index, "
@@ -286,8 +360,7 @@ class DirectionBank(nn.Module):
 
     def delta(self, lighting_or_k: Lighting | Tensor | int) -> Tensor:
         """``Delta W+``: ``(B, num_ws, w_dim)`` (``B = 1`` for a single index)."""
-        weights = self._weights(lighting_or_k)
-        return torch.einsum("bk,klc->blc", weights, self.directions())
+        return self.combine(self._weights(lighting_or_k))
 
     def apply(self, ws: Tensor,  # type: ignore[override]
               lighting_or_k: Lighting | Tensor | int | None = None,
@@ -347,7 +420,8 @@ class DirectionBank(nn.Module):
                 "num_ws": self.num_ws, "w_dim": self.w_dim,
                 "coarse_layers": list(self.coarse_layers), "mid_layers": list(self.mid_layers),
                 "encoder": {"hidden_features": self.hidden_features,
-                            "weighting": self.weighting, "condition": self.condition},
+                            "weighting": self.weighting, "condition": self.condition,
+                            "weights_per": self.weights_per},
                 "training": self.training_config, "metrics": self.metrics, "source": self.source,
                 "lighting_prior": self.lighting_prior, "condition_prior": self.condition_prior,
                 "weights_sha256": state_dict_sha256(self.state_dict())}
@@ -387,9 +461,10 @@ class DirectionBank(nn.Module):
         check_keys(meta, required, {"training", "metrics", "source", "lighting_prior",
                                     "condition_prior"}, json_path)
         if meta["format"] != BANK_FORMAT or meta["format_version"] not in READABLE_VERSIONS:
+            readable = ", ".join(map(str, READABLE_VERSIONS[:-1]))
             raise CheckpointError(f"{json_path}: format {meta['format']!r} version "
                                   f"{meta['format_version']!r}; expected {BANK_FORMAT!r} version "
-                                  f"{' or '.join(map(str, READABLE_VERSIONS))}")
+                                  f"{readable} or {READABLE_VERSIONS[-1]}")
         if generator is not None:
             actual = generator_identity(generator)
             _check_identity(meta["generator"], actual, path)
@@ -408,7 +483,8 @@ class DirectionBank(nn.Module):
                        lighting_prior=meta.get("lighting_prior"),
                        weighting=str(meta["encoder"].get("weighting", "softmax")),
                        condition=str(meta["encoder"].get("condition", "lighting")),
-                       condition_prior=meta.get("condition_prior"))
+                       condition_prior=meta.get("condition_prior"),
+                       weights_per=str(meta["encoder"].get("weights_per", "direction")))
         except (TypeError, ValueError, KeyError, AttributeError) as error:
             raise CheckpointError(f"{json_path}: invalid bank metadata ({error})") from error
         state = load_tensors(path, "direction bank tensors")

@@ -11,10 +11,18 @@ prior, what the trainer's light encoder ``g(z)`` produces over ``z ~ N(0, I)``; 
 conditioned on the lighting change (``"change"``) samples the distribution of changes it was
 trained on (``bank.condition_prior``). Both are Gaussians over 27 SH coefficients stored in the
 bank's metadata (``mean`` and ``cholesky``).
+
+A bank conditioned on the shading change (``"shading"``) follows a physics relighting of each
+generated image instead, as in training: the image's scene is estimated, a new lighting drawn
+from the product's prior (:func:`physics_draw`, at the severity the bank was trained with) and
+rendered by :class:`~physlit_aug.transforms.PhysicsRelight`, and the bank reads that lighting
+change and where the rendering changes the image; the generator then redraws the relighting
+in its own image space.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -26,11 +34,15 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset
 
 from physlit_aug import checks
-from physlit_aug.latent.directions import DirectionBank
+from physlit_aug.latent.directions import DirectionBank, scene_centre
 from physlit_aug.latent.inversion import DEFAULT_STEPS, invert
 from physlit_aug.latent.loaders import load_generator
 from physlit_aug.latent.stylegan2 import Generator
+from physlit_aug.lighting import RelightParams, relit_lighting
+from physlit_aug.physics.lights import Lighting
+from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.physics.sh import SH_COEFFICIENTS
+from physlit_aug.transforms import PhysicsRelight, RelightContext
 
 DEFAULT_ALPHA_RANGE = (1.0, 2.0)
 """Edit strengths drawn uniformly (the range the bundled bank was trained on)."""
@@ -74,6 +86,31 @@ def bank_prior(bank: DirectionBank) -> dict[str, Any]:
     return dict(bank.lighting_prior)
 
 
+def physics_draw(relighter: PhysicsRelight, scene: SceneEstimate, context: RelightContext,
+                 keep_exposure: bool = True) -> tuple[RelightParams, Lighting, Tensor]:
+    """A draw from ``relighter``'s lighting prior for images with ``scene`` (``context`` from
+    ``relighter.prepare``), the new lighting it makes and the scenes' centres ``(B,3)`` (what a
+    ``"change"`` or ``"shading"`` bank's condition is measured from). With ``keep_exposure``
+    the draw keeps the images' exposure (stops 0): the embedded generator renders auto-exposed
+    rooms, so an exposure change lies outside what any edit of it can make."""
+    params = relighter.make_params(scene, context=context)
+    if keep_exposure:
+        params = dataclasses.replace(params, stops=torch.zeros_like(params.stops))
+    lighting = relit_lighting(context.base, params, context.mean_basis)
+    return params, lighting, scene_centre(scene.depth, scene.K)
+
+
+def trained_physics(bank: DirectionBank) -> dict[str, Any]:
+    """The physics targets ``bank`` was trained with (its training config, with the trainer's
+    defaults): ``severity``, ``shadows``, ``roughness``, ``f0``, ``keep_exposure``."""
+    recorded = bank.training_config.get("config", {}).get("physics", {})
+    physics = {"severity": 4, "shadows": True, "roughness": 0.4, "f0": 0.04,
+               "keep_exposure": True}
+    if isinstance(recorded, Mapping):
+        physics.update({k: recorded[k] for k in physics if k in recorded})
+    return physics
+
+
 def load_bank(directions: str | os.PathLike[str] | DirectionBank | None,
               generator: Generator) -> DirectionBank:
     """A bank object, or the bank file at ``directions`` checked against ``generator`` (None:
@@ -91,8 +128,9 @@ def load_bank(directions: str | os.PathLike[str] | DirectionBank | None,
 
 @dataclass(frozen=True)
 class LatentParams:
-    """A latent relighting draw: the bank's condition ``sh (B,9,3)`` (target SH or SH change)
-    and strengths ``alpha (B,)``."""
+    """A latent relighting draw: the bank's condition ``sh`` (target SH or SH change
+    ``(B,9,3)``; for a ``"shading"`` bank its ``(B, condition_features)`` numbers) and
+    strengths ``alpha (B,)``."""
 
     sh: Tensor
     alpha: Tensor
@@ -138,13 +176,49 @@ class LatentRelight(nn.Module):
         else:
             self._generator.manual_seed(int(seed))
         self.last_params: LatentParams | None = None
+        self.relighter: PhysicsRelight | None = None
+        if self.bank.condition == "shading":  # the physics it was trained to follow
+            physics = trained_physics(self.bank)
+            self.relighter = PhysicsRelight(
+                severity=int(physics["severity"]), shadows=bool(physics["shadows"]),
+                seed=int(torch.randint(0, 2**62, (1,), generator=self._generator)))
 
-    def make_params(self, batch: int) -> LatentParams:
-        """Draw the bank's condition from its prior and strengths from ``alpha_range``."""
-        sh = sample_prior_sh(bank_prior(self.bank), batch, self._generator)
+    @torch.no_grad()
+    def conditions(self, batch: int, generator: torch.Generator,
+                   ws: Tensor | None = None) -> Tensor:
+        """``batch`` conditions of the bank: drawn from its prior, or for a ``"shading"`` bank
+        from a physics relighting of each image ``G(ws)`` (``ws`` needed; the relighter's
+        stream seeded from ``generator``)."""
+        if self.relighter is None:
+            return sample_prior_sh(bank_prior(self.bank), batch, generator)
+        if ws is None:
+            raise TypeError("a bank conditioned on the shading change draws its conditions from "
+                            "the images: give ws")
+        self.relighter.generator.manual_seed(
+            int(torch.randint(0, 2**62, (1,), generator=generator)))
+        physics = trained_physics(self.bank)
+        image = self.synthesize(ws)
+        scene = self.relighter.estimate_scene(image)
+        scene = dataclasses.replace(scene, roughness=torch.full_like(scene.depth,
+                                                                     physics["roughness"]),
+                                    f0=torch.full_like(scene.albedo, physics["f0"]))
+        context = self.relighter.prepare(image, scene)
+        params, lighting, centre = physics_draw(self.relighter, scene, context,
+                                                bool(physics["keep_exposure"]))
+        relit = self.relighter.transform(image, scene, params, context=context)
+        return self.bank.condition_of(lighting, context.base, centre, image=image, relit=relit)
+
+    def make_params(self, batch: int, ws: Tensor | None = None) -> LatentParams:
+        """Draw the bank's conditions (:meth:`conditions`; a ``"shading"`` bank needs the
+        latents ``ws``) and strengths from ``alpha_range``."""
+        sh = self.conditions(batch, self._generator, ws)
         low, high = self.alpha_range
         alpha = low + (high - low) * torch.rand(batch, generator=self._generator)
         return LatentParams(sh=sh, alpha=alpha)
+
+    def synthesize(self, ws: Tensor) -> Tensor:
+        """``G(ws)`` as images in ``[0, 1]``."""
+        return ((self.G.synthesis(ws, noise_mode="const") + 1.0) * 0.5).clamp(0.0, 1.0)
 
     @torch.no_grad()
     def forward(self, image: Tensor | None = None, ws: Tensor | None = None,
@@ -159,13 +233,13 @@ class LatentRelight(nn.Module):
         checks.check_shape("ws", ws, ("B", self.G.num_ws, self.G.w_dim))
         checks.check_finite("ws", ws)
         if params is None:
-            params = self.make_params(ws.shape[0])
+            params = self.make_params(ws.shape[0], ws)
         if params.batch_size != ws.shape[0]:
             raise ValueError(f"params has batch size {params.batch_size}, ws has {ws.shape[0]}")
         self.last_params = params
         device = ws.device
         edited = self.bank.to(device).apply(ws, params.sh.to(device), params.alpha.to(device))
-        return ((self.G.synthesis(edited, noise_mode="const") + 1.0) * 0.5).clamp(0.0, 1.0)
+        return self.synthesize(edited)
 
 
 class GeneratedRelit(Dataset):
@@ -202,8 +276,9 @@ class GeneratedRelit(Dataset):
         gen = torch.Generator().manual_seed(self.seed + index)
         z = torch.randn(1, G.z_dim, generator=gen)
         ws = G.mapping(z)
-        original = ((G.synthesis(ws, noise_mode="const") + 1.0) * 0.5).clamp(0.0, 1.0)
-        sh = sample_prior_sh(bank_prior(self.relight.bank), self.num_variants, gen)
+        original = self.relight.synthesize(ws)
+        sh = self.relight.conditions(self.num_variants, gen,
+                                     ws.expand(self.num_variants, -1, -1))
         low, high = self.relight.alpha_range
         alpha = low + (high - low) * torch.rand(self.num_variants, generator=gen)
         variants = self.relight(ws=ws.expand(self.num_variants, -1, -1),
@@ -219,5 +294,7 @@ __all__ = [
     "LatentRelight",
     "bank_prior",
     "load_bank",
+    "physics_draw",
     "sample_prior_sh",
+    "trained_physics",
 ]

@@ -10,11 +10,13 @@ from torch import nn
 
 import physlit_aug as pa
 from physlit_aug.latent.directions import (
+    LOG_EPS,
     DirectionBank,
     default_layer_ranges,
     generator_identity,
     lighting_change,
     scene_centre,
+    shading_change,
 )
 from physlit_aug.latent.loaders import CheckpointError
 from physlit_aug.latent.stylegan2 import Generator
@@ -135,7 +137,7 @@ def test_save_load_roundtrip(tmp_path: Path) -> None:
     bank = _bank(training={"steps": 500, "lr": 1e-3}, metrics={"albedo_l1": 0.02}).bind(G)
     json_path = bank.save(tmp_path / "bank.safetensors")
     meta = json.loads(json_path.read_text())
-    assert meta["format_version"] == 2 and meta["generator"] == generator_identity(G)
+    assert meta["format_version"] == 3 and meta["generator"] == generator_identity(G)
     assert meta["encoder"]["weighting"] == "softmax" and meta["encoder"]["condition"] == "lighting"
     assert meta["coarse_layers"] == [0, 4] and meta["training"]["steps"] == 500
     loaded = DirectionBank.load(tmp_path / "bank.safetensors", generator=G)
@@ -160,6 +162,33 @@ def test_linear_weighting_and_change_condition_roundtrip(tmp_path: Path) -> None
         DirectionBank(3, 6, W_DIM, condition="target")
 
 
+def test_per_layer_weights_weigh_each_direction_on_each_of_its_layers(tmp_path: Path) -> None:
+    bank = _bank(num_ws=10, coarse_layers=(1, 3), mid_layers=(5, 8), weights_per="layer")
+    ws, sh = _ws(num_ws=10), _sh()
+    weights = bank.light_weights(sh)  # softmax over the directions, layer by layer
+    assert weights.shape == (2, 3, 5) and torch.allclose(weights.sum(1), torch.ones(2, 5))
+    edited = bank.apply(ws, sh, alpha=0.5)
+    assert torch.equal(edited[:, [0, 3, 4, 8, 9]], ws[:, [0, 3, 4, 8, 9]])
+    for column, layer in enumerate([1, 2, 5, 6, 7]):
+        offsets = bank.directions()[:, layer]  # (K, w_dim)
+        expected = ws[:, layer] + 0.5 * weights[:, :, column] @ offsets
+        assert torch.allclose(edited[:, layer], expected, atol=1e-6)
+    # Equal weights on every layer are the whole-direction edit; an index is one whole direction.
+    uniform = weights[:, :, :1].expand(-1, -1, 5)
+    assert torch.allclose(bank.combine(uniform), bank.combine(weights[:, :, 0]), atol=1e-6)
+    assert torch.allclose(bank.apply(ws, 2, 1.0)[:, 1:3], ws[:, 1:3] + bank.coarse[2])
+    with pytest.raises(ValueError, match=r"per-layer weights must have shape \(B, 3, 5\)"):
+        bank.combine(torch.zeros(2, 3, 4))
+    bank.save(tmp_path / "bank.safetensors")
+    loaded = DirectionBank.load(tmp_path / "bank.safetensors")
+    assert loaded.weights_per == "layer"
+    assert torch.equal(loaded.apply(ws, sh, 0.5), edited)
+    linear = _bank(weighting="linear", weights_per="layer")
+    assert torch.allclose(linear.light_weights(sh).flatten(1), linear.encoder(sh.flatten(1)))
+    with pytest.raises(ValueError, match="weights_per must be one of"):
+        DirectionBank(3, 6, W_DIM, weights_per="block")
+
+
 def test_version_1_files_read_as_softmax_lighting_banks(tmp_path: Path) -> None:
     bank = _bank()
     json_path = bank.save(tmp_path / "bank.safetensors")
@@ -171,6 +200,19 @@ def test_version_1_files_read_as_softmax_lighting_banks(tmp_path: Path) -> None:
     loaded = DirectionBank.load(tmp_path / "bank.safetensors")
     assert (loaded.weighting, loaded.condition) == ("softmax", "lighting")
     assert torch.allclose(loaded.light_weights(_sh()).sum(1), torch.ones(2))
+
+
+def test_version_2_files_read_as_banks_with_one_weight_per_direction(tmp_path: Path) -> None:
+    bank = _bank(weighting="linear", condition="change")
+    json_path = bank.save(tmp_path / "bank.safetensors")
+    meta = json.loads(json_path.read_text())
+    meta["format_version"] = 2
+    del meta["encoder"]["weights_per"]
+    json_path.write_text(json.dumps(meta))
+    loaded = DirectionBank.load(tmp_path / "bank.safetensors")
+    assert (loaded.weighting, loaded.condition, loaded.weights_per) == (
+        "linear", "change", "direction")
+    assert torch.equal(loaded.apply(_ws(), _sh(), 0.5), bank.apply(_ws(), _sh(), 0.5))
 
 
 def test_condition_of_a_change_bank_is_the_whole_lighting_change() -> None:
@@ -194,6 +236,39 @@ def test_condition_of_a_change_bank_is_the_whole_lighting_change() -> None:
     with pytest.raises(TypeError, match="own lighting and the scene centre"):
         DirectionBank(3, 6, W_DIM, condition="change").condition_of(target)
     assert torch.equal(DirectionBank(3, 6, W_DIM).condition_of(target), target.sh)
+
+
+def test_shading_change_is_the_cell_mean_log_ratio_of_linear_rgb() -> None:
+    image = torch.rand(2, 3, 8, 8, generator=torch.Generator().manual_seed(0)) * 0.8 + 0.1
+    relit = image.clone()
+    relit[:, :, :2, :2] = (image[:, :, :2, :2] * 1.2).clamp(0, 1)  # the top-left cell only
+    change = shading_change(image, relit).view(2, 3, 4, 4)
+    assert change[:, :, 1:].abs().max() == 0 and change[:, :, :, 1:].abs().max() == 0
+    linear = pa.physics.color.srgb_to_linear
+    expected = (torch.log(linear(relit[:, :, :2, :2]) + LOG_EPS)
+                - torch.log(linear(image[:, :, :2, :2]) + LOG_EPS)).mean((2, 3))
+    assert torch.allclose(change[:, :, 0, 0], expected, atol=1e-6)
+    assert (change[:, :, 0, 0] > 0).all()
+
+
+def test_a_shading_bank_reads_the_lighting_change_and_the_shading_change() -> None:
+    bank = DirectionBank(3, 6, W_DIM, condition="shading", weighting="linear")
+    assert bank.condition_features == 27 + 48 and bank.encoder[0].in_features == 75
+    own, centre = Lighting(sh=_sh()), torch.zeros(2, 3)
+    target = Lighting(sh=own.sh * 2.0)
+    image = torch.full((2, 3, 8, 8), 0.4)
+    relit = torch.full((2, 3, 8, 8), 0.6)
+    condition = bank.condition_of(target, own, centre, image=image, relit=relit)
+    assert condition.shape == (2, 75)
+    assert torch.allclose(condition[:, :27], lighting_change(target, own, centre).flatten(1))
+    assert torch.allclose(condition[:, 27:], shading_change(image, relit))
+    assert bank.apply(_ws(), condition, 1.0).shape == (2, 6, W_DIM)
+    with pytest.raises(TypeError, match="image and its physics relighting"):
+        bank.condition_of(target, own, centre)
+    with pytest.raises(TypeError, match="not a Lighting"):
+        bank.apply(_ws(), target, 1.0)
+    with pytest.raises(ValueError, match=r"sh must have shape \(B, 75\)"):
+        bank.apply(_ws(), _sh(), 1.0)
 
 
 def test_load_refuses_a_bank_for_another_generator(tmp_path: Path) -> None:
@@ -224,8 +299,8 @@ def test_load_bad_files(tmp_path: Path) -> None:
     (tmp_path / "a.json").write_text(json.dumps({**meta, "notes": "x"}))
     with pytest.raises(CheckpointError, match=r"a.json: .*unknown \['notes'\]"):
         DirectionBank.load(a)
-    (tmp_path / "a.json").write_text(json.dumps({**meta, "format_version": 3}))
-    with pytest.raises(CheckpointError, match=r"version 3; expected .* version 1 or 2"):
+    (tmp_path / "a.json").write_text(json.dumps({**meta, "format_version": 4}))
+    with pytest.raises(CheckpointError, match=r"version 4; expected .* version 1, 2 or 3"):
         DirectionBank.load(a)
     (tmp_path / "a.json").write_text(json.dumps({**meta, "encoder": {
         **meta["encoder"], "weighting": "sigmoid"}}))

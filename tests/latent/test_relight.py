@@ -155,3 +155,36 @@ def test_bundled_bank_belongs_to_the_embedded_generator() -> None:
     out = t(ws=ws)
     original = ((G.synthesis(ws) + 1) * 0.5).clamp(0, 1)
     assert out.shape == original.shape and float((out - original).abs().mean()) > 0.01
+
+
+def _shading_bank(G: Generator, tmp_path: Path) -> Path:
+    torch.manual_seed(3)
+    bank = DirectionBank(3, G.num_ws, G.w_dim, init_std=0.5, weighting="linear",
+                         condition="shading").bind(G)
+    bank.training_config = {"config": {"physics": {"severity": 5, "keep_exposure": True}}}
+    path = tmp_path / "shading.safetensors"
+    bank.save(path)
+    return path
+
+
+def test_a_shading_bank_follows_a_physics_relighting_of_each_image(tmp_path: Path) -> None:
+    G = _generator()
+    path = _shading_bank(G, tmp_path)
+    ws = G.mapping(torch.randn(2, 12, generator=torch.Generator().manual_seed(2)))
+    relight = LatentRelight(path, G, seed=5)
+    assert relight.relighter is not None and relight.relighter.severity == 5
+    params = relight.make_params(2, ws)
+    assert params.sh.shape == (2, 75) and torch.isfinite(params.sh).all()
+    assert params.sh[:, 27:].abs().sum() > 0  # the rendering changed the images
+    # The condition is the lighting change and the change the physics rendering makes.
+    again = LatentRelight(path, G, seed=5).make_params(2, ws)
+    assert torch.equal(again.sh, params.sh) and torch.equal(again.alpha, params.alpha)
+    out = relight(ws=ws)
+    assert out.shape == (2, 3, 16, 16)
+    assert torch.equal(relight(ws=ws, params=relight.last_params), out)  # replay
+    assert not torch.equal(LatentRelight(path, G, seed=6)(ws=ws), out)
+    with pytest.raises(TypeError, match="draws its conditions from the images"):
+        relight.make_params(2)
+    data = GeneratedRelit(relight, n=2, num_variants=2, seed=4)
+    item = data[1]
+    assert item["sh"].shape == (2, 75) and torch.equal(data[1]["variants"], item["variants"])

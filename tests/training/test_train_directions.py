@@ -23,7 +23,7 @@ from physlit_aug.latent.stylegan2 import Generator
 from physlit_aug.physics.color import srgb_to_linear
 from training import losses
 from training import train_directions as td
-from training.config import ConfigError
+from training.config import ConfigError, parse_section
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIGS = ROOT / "training" / "configs"
@@ -105,6 +105,10 @@ def test_unknown_keys_and_inconsistent_configs_are_errors(tmp_path: Path) -> Non
     raw["method"].update(condition="change", light_conditioned=False)
     path.write_text(yaml.safe_dump(raw))
     with pytest.raises(ConfigError, match="condition change needs method.light_conditioned"):
+        td.load_config(path)
+    raw["method"].update(condition="shading", weights_per="block")
+    path.write_text(yaml.safe_dump(raw))
+    with pytest.raises(ConfigError, match="method.weights_per must be one of"):
         td.load_config(path)
 
 
@@ -338,7 +342,8 @@ def test_the_bundled_bank_is_the_impl2_config_run() -> None:
     from physlit_aug.latent.relight import DEFAULT_DIRECTIONS_PATH
 
     bank = DirectionBank.load(DEFAULT_DIRECTIONS_PATH)
-    recorded = bank.training_config["config"]
+    # Read back through today's config (keys added since take their defaults).
+    recorded = td.as_dict(parse_section(td.Config, bank.training_config["config"]))
     shipped = td.as_dict(td.load_config(CONFIGS / "impl2.yaml"))
     for section in ("method", "estimators", "physics", "train", "loss"):
         assert recorded[section] == shipped[section], section
