@@ -13,7 +13,10 @@ then two differentiable edits are generated:
   drawn from the product's lighting prior at ``physics.severity`` relative to the image's own
   (``PhysicsRelight.make_params``), the physics target ``I_phys`` is the product's relight of
   ``I`` under ``L`` (SH + lamp + sun, Cook-Torrance specular), and the edit is
-  ``w+ + alpha Delta W+(L)`` with the bank's light-conditioned weights.
+  ``w+ + alpha Delta W+(L)`` with the bank's light-conditioned weights, read from what
+  ``method.condition`` names: the target SH (``lighting``), the change of the whole lighting
+  (``change``), or that change and where the physics target (at strength 1) changes the image
+  (``shading``, :func:`physlit_aug.latent.directions.shading_change`).
 * **direction branch** (all methods): one direction ``k`` per sample, ``w+ + alpha D_k``. In
   Implementation 1 each direction owns a fixed directional light ``L_k`` and its target is the
   Lambert/Phong render with Sobel normals and Retinex albedo (the seed, Sec. 4.3); with

@@ -3,8 +3,10 @@
 ``G = load_generator(path)`` reads stylegan2-ada-pytorch ``.pkl`` snapshots (without executing
 pickled code), rosinality ``.pt`` checkpoints and our ``.safetensors`` + ``.json``; with no path
 it loads the embedded generator. ``DirectionBank`` edits ``ws = G.mapping(z)`` by a lighting
-(``bank.apply(ws, bank.condition_of(target, own, centre), alpha)``: the target SH, or the change of
-the whole lighting for a ``"change"`` bank) and ``invert(image, G)`` brings in-domain photos to W+.
+(``bank.apply(ws, bank.condition_of(target, own, centre), alpha)``: the target SH, the change of
+the whole lighting for a ``"change"`` bank, or that change and where a physics relighting changes
+the image for a ``"shading"`` bank, ``condition_of(..., image=, relit=)``) and
+``invert(image, G)`` brings in-domain photos to W+.
 """
 
 from physlit_aug.latent.directions import (
@@ -12,6 +14,7 @@ from physlit_aug.latent.directions import (
     generator_identity,
     lighting_change,
     scene_centre,
+    shading_change,
 )
 from physlit_aug.latent.inversion import VGGPerceptualLoss, invert, multiscale_ssim_loss
 from physlit_aug.latent.loaders import (
@@ -44,5 +47,6 @@ __all__ = [
     "multiscale_ssim_loss",
     "save_generator",
     "scene_centre",
+    "shading_change",
     "to_unit_range",
 ]

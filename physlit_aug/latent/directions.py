@@ -199,9 +199,12 @@ class DirectionBank(nn.Module):
             (``{"kind": "gaussian_sh", "mean": [27], "cholesky": [27][27], ...}``: the SH
             coefficients the trainer's light encoder ``g(z)`` produces), or empty.
         weighting: ``"softmax"`` or ``"linear"`` weights ``w(L)`` (module docstring).
-        condition: ``"lighting"`` (target SH) or ``"change"`` (:func:`lighting_change`).
+        condition: ``"lighting"`` (target SH), ``"change"`` (:func:`lighting_change`) or
+            ``"shading"`` (that change and :func:`shading_change`; :meth:`condition_of`).
         condition_prior: for a ``"change"`` bank, the distribution of the changes it was trained
             on (same form as ``lighting_prior``), or empty.
+        weights_per: ``"direction"`` or ``"layer"`` (one weight per direction and each of the
+            bank's ``bank_layers`` W+ layers; module docstring).
 
     Parameters: ``coarse (K, L_c, w_dim)``, ``mid (K, L_f, w_dim)``, ``encoder.*``.
 
@@ -251,10 +254,8 @@ class DirectionBank(nn.Module):
                                    * init_std)
         self.mid = nn.Parameter(torch.randn(num_directions, mid[1] - mid[0], w_dim) * init_std)
         self.weights_per = weights_per
-        layers = list(range(*self.coarse_layers)) + list(range(*self.mid_layers))
-        self.register_buffer("_layers", torch.tensor(layers, dtype=torch.long),
-                             persistent=False)
-        per_direction = len(layers) if weights_per == "layer" else 1
+        self.bank_layers = (coarse[1] - coarse[0]) + (mid[1] - mid[0])
+        per_direction = self.bank_layers if weights_per == "layer" else 1
         self.condition = condition
         self.encoder = nn.Sequential(
             nn.Linear(self.condition_features, hidden_features), nn.SiLU(),
@@ -297,7 +298,7 @@ class DirectionBank(nn.Module):
             checks.check_shape("sh", sh, ("B", SH_COEFFICIENTS, 3))
         weights = self.encoder(sh.to(self.coarse.dtype).flatten(1))
         if self.weights_per == "layer":
-            weights = weights.view(-1, self.num_directions, len(self._layers))
+            weights = weights.view(-1, self.num_directions, self.bank_layers)
         return F.softmax(weights, dim=1) if self.weighting == "softmax" else weights
 
     def combine(self, weights: Tensor) -> Tensor:
@@ -305,12 +306,15 @@ class DirectionBank(nn.Module):
         ``(B,K,n)`` (per direction and bank layer, as :meth:`light_weights` gives them)."""
         if weights.ndim == 2:
             return torch.einsum("bk,klc->blc", weights, self.directions())
-        if weights.shape[1:] != (self.num_directions, len(self._layers)):
+        if weights.shape[1:] != (self.num_directions, self.bank_layers):
             raise ValueError(f"per-layer weights must have shape (B, {self.num_directions}, "
-                             f"{len(self._layers)}), got {tuple(weights.shape)}")
-        layers = torch.einsum("bkl,klc->blc", weights, torch.cat([self.coarse, self.mid], 1))
-        full = layers.new_zeros(layers.shape[0], self.num_ws, self.w_dim)
-        full[:, self._layers] = layers
+                             f"{self.bank_layers}), got {tuple(weights.shape)}")
+        (c0, c1), (m0, m1) = self.coarse_layers, self.mid_layers
+        coarse = torch.einsum("bkl,klc->blc", weights[:, :, :c1 - c0], self.coarse)
+        mid = torch.einsum("bkl,klc->blc", weights[:, :, c1 - c0:], self.mid)
+        full = coarse.new_zeros(coarse.shape[0], self.num_ws, self.w_dim)
+        full[:, c0:c1] = coarse
+        full[:, m0:m1] = mid
         return full
 
     def condition_of(self, target: Lighting, own: Lighting | None = None,

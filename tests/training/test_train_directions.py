@@ -17,7 +17,7 @@ import torch
 import yaml
 
 from physlit_aug import lighting
-from physlit_aug.latent.directions import DirectionBank
+from physlit_aug.latent.directions import DirectionBank, shading_change
 from physlit_aug.latent.loaders import load_generator, save_generator
 from physlit_aug.latent.stylegan2 import Generator
 from physlit_aug.physics.color import srgb_to_linear
@@ -213,6 +213,25 @@ def test_targets_scale_with_the_edit_strength(tmp_path: Path, generator_path: Pa
     context = estimators.relighter.prepare(drawn["image"], drawn["scene"])
     torch.testing.assert_close(drawn["k_target"], estimators.relighter.transform(
         drawn["image"], drawn["scene"], scaled, context=context))
+    # impl2's bank reads where the whole change (strength 1) changes the image: alpha scales it.
+    assert model.bank.condition == "shading"
+    whole = estimators.relighter.transform(drawn["image"], drawn["scene"], calls[0][0],
+                                           context=context)
+    torch.testing.assert_close(drawn["target_sh"][:, 27:], shading_change(drawn["image"], whole))
+
+
+def test_a_change_bank_carries_the_prior_of_its_changes(tmp_path: Path,
+                                                        generator_path: Path) -> None:
+    config = td.load_config(_tiny("impl2", tmp_path, generator_path))
+    config = dataclasses.replace(config, method=dataclasses.replace(config.method,
+                                                                    condition="change"))
+    model = td.DirectionModel(load_generator(config.generator), config)
+    estimators = td.make_estimators(config, seed=0)
+    state = estimators.relighter.generator.get_state()
+    prior = td.condition_prior(model, estimators, config, torch.device("cpu"))
+    assert prior["samples"] == td.CONDITION_PRIOR_DRAWS and len(prior["mean"]) == 27
+    assert torch.equal(estimators.relighter.generator.get_state(), state)  # stream restored
+    assert prior == td.condition_prior(model, estimators, config, torch.device("cpu"))
 
 
 def test_kept_exposure_targets_keep_the_image_brightness(tmp_path: Path,
@@ -312,11 +331,10 @@ def test_tiny_run_writes_outputs_and_resumes(tmp_path: Path, generator_path: Pat
     assert bank.num_directions == 3 and bank.metrics["iterations"] == 3.0
     prior = bank.lighting_prior
     assert prior["kind"] == "gaussian_sh" and len(prior["mean"]) == 27
-    # impl2 conditions on the whole lighting change: its bank carries the prior of changes.
-    assert (bank.weighting, bank.condition) == ("linear", "change")
-    changes = bank.condition_prior
-    assert changes["samples"] == td.CONDITION_PRIOR_DRAWS and len(changes["mean"]) == 27
-    assert changes["mean"] != prior["mean"]
+    # impl2 conditions on the lighting change and the target's shading change: its latent mode
+    # follows a physics relighting of each image, so it needs no prior of changes.
+    assert (bank.weighting, bank.condition) == ("linear", "shading")
+    assert bank.condition_prior == {}
     assert bank.training_config["config"]["method"]["kind"] == "impl2"
     meta = json.loads((out / "directions.json").read_text())
     assert meta["generator"]["sha256"] == bank.generator_identity["sha256"]
@@ -347,4 +365,4 @@ def test_the_bundled_bank_is_the_impl2_config_run() -> None:
     shipped = td.as_dict(td.load_config(CONFIGS / "impl2.yaml"))
     for section in ("method", "estimators", "physics", "train", "loss"):
         assert recorded[section] == shipped[section], section
-    assert (bank.weighting, bank.condition) == ("linear", "change") and bank.condition_prior
+    assert (bank.weighting, bank.condition) == ("linear", "shading")

@@ -18,7 +18,9 @@ method:
   hidden_features: 64
   init_std: 0.05
   weighting: linear          # w(L) in R^K (the seed's Sec. 5.5), not a convex combination
-  condition: change          # the encoder reads the whole lighting change seen from the scene
+  condition: shading         # the whole lighting change seen from the scene and where the
+                             # physics target changes the image (4x4 cells)
+  weights_per: direction     # one weight per direction
   light_encoder: true
   train_generator: false
 estimators:
@@ -33,14 +35,14 @@ physics:
   keep_exposure: true        # the embedded generator renders auto-exposed rooms: no stops
 train:
   iterations: 500
-  batch_size: 8
+  batch_size: 16               # the encoder reads 75 numbers: twice the draws per step
   optimizer: adamw
   lr: 0.005
   lr_schedule: cosine       # to 0 at the last iteration (val photometric: -27%; constant: -11%)
   weight_decay: 0.0001
   alpha: [1.0, 2.0]
   truncation_psi: 1.0
-  time_budget_minutes: 21   # wall-time cap (this CPU: 3 runs share 2 cores)
+  time_budget_minutes: 40   # wall-time cap (500 iterations: 17 min sharing the 2 cores)
   checkpoint_every: 50
   log_every: 10
   sample_every: 250
