@@ -177,10 +177,10 @@ class LatentRelight(nn.Module):
             self._generator.manual_seed(int(seed))
         self.last_params: LatentParams | None = None
         self.relighter: PhysicsRelight | None = None
+        self.physics = trained_physics(self.bank)
         if self.bank.condition == "shading":  # the physics it was trained to follow
-            physics = trained_physics(self.bank)
             self.relighter = PhysicsRelight(
-                severity=int(physics["severity"]), shadows=bool(physics["shadows"]),
+                severity=int(self.physics["severity"]), shadows=bool(self.physics["shadows"]),
                 seed=int(torch.randint(0, 2**62, (1,), generator=self._generator)))
 
     @torch.no_grad()
@@ -196,7 +196,7 @@ class LatentRelight(nn.Module):
                             "the images: give ws")
         self.relighter.generator.manual_seed(
             int(torch.randint(0, 2**62, (1,), generator=generator)))
-        physics = trained_physics(self.bank)
+        physics = self.physics
         image = self.synthesize(ws)
         scene = self.relighter.estimate_scene(image)
         scene = dataclasses.replace(scene, roughness=torch.full_like(scene.depth,
