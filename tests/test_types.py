@@ -56,6 +56,13 @@ def test_materials_must_come_together() -> None:
         _scene(roughness=torch.full((1, 1, 4, 5), 2.0), f0=torch.full((1, 3, 4, 5), 0.04))
 
 
+def test_uniform_materials_fill_every_pixel() -> None:
+    scene = _scene(batch=2).with_uniform_materials(0.4, 0.04)
+    assert scene.has_materials and scene.roughness is not None and scene.f0 is not None
+    assert scene.roughness.shape == (2, 1, 4, 5) and scene.f0.shape == (2, 3, 4, 5)
+    assert torch.all(scene.roughness == 0.4) and torch.all(scene.f0 == 0.04)
+
+
 def test_mask_exempts_invalid_normals() -> None:
     normals = torch.zeros(1, 3, 4, 5)
     normals[:, 2] = -1.0

@@ -358,9 +358,7 @@ class Estimators:
             else:
                 scene = estimate(image, depth="bundled", intrinsics=self.decomposer)
             if physics.renderer == "sh_cook_torrance":
-                scene = dataclasses.replace(
-                    scene, roughness=torch.full_like(scene.depth, physics.roughness),
-                    f0=torch.full_like(scene.albedo, physics.f0))
+                scene = scene.with_uniform_materials(physics.roughness, physics.f0)
         return scene
 
     def shading(self, image: Tensor, normals: Tensor) -> Tensor:

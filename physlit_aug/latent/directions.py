@@ -18,7 +18,9 @@ Three choices are recorded with the bank (``encoder`` in the metadata):
   (:func:`lighting_change`: lamps and sun projected as distant lights), so the encoder learns a
   relative operator and knows where added light comes from; such a bank also carries
   ``condition_prior``, the distribution of changes it was trained on, which the latent mode
-  samples.
+  samples. ``"shading"``: that change followed by where a physics relighting of the image
+  changes it (:func:`shading_change`), so the encoder sees what the edit must do in this
+  image; the latent mode follows a physics relighting of each image.
 * ``weights_per``: ``"direction"`` (one weight per direction, the seed's ``w(L) in R^K``) or
   ``"layer"`` (one weight per direction and W+ layer of the bank, ``w(L) in R^{K x n}``: the
   coarse and mid parts of a direction, and each layer within them, are mixed separately,
@@ -32,7 +34,8 @@ File format: ``name.safetensors`` (the tensors) + ``name.json``::
      "num_directions": K, "num_ws", "w_dim", "coarse_layers": [start, stop],
      "mid_layers": [start, stop],
      "encoder": {"hidden_features": H, "weighting": "softmax"|"linear",
-                 "condition": "lighting"|"change", "weights_per": "direction"|"layer"},
+                 "condition": "lighting"|"change"|"shading",
+                 "weights_per": "direction"|"layer"},
      "training": {...}, "metrics": {...}, "source": {...}, "lighting_prior": {...},
      "condition_prior": {...}, "weights_sha256": "..."}
 

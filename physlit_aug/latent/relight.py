@@ -101,11 +101,12 @@ def physics_draw(relighter: PhysicsRelight, scene: SceneEstimate, context: Relig
 
 
 def trained_physics(bank: DirectionBank) -> dict[str, Any]:
-    """The physics targets ``bank`` was trained with (its training config, with the trainer's
-    defaults): ``severity``, ``shadows``, ``roughness``, ``f0``, ``keep_exposure``."""
+    """The physics targets ``bank`` was trained with (its training config; keys it lacks take the
+    defaults of ``training/train_directions.py``'s ``PhysicsConfig``): ``severity``, ``shadows``,
+    ``roughness``, ``f0``, ``keep_exposure``."""
     recorded = bank.training_config.get("config", {}).get("physics", {})
     physics = {"severity": 4, "shadows": True, "roughness": 0.4, "f0": 0.04,
-               "keep_exposure": True}
+               "keep_exposure": False}
     if isinstance(recorded, Mapping):
         physics.update({k: recorded[k] for k in physics if k in recorded})
     return physics
@@ -179,16 +180,17 @@ class LatentRelight(nn.Module):
         self.relighter: PhysicsRelight | None = None
         self.physics = trained_physics(self.bank)
         if self.bank.condition == "shading":  # the physics it was trained to follow
-            self.relighter = PhysicsRelight(
-                severity=int(self.physics["severity"]), shadows=bool(self.physics["shadows"]),
-                seed=int(torch.randint(0, 2**62, (1,), generator=self._generator)))
+            # Seeded afresh from the caller's stream before every draw (conditions).
+            self.relighter = PhysicsRelight(severity=int(self.physics["severity"]),
+                                            shadows=bool(self.physics["shadows"]), seed=0)
 
     @torch.no_grad()
     def conditions(self, batch: int, generator: torch.Generator,
                    ws: Tensor | None = None) -> Tensor:
         """``batch`` conditions of the bank: drawn from its prior, or for a ``"shading"`` bank
-        from a physics relighting of each image ``G(ws)`` (``ws`` needed; the relighter's
-        stream seeded from ``generator``)."""
+        from a physics relighting of each image ``G(ws)`` (``ws`` needed, ``(batch, ...)`` or
+        ``(1, ...)``: one image relit ``batch`` times, its scene estimated once; the
+        relighter's stream seeded from ``generator``)."""
         if self.relighter is None:
             return sample_prior_sh(bank_prior(self.bank), batch, generator)
         if ws is None:
@@ -196,12 +198,15 @@ class LatentRelight(nn.Module):
                             "the images: give ws")
         self.relighter.generator.manual_seed(
             int(torch.randint(0, 2**62, (1,), generator=generator)))
+        if ws.shape[0] not in (1, batch):
+            raise ValueError(f"ws has batch size {ws.shape[0]}; expected 1 or {batch}")
         physics = self.physics
         image = self.synthesize(ws)
-        scene = self.relighter.estimate_scene(image)
-        scene = dataclasses.replace(scene, roughness=torch.full_like(scene.depth,
-                                                                     physics["roughness"]),
-                                    f0=torch.full_like(scene.albedo, physics["f0"]))
+        scene = self.relighter.estimate_scene(image).with_uniform_materials(
+            physics["roughness"], physics["f0"])
+        if image.shape[0] != batch:  # one image, `batch` draws
+            image = image.expand(batch, -1, -1, -1)
+            scene = scene.select(torch.zeros(batch, dtype=torch.long, device=image.device))
         context = self.relighter.prepare(image, scene)
         params, lighting, centre = physics_draw(self.relighter, scene, context,
                                                 bool(physics["keep_exposure"]))
@@ -277,8 +282,7 @@ class GeneratedRelit(Dataset):
         z = torch.randn(1, G.z_dim, generator=gen)
         ws = G.mapping(z)
         original = self.relight.synthesize(ws)
-        sh = self.relight.conditions(self.num_variants, gen,
-                                     ws.expand(self.num_variants, -1, -1))
+        sh = self.relight.conditions(self.num_variants, gen, ws)
         low, high = self.relight.alpha_range
         alpha = low + (high - low) * torch.rand(self.num_variants, generator=gen)
         variants = self.relight(ws=ws.expand(self.num_variants, -1, -1),

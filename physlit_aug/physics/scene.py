@@ -22,7 +22,7 @@ A scene without ``roughness`` and ``f0`` renders diffuse only.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import torch
 from torch import Tensor
@@ -139,6 +139,12 @@ class SceneEstimate:
             value = getattr(self, f.name)
             picked[f.name] = None if value is None else value[index]
         return SceneEstimate(**picked)  # type: ignore[arg-type]
+
+    def with_uniform_materials(self, roughness: float, f0: float) -> SceneEstimate:
+        """This scene with one roughness and one F0 everywhere (an assumed material, e.g. for
+        physics targets when none is estimated)."""
+        return replace(self, roughness=torch.full_like(self.depth, roughness),
+                       f0=torch.full_like(self.albedo, f0))
 
     def tensors(self) -> dict[str, Tensor]:
         """The non-empty fields as a name -> tensor dict (for saving with safetensors)."""

@@ -185,6 +185,13 @@ def test_a_shading_bank_follows_a_physics_relighting_of_each_image(tmp_path: Pat
     assert not torch.equal(LatentRelight(path, G, seed=6)(ws=ws), out)
     with pytest.raises(TypeError, match="draws its conditions from the images"):
         relight.make_params(2)
+    # One image relit twice: its scene estimated once, the same conditions as for two copies.
+    one, two = (relight.conditions(2, torch.Generator().manual_seed(7), w)
+                for w in (ws[:1], ws[:1].expand(2, -1, -1)))
+    assert torch.allclose(one, two, rtol=1e-4, atol=1e-3)  # float noise of batched nets
+    assert not torch.allclose(one[0], one[1])
+    with pytest.raises(ValueError, match="ws has batch size 2; expected 1 or 3"):
+        relight.conditions(3, torch.Generator(), ws)
     data = GeneratedRelit(relight, n=2, num_variants=2, seed=4)
     item = data[1]
     assert item["sh"].shape == (2, 75) and torch.equal(data[1]["variants"], item["variants"])
