@@ -21,8 +21,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from physlit_aug import checks
 from physlit_aug.lighting.severity import severity_level
-from physlit_aug.physics.cached import prepare_relight
+from physlit_aug.physics.cached import (
+    PreparedRelight,
+    prepare_diffuse,
+    prepare_relight,
+    relight_prepared,
+)
 from physlit_aug.physics.color import kelvin_to_rgb, luminance, mired_to_kelvin, srgb_to_linear
 from physlit_aug.physics.geometry import depth_to_points
 from physlit_aug.physics.lights import DirectionalLights, Lighting, PointLights
@@ -93,6 +99,30 @@ class RelightParams:
 
     def _present(self) -> list[str]:
         return [f.name for f in fields(self) if getattr(self, f.name) is not None]
+
+    def check(self) -> None:
+        """Raise ``ValueError`` naming the field at fault unless every value is finite, light
+        powers are non-negative, sun directions are unit vectors (within 1e-2) and shadow
+        strengths lie in [0, 1]. One pass and one device sync when all is well (it runs on every
+        relight: the lightings built from the parameters are not checked again)."""
+        present = self._present()
+        values = [getattr(self, name).reshape(-1) for name in present
+                  if name not in _BOOL_FIELDS]
+        powers = torch.cat([self.lamp_intensity.reshape(-1), self.sun_irradiance.reshape(-1)])
+        norm = (self.sun_direction * self.sun_direction).sum(dim=-1).sqrt()
+        strength = self.shadow_strength
+        good = (torch.isfinite(torch.cat(values)).all() & (powers >= 0.0).all()
+                & ((norm - 1.0).abs() <= 1e-2).all() & (strength >= 0.0).all()
+                & (strength <= 1.0).all())
+        if bool(good):
+            return
+        for name in present:
+            if name not in _BOOL_FIELDS:
+                checks.check_finite(f"RelightParams.{name}", getattr(self, name))
+        for name in ("lamp_intensity", "sun_irradiance"):
+            checks.check_range(f"RelightParams.{name}", getattr(self, name), 0.0, None)
+        checks.check_unit_vectors("RelightParams.sun_direction", self.sun_direction, dim=-1)
+        checks.check_range("RelightParams.shadow_strength", strength, 0.0, 1.0)
 
     def to(self, device: torch.device | str) -> RelightParams:
         return RelightParams(**{name: getattr(self, name).to(device) for name in self._present()})
@@ -432,7 +462,7 @@ def ambient_floor(lighting: Lighting, mean_basis: Tensor,
     lift = (fraction * mean.clamp_min(0.0) - _min_shading(lighting.sh)).clamp_min(0.0)
     lift = lift / (1.0 - fraction) / SH_C00
     sh = torch.cat([lighting.sh[:, :1] + lift[:, None, None], lighting.sh[:, 1:]], dim=1)
-    return replace(lighting, sh=sh)
+    return Lighting.trusted(sh, lighting.point_lights, lighting.directional_lights)
 
 
 def metered_environment(environment: Tensor, base: Lighting, mean_basis: Tensor) -> Lighting:
@@ -446,7 +476,7 @@ def metered_environment(environment: Tensor, base: Lighting, mean_basis: Tensor)
     before = luminance(_mean_shading(base.sh, mean_basis), dim=-1)[:, 0]
     after = luminance(_mean_shading(environment, mean_basis), dim=-1)[:, 0]
     scaled = environment * (before / after.clamp_min(1e-8))[:, None, None]
-    return ambient_floor(Lighting(sh=scaled), mean_basis)
+    return ambient_floor(Lighting.trusted(scaled), mean_basis)
 
 
 def base_for_draw(base: Lighting, params: RelightParams, mean_basis: Tensor) -> Lighting:
@@ -470,7 +500,11 @@ def relit_lighting(base: Lighting, params: RelightParams,
 
     The new lighting always carries one point light and one directional light (zero where the
     draw has none), so batches keep one shape.
+
+    Raises:
+        ValueError: ``params`` fails :meth:`RelightParams.check`.
     """
+    params.check()
     dtype = base.sh.dtype
     rotation = rotation_matrix(params.azimuth_deg, params.elevation_deg).to(dtype)
     sh = sh_rotate(base.sh, rotation)
@@ -489,25 +523,32 @@ def relit_lighting(base: Lighting, params: RelightParams,
     sh = sh * scale * tint[:, None, :]
     sh = torch.cat([sh[:, :1] * ambient[:, None, None], sh[:, 1:]], dim=1)
     if mean_basis is not None:  # less ambient must not leave orientations unlit either
-        sh = ambient_floor(Lighting(sh=sh), mean_basis).sh
+        sh = ambient_floor(Lighting.trusted(sh), mean_basis).sh
     lamp = params.lamp_on.to(dtype)[:, None] * params.lamp_intensity * scale[:, :, 0]
     sun = params.sun_on.to(dtype)[:, None] * params.sun_irradiance * scale[:, :, 0]
-    return Lighting(
-        sh=sh,
-        point_lights=PointLights(position=params.lamp_position[:, None], intensity=lamp[:, None]),
-        directional_lights=DirectionalLights(direction=params.sun_direction[:, None],
-                                             irradiance=sun[:, None]),
+    return Lighting.trusted(  # from checked parameters and a checked base
+        sh,
+        PointLights.trusted(position=params.lamp_position[:, None], intensity=lamp[:, None]),
+        DirectionalLights.trusted(direction=params.sun_direction[:, None],
+                                  irradiance=sun[:, None]),
     )
 
 
 @dataclass(frozen=True)
 class MeterGrid:
     """A regular subsample of a scene's pixels, where auto-exposure meters the view:
-    ``normals``, camera-frame ``points`` and ``albedo``, all ``(B,3,h,w)``."""
+    ``normals``, camera-frame ``points`` and ``albedo``, all ``(B,3,h,w)``; ``prepared`` their
+    :func:`~physlit_aug.physics.cached.prepare_diffuse` buffers (built here when not given)."""
 
     normals: Tensor
     points: Tensor
     albedo: Tensor
+    prepared: PreparedRelight | None = None
+
+    def __post_init__(self) -> None:
+        if self.prepared is None:
+            object.__setattr__(self, "prepared",
+                               prepare_diffuse(self.normals, self.points, self.albedo))
 
 
 def meter_grid(scene: SceneEstimate, image: Tensor, base: Lighting, srgb: bool = False,
@@ -544,11 +585,9 @@ def meter_grid(scene: SceneEstimate, image: Tensor, base: Lighting, srgb: bool =
 def meter_luminance(lighting: Lighting, grid: MeterGrid) -> Tensor:
     """Mean luminance ``(B,)`` of the view under ``lighting`` as :func:`auto_expose` meters it:
     the diffuse radiance (albedo times shading clamped at 0, unshadowed) on ``grid``."""
-    dtype = lighting.sh.dtype
-    normals, points, albedo = (grid.normals.to(dtype), grid.points.to(dtype),
-                               grid.albedo.to(dtype))
-    radiance = albedo * diffuse_shading(normals, lighting, points)
-    return luminance(radiance, dim=1).mean(dim=(1, 2, 3))
+    assert grid.prepared is not None
+    radiance = relight_prepared(grid.prepared, lighting)  # albedo * diffuse shading
+    return luminance(radiance, dim=1).mean(dim=(1, 2, 3)).to(lighting.sh.dtype)
 
 
 def auto_expose(lighting: Lighting, base: Lighting, params: RelightParams,
@@ -569,10 +608,10 @@ def auto_expose(lighting: Lighting, base: Lighting, params: RelightParams,
     target = base_luminance.to(dtype) * torch.exp2(params.stops.to(dtype))
     gain = (target / meter_luminance(lighting, grid).clamp_min(1e-8))[:, None, None]
     point, sun = lighting.point_lights, lighting.directional_lights
-    return Lighting(
-        sh=lighting.sh * gain,
-        point_lights=None if point is None else replace(point, intensity=point.intensity * gain),
-        directional_lights=None if sun is None else replace(sun, irradiance=sun.irradiance * gain))
+    return Lighting.trusted(  # a positive gain keeps every property of the lighting
+        lighting.sh * gain,
+        None if point is None else PointLights.trusted(point.position, point.intensity * gain),
+        None if sun is None else DirectionalLights.trusted(sun.direction, sun.irradiance * gain))
 
 
 def lit_lights_only(lighting: Lighting, params: RelightParams) -> tuple[Lighting, list[int]]:
@@ -594,7 +633,7 @@ def lit_lights_only(lighting: Lighting, params: RelightParams) -> tuple[Lighting
     channels = [index for index, on in enumerate((lamp, sun)) if on]
     if lamp and sun:
         return lighting, channels
-    kept = Lighting(sh=lighting.sh, point_lights=lighting.point_lights if lamp else None,
+    kept = Lighting.trusted(lighting.sh, point_lights=lighting.point_lights if lamp else None,
                     directional_lights=lighting.directional_lights if sun else None)
     return kept, channels
 

@@ -99,11 +99,8 @@ def prepare_relight(image_linear: Tensor, scene: SceneEstimate,
     trust = ratio_trust(old)
     effective_albedo = trust * diffuse / old.clamp_min(EPS) + (1.0 - trust) * scene.albedo
     kept = (1.0 - trust) * (diffuse - scene.albedo * old)
-    normals = _flat(scene.normals)
-    points_flat = _flat(points)
-    x_norm2 = (points_flat * points_flat).sum(dim=1, keepdim=True)
-    inv_x_norm = torch.rsqrt(x_norm2.clamp_min(EPS * EPS))
-    n_dot_x = (normals * points_flat).sum(dim=1, keepdim=True)
+    view = _view_buffers(scene.normals, points)
+    n_dot_x, inv_x_norm = view["n_dot_x"], view["inv_x_norm"]
     glossy: dict[str, Tensor] = {}
     if scene.roughness is not None and scene.f0 is not None:
         n_dot_v = -n_dot_x * inv_x_norm
@@ -114,12 +111,34 @@ def prepare_relight(image_linear: Tensor, scene: SceneEstimate,
                       view_term=torch.where(n_dot_v > 0.0, g1_v / (4.0 * cos_v),
                                             torch.zeros_like(cos_v)))
     if basis is None:
-        basis = sh_basis(normals, dim=1)  # (B,9,HW), channel-first
-    return PreparedRelight(height=height, width=width, basis=basis, normals=normals,
-                           points=points_flat, n_dot_x=n_dot_x, x_norm2=x_norm2,
-                           inv_x_norm=inv_x_norm, effective_albedo=_flat(effective_albedo),
-                           kept=_flat(kept),
-                           **glossy)
+        basis = sh_basis(view["normals"], dim=1)  # (B,9,HW), channel-first
+    return PreparedRelight(height=height, width=width, basis=basis, **view,
+                           effective_albedo=_flat(effective_albedo), kept=_flat(kept), **glossy)
+
+
+def _view_buffers(normals: Tensor, points: Tensor) -> dict[str, Tensor]:
+    """The flattened normals and points ``(B,3,H,W)`` of a view with ``n.x``, ``|x|^2`` and
+    ``1/|x|``: the :class:`PreparedRelight` fields every lighting needs."""
+    normals, points = _flat(normals), _flat(points)
+    x_norm2 = (points * points).sum(dim=1, keepdim=True)
+    return dict(normals=normals, points=points, x_norm2=x_norm2,
+                inv_x_norm=torch.rsqrt(x_norm2.clamp_min(EPS * EPS)),
+                n_dot_x=(normals * points).sum(dim=1, keepdim=True))
+
+
+def prepare_diffuse(normals: Tensor, points: Tensor, albedo: Tensor) -> PreparedRelight:
+    """Buffers for the diffuse radiance ``albedo * S(L)`` of a view under any lighting ``L``
+    (nothing kept, no specular): :func:`relight_prepared` then equals
+    ``albedo * diffuse_shading(normals, L, points)``, at the cost of the cached path.
+
+    Args:
+        normals, points, albedo: ``(B,3,H,W)`` unit normals, camera-frame points, reflectance.
+    """
+    _, _, height, width = normals.shape
+    view = _view_buffers(normals, points)
+    return PreparedRelight(height=height, width=width, basis=sh_basis(view["normals"], dim=1),
+                           **view, effective_albedo=_flat(albedo),
+                           kept=torch.zeros_like(view["points"]))
 
 
 def _zonal_scaled(sh: Tensor) -> Tensor:

@@ -15,13 +15,25 @@ delivers irradiance ``E = pi`` reflects radiance 1 (an sRGB value of 1):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import Any, TypeVar
 
 import torch
 from torch import Tensor
 
 from physlit_aug import checks
 from physlit_aug.physics.sh import SH_COEFFICIENTS, sh_project_directional
+
+_T = TypeVar("_T")
+
+
+def _unchecked(cls: type[_T], values: dict[str, Any]) -> _T:
+    """An instance of the frozen dataclass ``cls`` built without ``__post_init__``: every field
+    from ``values`` or its default."""
+    instance = object.__new__(cls)
+    for item in fields(cls):  # type: ignore[arg-type]
+        object.__setattr__(instance, item.name, values.get(item.name, item.default))
+    return instance
 
 
 def _check_light_pair(kind: str, where_name: str, where: Tensor, power_name: str, power: Tensor,
@@ -57,6 +69,12 @@ class PointLights:
         _check_light_pair("PointLights", "position", self.position, "intensity", self.intensity,
                           unit=False)
 
+    @classmethod
+    def trusted(cls, position: Tensor, intensity: Tensor) -> PointLights:
+        """Build without the checks, for values the library derived from checked ones
+        (see :meth:`Lighting.trusted`)."""
+        return _unchecked(cls, {"position": position, "intensity": intensity})
+
     @property
     def count(self) -> int:
         return int(self.position.shape[1])
@@ -77,6 +95,11 @@ class DirectionalLights:
     def __post_init__(self) -> None:
         _check_light_pair("DirectionalLights", "direction", self.direction, "irradiance",
                           self.irradiance, unit=True)
+
+    @classmethod
+    def trusted(cls, direction: Tensor, irradiance: Tensor) -> DirectionalLights:
+        """Build without the checks (see :meth:`Lighting.trusted`)."""
+        return _unchecked(cls, {"direction": direction, "irradiance": irradiance})
 
     @property
     def count(self) -> int:
@@ -123,6 +146,16 @@ class Lighting:
                 raise ValueError(f"Lighting.directional_lights has batch size "
                                  f"{self.directional_lights.direction.shape[0]}, "
                                  f"Lighting.sh has {batch}")
+
+    @classmethod
+    def trusted(cls, sh: Tensor, point_lights: PointLights | None = None,
+                directional_lights: DirectionalLights | None = None) -> Lighting:
+        """Build without the checks, for lightings the library derives from checked values
+        (each check is a pass over the tensor and a device sync, together more than the maths
+        of a relight's per-draw stage): the caller guarantees shapes, finiteness, non-negative
+        light powers and unit directions."""
+        return _unchecked(cls, {"sh": sh, "point_lights": point_lights,
+                                "directional_lights": directional_lights})
 
     @property
     def batch_size(self) -> int:

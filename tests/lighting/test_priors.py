@@ -271,6 +271,30 @@ def test_scale_change_refuses_what_it_cannot_scale() -> None:
         scale_change(replace(params, environment=torch.zeros(2, 9, 3)), 0.5)
 
 
+@pytest.mark.parametrize("field, value, message", [
+    ("stops", float("nan"), r"RelightParams.stops contains 1 NaN/Inf"),
+    ("environment", float("inf"), r"RelightParams.environment contains 1 NaN/Inf"),
+    ("lamp_intensity", -1.0, r"RelightParams.lamp_intensity must be >= 0"),
+    ("sun_direction", 2.0, r"RelightParams.sun_direction must be unit vectors"),
+    ("shadow_strength", 1.5, r"RelightParams.shadow_strength must be <= 1"),
+])
+def test_bad_params_are_refused_by_name_before_any_lighting_is_built(
+        field: str, value: float, message: str) -> None:
+    scene, image, _ = _scene_and_image(batch=2)
+    params = replace(identity_params(2), environment=torch.zeros(2, 9, 3),
+                     sun_direction=torch.tensor([[0.0, 0.0, -1.0]] * 2))
+    params.check()  # the good draw passes
+    bad = getattr(params, field).clone()
+    bad.view(-1)[1] = value
+    params = replace(params, **{field: bad})
+    with pytest.raises(ValueError, match=message):
+        params.check()
+    with pytest.raises(ValueError, match=message):
+        relit_lighting(pa.Lighting(sh=torch.zeros(2, 9, 3)), params)
+    with pytest.raises(ValueError, match=message):  # a replay through the transform
+        PhysicsRelight(seed=0)(image, params=params, scene=scene)
+
+
 def _rooms(n: int = 12, size: int = 48) -> tuple[pa.SceneEstimate, torch.Tensor]:
     items = [SyntheticRooms(n, size=size, seed_offset=4321)[i] for i in range(n)]
     scene = pa.SceneEstimate(**{k: torch.stack([it[k] for it in items])

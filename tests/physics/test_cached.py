@@ -9,11 +9,13 @@ import physlit_aug as pa
 from physlit_aug.physics import shading
 from physlit_aug.physics.cached import (
     PreparedRelight,
+    prepare_diffuse,
     prepare_relight,
     relight_prepared,
     relight_prepared_pixelwise,
 )
 from physlit_aug.physics.color import linear_to_srgb_clipped, srgb_to_linear
+from physlit_aug.physics.geometry import depth_to_points
 from physlit_aug.relighting import sh_basis_maps
 
 from .test_shading import _lighting, _observed, _sphere_scene
@@ -46,6 +48,15 @@ def test_cached_relight_equals_reference(arrangement: Callable[..., torch.Tensor
     prepared = prepare_relight(linear, seen, basis=basis)
     assert prepared.basis is basis
     assert torch.equal(relight_prepared(prepared, target, visibility), fast)
+
+
+def test_prepared_diffuse_radiance_equals_albedo_times_diffuse_shading() -> None:
+    scene = _sphere_scene(size=20, dtype=torch.float64, materials=True)  # gloss is ignored
+    points = depth_to_points(scene.depth, scene.K)
+    for target in (_lighting(seed=3), pa.Lighting(sh=_lighting(seed=4).sh)):
+        reference = scene.albedo * shading.diffuse_shading(scene.normals, target, points)
+        fast = relight_prepared(prepare_diffuse(scene.normals, points, scene.albedo), target)
+        torch.testing.assert_close(fast, reference, atol=1e-12, rtol=1e-10)
 
 
 def test_cached_relight_float32_batch() -> None:
