@@ -78,6 +78,18 @@ def check_range(name: str, value: Tensor, low: float | None, high: float | None)
         raise ValueError(f"{name} must be <= {high}, got max {float(value.max()):.6g}")
 
 
+def check_finite_in_range(name: str, value: Tensor, low: float, high: float) -> None:
+    """:func:`check_finite` then :func:`check_range`, in one reduction when all is well (a NaN
+    propagates through the minimum and maximum, an Inf falls outside any finite range)."""
+    if value.numel() == 0:
+        return
+    bounds = torch.aminmax(value)
+    if bool((bounds.min >= low) & (bounds.max <= high)):
+        return
+    check_finite(name, value)
+    check_range(name, value, low, high)
+
+
 def check_unit_vectors(name: str, value: Tensor, dim: int, mask: Tensor | None = None) -> None:
     """Raise ``ValueError`` unless vectors along ``dim`` have unit length (within 1e-2).
 

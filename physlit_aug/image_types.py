@@ -45,8 +45,7 @@ def _to_float(name: str, batch: Tensor) -> Tensor:
         return batch.float() / 255.0
     if not batch.is_floating_point():
         raise TypeError(f"{name} must be uint8 or floating point, got {batch.dtype}")
-    checks.check_finite(name, batch)
-    checks.check_range(name, batch, 0.0, 1.0)
+    checks.check_finite_in_range(name, batch, 0.0, 1.0)
     return batch
 
 

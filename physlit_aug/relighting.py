@@ -43,8 +43,7 @@ def image_to_batch(name: str, image: object) -> tuple[Tensor, bool, torch.dtype]
         return batch.float() / 255.0, unbatched, dtype
     if not image.is_floating_point():
         raise TypeError(f"{name} must be uint8 or floating point, got {dtype}")
-    checks.check_finite(name, batch)
-    checks.check_range(name, batch, 0.0, 1.0)
+    checks.check_finite_in_range(name, batch, 0.0, 1.0)
     return batch, unbatched, dtype
 
 
@@ -100,8 +99,7 @@ def _check_visibility(visibility: Tensor | None, lighting: Lighting, batch: int,
     checks.check_tensor("visibility", visibility)
     lights = lighting.num_point_lights + lighting.num_directional_lights
     checks.check_shape("visibility", visibility, (batch, lights, height, width))
-    checks.check_finite("visibility", visibility)
-    checks.check_range("visibility", visibility, 0.0, 1.0)
+    checks.check_finite_in_range("visibility", visibility, 0.0, 1.0)
 
 
 def render(scene: SceneEstimate, lighting: Lighting, visibility: Tensor | None = None) -> Tensor:

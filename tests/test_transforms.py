@@ -130,10 +130,22 @@ def test_dataloader_workers_draw_distinct_reproducible_streams() -> None:
     assert combined_seed(5, None) == 5 and combined_seed(5, 1) != combined_seed(5, 2)
 
 
+def _one_pixel(value: float) -> torch.Tensor:
+    image = torch.full((3, 24, 24), 0.5)
+    image[2, 17, 3] = value
+    return image
+
+
 @pytest.mark.parametrize(
     ("image", "error", "message"),
     [
         (torch.full((3, 24, 24), float("nan")), ValueError, "NaN"),
+        # one bad pixel in a valid image (the check is one min/max reduction when all is well)
+        (torch.full((3, 24, 24), 0.5).index_put_((torch.tensor(1),), torch.tensor(float("nan"))),
+         ValueError, "contains 576 NaN/Inf"),
+        (_one_pixel(float("nan")), ValueError, "contains 1 NaN/Inf"),
+        (_one_pixel(float("inf")), ValueError, "contains 1 NaN/Inf"),
+        (_one_pixel(-0.25), ValueError, ">= 0.0, got min -0.25"),
         (torch.full((3, 24, 24), 2.0), ValueError, "<= 1.0"),
         (torch.rand(5, 24, 24), ValueError, "1, 3 or 4 channels"),
         (torch.rand(24, 24), ValueError, "shape"),

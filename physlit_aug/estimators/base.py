@@ -25,6 +25,7 @@ import hashlib
 import importlib
 import inspect
 import json
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -254,8 +255,7 @@ def check_decomposition(name: str, albedo: object, shading: object, batch: int, 
     checks.check_channels(f"{name} shading", shading, (1, 3))
     for label, value in ((f"{name} albedo", albedo), (f"{name} shading", shading)):
         checks.check_floating(label, value)
-        checks.check_finite(label, value)
-        checks.check_range(label, value, 0.0, None)
+        checks.check_finite_in_range(label, value, 0.0, math.inf)
     return albedo, shading
 
 

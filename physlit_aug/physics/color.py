@@ -213,9 +213,10 @@ def linear_to_srgb(linear: Tensor) -> Tensor:
 def linear_to_srgb_clipped(linear: Tensor) -> Tensor:
     """``linear_to_srgb(linear.clamp(0, 1))``: the encoding of a display (or 8-bit) image.
 
-    Eager, exactly that. Under ``torch.compile``, for float32 and narrower types, the power is
-    replaced by a polynomial (:func:`_srgb_encode_polynomial`, within 5e-7 of the curve), which
-    inductor fuses into the loop that computes ``linear``; float64 keeps the power.
+    In float64 exactly that. In float32 and narrower types eager, within 1.7e-6 of it (the gap
+    between the standard's two branches at the breakpoint; elsewhere the same values); under
+    ``torch.compile`` the power is replaced by a polynomial (:func:`_srgb_encode_polynomial`,
+    within 5e-7 of the curve), which inductor fuses into the loop that computes ``linear``.
 
     Args:
         linear: linear RGB values, any shape, floating point.
@@ -231,9 +232,19 @@ def linear_to_srgb_clipped(linear: Tensor) -> Tensor:
         >>> [round(v, 6) for v in out.tolist()]
         [0.0, 0.0, 1.0, 1.0]
     """
-    if not is_compiling() or linear.dtype == torch.float64:
-        return linear_to_srgb(linear.clamp_max(1.0))  # it clamps at 0 itself
     linear = linear.clamp(0.0, 1.0)
+    if linear.dtype == torch.float64:
+        return linear_to_srgb(linear)
+    if not is_compiling():
+        # The smaller of the two branches: a `where` on the breakpoint mask costs more than the
+        # power on CPUs (a branch per element). Beyond the breakpoint the linear branch lies
+        # above the power branch; before it the power branch, taken at the breakpoint, lies
+        # above the linear one except in the last 1.3e-7 below it, where the standard's two
+        # branches miss each other by 1.7e-6 and this takes the power branch's value.
+        low = linear * SRGB_LINEAR_SLOPE
+        high = (1.0 + SRGB_OFFSET) * _power(linear.clamp_min(SRGB_ENCODE_BREAKPOINT),
+                                            1.0 / SRGB_GAMMA) - SRGB_OFFSET
+        return torch.minimum(low, high)
     high = _srgb_encode_polynomial(linear.clamp_min(SRGB_ENCODE_BREAKPOINT))
     return torch.where(linear <= SRGB_ENCODE_BREAKPOINT, linear * SRGB_LINEAR_SLOPE, high)
 
@@ -288,10 +299,20 @@ def luminance(linear_rgb: Tensor, dim: int = -3) -> Tensor:
         >>> luminance(torch.tensor([[0.0, 1.0, 0.0]]), dim=-1)
         tensor([[0.7152]])
     """
-    weights = torch.tensor(REC709_LUMA_WEIGHTS, dtype=linear_rgb.dtype, device=linear_rgb.device)
+    weights = _luma_weights(linear_rgb.dtype, linear_rgb.device)
+    if dim in (-1, linear_rgb.ndim - 1):  # colours: one small matrix product
+        return (linear_rgb @ weights)[..., None]
     shape = [1] * linear_rgb.ndim
     shape[dim] = 3
     return (linear_rgb * weights.view(shape)).sum(dim=dim, keepdim=True)
+
+
+@functools.lru_cache(maxsize=8)
+def _luma_weights(dtype: torch.dtype, device: torch.device) -> Tensor:
+    """:data:`REC709_LUMA_WEIGHTS` as a ``(3,)`` tensor, built once per dtype and device (as a
+    normal tensor even under ``torch.inference_mode``, like :func:`_cmf_quadrature`)."""
+    with torch.inference_mode(False), torch.no_grad():
+        return torch.tensor(REC709_LUMA_WEIGHTS, dtype=dtype, device=device)
 
 
 def _working_dtype(dtype: torch.dtype) -> torch.dtype:

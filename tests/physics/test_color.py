@@ -40,6 +40,20 @@ def test_srgb_polynomial_branch_matches_the_power_in_float32() -> None:
     assert float(error.max()) < 5e-7
 
 
+def test_eager_clipped_encoding_is_the_curve_within_the_standards_gap() -> None:
+    # float32 eager takes the smaller branch: the same values away from the breakpoint, within
+    # the 1.7e-6 by which the IEC branches miss each other just below it; float64 is exact.
+    bp = 0.0031308
+    x = torch.cat([torch.linspace(-0.5, 2.0, 200_001, dtype=F64),
+                   torch.linspace(bp - 1e-6, bp + 1e-6, 20_001, dtype=F64)])
+    exact = linear_to_srgb(x.clamp(0.0, 1.0))
+    fast = linear_to_srgb_clipped(x.float()).double()
+    assert float((fast - exact).abs().max()) < 2e-6
+    away = (x - bp).abs() > 2e-7
+    torch.testing.assert_close(fast[away], exact[away], atol=2e-7, rtol=1e-6)
+    assert torch.equal(linear_to_srgb_clipped(x), exact)
+
+
 def test_compiled_encodings_clipped_uses_the_polynomial_and_unclipped_stays_exact() -> None:
     def both(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return linear_to_srgb_clipped(x), linear_to_srgb(x)
