@@ -375,13 +375,13 @@ def rotation_matrix(azimuth_deg: Tensor, elevation_deg: Tensor) -> Tensor:
 
     ``R_y`` turns about the vertical axis (y, down), ``R_x`` about the horizontal axis (x).
     """
-    a, e = torch.deg2rad(azimuth_deg), torch.deg2rad(elevation_deg)
-    zero, one = torch.zeros_like(a), torch.ones_like(a)
-    ry = torch.stack([torch.cos(a), zero, torch.sin(a), zero, one, zero,
-                      -torch.sin(a), zero, torch.cos(a)], dim=-1).view(-1, 3, 3)
-    rx = torch.stack([one, zero, zero, zero, torch.cos(e), -torch.sin(e),
-                      zero, torch.sin(e), torch.cos(e)], dim=-1).view(-1, 3, 3)
-    return rx @ ry
+    angles = torch.deg2rad(torch.stack([azimuth_deg, elevation_deg]))
+    (ca, ce), (sa, se) = torch.cos(angles), torch.sin(angles)
+    # R_x(e) R_y(a) multiplied out: R_y = [[ca, 0, sa], [0, 1, 0], [-sa, 0, ca]],
+    # R_x = [[1, 0, 0], [0, ce, -se], [0, se, ce]].
+    return torch.stack([ca, torch.zeros_like(ca), sa,
+                        se * sa, ce, -se * ca,
+                        -ce * sa, se, ce * ca], dim=-1).view(-1, 3, 3)
 
 
 def mean_sh_basis(scene: SceneEstimate, basis: Tensor | None = None,

@@ -28,6 +28,7 @@ The result equals the reference path (tested in float64 to 1e-9).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -35,6 +36,7 @@ import torch
 from torch import Tensor
 
 from physlit_aug.physics.brdf import MIN_ROUGHNESS
+from physlit_aug.physics.compiling import is_compiling
 from physlit_aug.physics.geometry import depth_to_points
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
@@ -143,9 +145,21 @@ def prepare_diffuse(normals: Tensor, points: Tensor, albedo: Tensor) -> Prepared
 
 def _zonal_scaled(sh: Tensor) -> Tensor:
     """``A_l L_lm / pi``: SH coefficients that give shading ``E / pi`` against the basis."""
-    factors = torch.tensor([SH_ZONAL_A[band] / math.pi for band in SH_BAND], dtype=sh.dtype,
-                           device=sh.device)
+    if is_compiling():  # traced into the graph as a constant (dynamo skips lru_cache)
+        factors = torch.tensor([SH_ZONAL_A[band] / math.pi for band in SH_BAND],
+                               dtype=sh.dtype, device=sh.device)
+    else:
+        factors = _zonal_factors(sh.dtype, sh.device)
     return sh * factors[None, :, None]
+
+
+@functools.lru_cache(maxsize=8)
+def _zonal_factors(dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``A_l / pi`` per coefficient ``(9,)``, built once per dtype and device (a normal tensor
+    even under ``torch.inference_mode``, as in :mod:`physlit_aug.physics.color`)."""
+    with torch.inference_mode(False), torch.no_grad():
+        return torch.tensor([SH_ZONAL_A[band] / math.pi for band in SH_BAND], dtype=dtype,
+                            device=device)
 
 
 def _lamp_terms(x_norm2: Tensor, n_dot_x: Tensor, inv_x_norm: Tensor, p_norm2: Tensor,
