@@ -299,7 +299,11 @@ def luminance(linear_rgb: Tensor, dim: int = -3) -> Tensor:
         >>> luminance(torch.tensor([[0.0, 1.0, 0.0]]), dim=-1)
         tensor([[0.7152]])
     """
-    weights = _luma_weights(linear_rgb.dtype, linear_rgb.device)
+    if is_compiling():  # a graph constant (dynamo does not trace through lru_cache)
+        weights = torch.tensor(REC709_LUMA_WEIGHTS, dtype=linear_rgb.dtype,
+                               device=linear_rgb.device)
+    else:
+        weights = _luma_weights(linear_rgb.dtype, linear_rgb.device)
     if dim in (-1, linear_rgb.ndim - 1):  # colours: one small matrix product
         return (linear_rgb @ weights)[..., None]
     shape = [1] * linear_rgb.ndim
