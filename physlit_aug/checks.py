@@ -7,6 +7,7 @@ library the data is trusted.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -78,13 +79,14 @@ def check_range(name: str, value: Tensor, low: float | None, high: float | None)
         raise ValueError(f"{name} must be <= {high}, got max {float(value.max()):.6g}")
 
 
-def check_finite_in_range(name: str, value: Tensor, low: float, high: float) -> None:
-    """:func:`check_finite` then :func:`check_range`, in one reduction when all is well (a NaN
-    propagates through the minimum and maximum, an Inf falls outside any finite range)."""
+def check_finite_in_range(name: str, value: Tensor, low: float = -math.inf,
+                          high: float = math.inf) -> None:
+    """:func:`check_finite` then :func:`check_range`, in one reduction when all is well: a NaN
+    propagates through the minimum and maximum, and an Inf is the minimum or the maximum."""
     if value.numel() == 0:
         return
-    bounds = torch.aminmax(value)
-    if bool((bounds.min >= low) & (bounds.max <= high)):
+    smallest, largest = torch.stack(torch.aminmax(value)).tolist()
+    if math.isfinite(smallest) and math.isfinite(largest) and low <= smallest and largest <= high:
         return
     check_finite(name, value)
     check_range(name, value, low, high)

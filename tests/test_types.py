@@ -30,6 +30,11 @@ def test_valid_scene_properties() -> None:
     assert set(scene.tensors()) == {"depth", "normals", "albedo", "shading", "K"}
 
 
+def _one(value: torch.Tensor, bad: float) -> torch.Tensor:
+    value.view(-1)[3] = bad
+    return value
+
+
 @pytest.mark.parametrize(
     ("field", "value", "error", "message"),
     [
@@ -42,6 +47,12 @@ def test_valid_scene_properties() -> None:
         ("depth", torch.full((1, 1, 4, 5), float("nan")), ValueError, "NaN"),
         ("depth", -torch.ones(1, 1, 4, 5), ValueError, ">= 0"),
         ("albedo", [[0.5]], TypeError, "torch.Tensor"),
+        # single bad values: the checks are one min/max reduction when all is well
+        ("depth", _one(torch.ones(1, 1, 4, 5), float("inf")), ValueError, "depth contains 1"),
+        ("shading", _one(torch.ones(1, 1, 4, 5), float("inf")), ValueError, "contains 1 NaN"),
+        ("albedo", _one(torch.full((1, 3, 4, 5), 0.5), float("-inf")), ValueError, "contains 1"),
+        ("K", _one(torch.eye(3)[None], float("nan")), ValueError, "SceneEstimate.K contains 1"),
+        ("shading", _one(torch.ones(1, 1, 4, 5), -0.5), ValueError, "got min -0.5"),
     ],
 )
 def test_bad_scene_fields_are_named(field: str, value: object, error: type, message: str) -> None:
@@ -54,6 +65,11 @@ def test_materials_must_come_together() -> None:
         _scene(roughness=torch.full((1, 1, 4, 5), 0.5))
     with pytest.raises(ValueError, match="<= 1.0"):
         _scene(roughness=torch.full((1, 1, 4, 5), 2.0), f0=torch.full((1, 3, 4, 5), 0.04))
+    with pytest.raises(ValueError, match="SceneEstimate.f0 contains 1 NaN"):
+        _scene(roughness=torch.full((1, 1, 4, 5), 0.5),
+               f0=_one(torch.full((1, 3, 4, 5), 0.04), float("nan")))
+    with pytest.raises(ValueError, match="SceneEstimate.specular contains 1 NaN"):
+        _scene(specular=_one(torch.zeros(1, 3, 4, 5), float("inf")))
 
 
 def test_uniform_materials_fill_every_pixel() -> None:

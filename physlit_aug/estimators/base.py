@@ -25,7 +25,6 @@ import hashlib
 import importlib
 import inspect
 import json
-import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -255,7 +254,7 @@ def check_decomposition(name: str, albedo: object, shading: object, batch: int, 
     checks.check_channels(f"{name} shading", shading, (1, 3))
     for label, value in ((f"{name} albedo", albedo), (f"{name} shading", shading)):
         checks.check_floating(label, value)
-        checks.check_finite_in_range(label, value, 0.0, math.inf)
+        checks.check_finite_in_range(label, value, 0.0)
     return albedo, shading
 
 

@@ -406,9 +406,9 @@ def mean_sh_basis(scene: SceneEstimate, basis: Tensor | None = None,
         values = sh_basis_maps(part.normals) if basis is None else basis  # (B,9,N)
         if part.mask is None:
             terms = values.sum(dim=2), torch.full_like(values[:, :1, 0], values.shape[2])
-        else:
+        else:  # a matrix product: a masked sum over (B,9,N) is several times slower
             weights = part.mask.flatten(2).to(values.dtype)  # (B,1,N)
-            terms = (values * weights).sum(dim=2), weights.sum(dim=2)
+            terms = torch.bmm(values, weights.transpose(1, 2))[..., 0], weights.sum(dim=2)
         if total is None or count is None:
             total, count = terms
         else:

@@ -98,9 +98,11 @@ def prepare_relight(image_linear: Tensor, scene: SceneEstimate,
         diffuse = (diffuse - scene.specular).clamp_min(0.0)
     old = scene.shading
     diffuse = unclipped_diffuse(diffuse, image_linear, scene.albedo, old)
+    # Per-pixel scalars first (one channel), then two fused passes per three-channel map.
     trust = ratio_trust(old)
-    effective_albedo = trust * diffuse / old.clamp_min(EPS) + (1.0 - trust) * scene.albedo
-    kept = (1.0 - trust) * (diffuse - scene.albedo * old)
+    distrust = 1.0 - trust
+    effective_albedo = torch.addcmul(scene.albedo * distrust, diffuse, trust / old.clamp_min(EPS))
+    kept = torch.addcmul(diffuse, scene.albedo, old, value=-1.0).mul_(distrust)
     view = _view_buffers(scene.normals, points)
     n_dot_x, inv_x_norm = view["n_dot_x"], view["inv_x_norm"]
     glossy: dict[str, Tensor] = {}

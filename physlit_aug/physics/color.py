@@ -170,15 +170,26 @@ def srgb_to_linear(srgb: Tensor) -> Tensor:
         IEC 61966-2-1:1999, Multimedia systems and equipment - Colour measurement and management -
         Part 2-1: Default RGB colour space - sRGB (section 5.2).
 
+    In float32 and narrower types eager, the two branches are taken at the breakpoint ``b`` and
+    added, ``low(min(s, b)) + max(0, high(max(s, b)) - high(b))`` (no per-element ``where``,
+    which costs more than the power on CPUs): within 3e-9 of the curve (the standard's branches
+    miss each other by 2.3e-9 at ``b``), never below the linear branch.
+
     Example:
         >>> srgb_to_linear(torch.tensor([0.0, 1.0]))
         tensor([0., 1.])
     """
-    low = srgb / SRGB_LINEAR_SLOPE
     # Clamping inside the power branch keeps its (unused) gradient finite below the breakpoint.
     high = _power((srgb.clamp_min(SRGB_DECODE_BREAKPOINT) + SRGB_OFFSET) / (1.0 + SRGB_OFFSET),
                   SRGB_GAMMA)
-    return torch.where(srgb <= SRGB_DECODE_BREAKPOINT, low, high)
+    if srgb.dtype == torch.float64 or is_compiling():
+        return torch.where(srgb <= SRGB_DECODE_BREAKPOINT, srgb / SRGB_LINEAR_SLOPE, high)
+    low = srgb.clamp_max(SRGB_DECODE_BREAKPOINT) / SRGB_LINEAR_SLOPE
+    return high.sub(_DECODE_HIGH_AT_BREAKPOINT).clamp_min_(0.0).add_(low)
+
+
+_DECODE_HIGH_AT_BREAKPOINT = ((SRGB_DECODE_BREAKPOINT + SRGB_OFFSET) / (1.0 + SRGB_OFFSET)
+                              ) ** SRGB_GAMMA
 
 
 def linear_to_srgb(linear: Tensor) -> Tensor:

@@ -22,6 +22,7 @@ A scene without ``roughness`` and ``f0`` renders diffuse only.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields, replace
 
 import torch
@@ -62,7 +63,8 @@ class SceneEstimate:
         for name in ("depth", "normals", "albedo", "shading", "K"):
             value = checks.check_tensor(f"SceneEstimate.{name}", getattr(self, name))
             checks.check_floating(f"SceneEstimate.{name}", value)
-            checks.check_finite(f"SceneEstimate.{name}", value)
+            low = 0.0 if name in ("depth", "shading") else -math.inf
+            checks.check_finite_in_range(f"SceneEstimate.{name}", value, low)
         checks.check_shape("SceneEstimate.depth", self.depth, ("B", 1, "H", "W"))
         batch, _, height, width = self.depth.shape
         checks.check_shape("SceneEstimate.normals", self.normals, (batch, 3, height, width))
@@ -70,8 +72,6 @@ class SceneEstimate:
         checks.check_shape("SceneEstimate.shading", self.shading, (batch, None, height, width))
         checks.check_channels("SceneEstimate.shading", self.shading, (1, 3))
         checks.check_shape("SceneEstimate.K", self.K, (batch, 3, 3))
-        checks.check_range("SceneEstimate.depth", self.depth, 0.0, None)
-        checks.check_range("SceneEstimate.shading", self.shading, 0.0, None)
         valid = None if self.mask is None else self.mask[:, 0]
         checks.check_unit_vectors("SceneEstimate.normals", self.normals, dim=1, mask=valid)
         for name, channels in _OPTIONAL_CHANNELS.items():
@@ -85,9 +85,10 @@ class SceneEstimate:
                     raise TypeError(f"SceneEstimate.mask must be bool, got {value.dtype}")
                 continue
             checks.check_floating(f"SceneEstimate.{name}", value)
-            checks.check_finite(f"SceneEstimate.{name}", value)
             if name in ("roughness", "f0"):
-                checks.check_range(f"SceneEstimate.{name}", value, 0.0, 1.0)
+                checks.check_finite_in_range(f"SceneEstimate.{name}", value, 0.0, 1.0)
+            else:
+                checks.check_finite_in_range(f"SceneEstimate.{name}", value)
         if (self.roughness is None) != (self.f0 is None):
             raise ValueError("SceneEstimate.roughness and SceneEstimate.f0 must be given together")
 

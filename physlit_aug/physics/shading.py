@@ -177,7 +177,7 @@ def unclipped_diffuse(diffuse: Tensor, image_linear: Tensor, albedo: Tensor,
     brightest = image_linear.amax(dim=1, keepdim=True)
     clipped = ((brightest - NEAR_SATURATED_LINEAR)
                / (SATURATED_LINEAR - NEAR_SATURATED_LINEAR)).clamp(0.0, 1.0)
-    return diffuse + clipped * (torch.maximum(diffuse, albedo * shading) - diffuse)
+    return torch.lerp(diffuse, torch.maximum(diffuse, albedo * shading), clipped)
 
 
 def relight_linear(image_linear: Tensor, scene: SceneEstimate, lighting: Lighting,

@@ -54,6 +54,20 @@ def test_eager_clipped_encoding_is_the_curve_within_the_standards_gap() -> None:
     assert torch.equal(linear_to_srgb_clipped(x), exact)
 
 
+def test_eager_float32_decoding_is_the_curve_and_differentiable_on_both_branches() -> None:
+    s = torch.cat([torch.linspace(-0.2, 1.5, 100_001), torch.linspace(0.0404, 0.0405, 1001)])
+    exact = srgb_to_linear(s.double())
+    fast = srgb_to_linear(s)
+    # float32's own power is within 7e-7 of the float64 curve; the branch sum adds 3e-9
+    torch.testing.assert_close(fast.double(), exact, atol=4e-9, rtol=8e-7)
+    assert bool((fast >= s.clamp_max(0.04045) / 12.92).all())
+    assert float(srgb_to_linear(torch.zeros(1))) == 0.0  # black stays black
+    s = torch.tensor([0.01, 0.5], requires_grad=True)
+    srgb_to_linear(s).sum().backward()
+    expected = [1 / 12.92, 2.4 / 1.055 * ((0.5 + 0.055) / 1.055) ** 1.4]
+    torch.testing.assert_close(s.grad, torch.tensor(expected), atol=0, rtol=1e-5)
+
+
 def test_compiled_encodings_clipped_uses_the_polynomial_and_unclipped_stays_exact() -> None:
     def both(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return linear_to_srgb_clipped(x), linear_to_srgb(x)
