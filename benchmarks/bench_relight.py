@@ -132,12 +132,18 @@ def main() -> None:
     for _ in range(12):
         compiled(pixels, scene=scene)
     report["compiled=True: first 12 calls, seconds (compiling)"] = time.perf_counter() - start
+    # A batch of 16 per call (a GPU-style batch; one photo, so every sample shades the same):
+    # what the per-image cost is once the per-call work is shared.
+    batch16 = pixels[None].expand(16, -1, -1, -1).contiguous()
+    scene16 = scene.select(torch.zeros(16, dtype=torch.long))
     timings = interleaved_ms({
         "PhysicsRelight, cached scene (draw + fit-free relight + shadows)": (relight_cached, 1),
         "PhysicsRelight(uint8 image, scene=scene) (the call users make)": (
             lambda: transform(pixels, scene=scene), 1),
         "PhysicsRelight(uint8 image, scene=scene), compiled=True": (
             lambda: compiled(pixels, scene=scene), 1),
+        "PhysicsRelight(uint8 batch of 16, scene=scene), per image": (
+            lambda: transform(batch16, scene=scene16), 16),
         f"shadow trace, one sun, {SHADOW_STEPS} steps at the shadow resolution "
         f"({geometry.depth.shape[-1]}x{geometry.depth.shape[-2]})": (trace_sun, 1),
         "A.Illumination": (lambda: A.Illumination(p=1.0)(image=array), 1),
