@@ -482,9 +482,8 @@ class PhysicsRelight(nn.Module):
         visibility = None
         # Visibility multiplies only lights that are on; with none on it is skipped (exactly 1).
         if self.shadows and lit:
-            visibility = relight_visibility(context.scene, params, geometry=context.shadow)
-            if len(lit) < visibility.shape[1]:
-                visibility = visibility[:, lit]
+            visibility = relight_visibility(context.scene, params, geometry=context.shadow,
+                                            lights=lit)
         if context.prepared is None:
             out = self._relight_strips(context, lighting, visibility)
         elif self.compiled:

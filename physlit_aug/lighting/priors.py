@@ -15,6 +15,7 @@ from __future__ import annotations
 import copy
 import functools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, fields, replace
 
 import torch
@@ -719,8 +720,10 @@ def shadow_geometry(scene: SceneEstimate, max_side: int = SHADOW_MAX_SIDE) -> Sh
 
 def relight_visibility(scene: SceneEstimate, params: RelightParams,
                        steps: int = SHADOW_STEPS, max_side: int = SHADOW_MAX_SIDE,
-                       geometry: ShadowGeometry | None = None) -> Tensor:
-    """Per-light visibility ``(B,2,H,W)`` (lamp, sun) with the draw's shadow strength.
+                       geometry: ShadowGeometry | None = None,
+                       lights: Sequence[int] = (0, 1)) -> Tensor:
+    """Per-light visibility ``(B,L,H,W)`` with the draw's shadow strength, for the ``lights``
+    (0 the lamp, 1 the sun; by default both, ``(B,2,H,W)``).
 
     Shadows come from :func:`physlit_aug.physics.shadows.screen_space_visibility`, traced at a
     working resolution whose longer side is at most ``max_side`` (shadow edges from a depth map
@@ -734,14 +737,45 @@ def relight_visibility(scene: SceneEstimate, params: RelightParams,
         steps: ray-marching samples per ray.
         max_side: longer side of the shadow working resolution.
         geometry: :func:`shadow_geometry` of ``scene`` at ``max_side``, if already computed.
+        lights: the channels wanted, in this order (e.g. :func:`lit_lights_only`'s).
     """
     batch = scene.batch_size
     height, width = scene.size
-    on = torch.stack([params.lamp_on, params.sun_on], dim=1)  # (B,2)
-    visibility = torch.ones(batch, 2, height, width, dtype=scene.depth.dtype,
-                            device=scene.device)
+    dtype, device = scene.depth.dtype, scene.device
+    on = torch.stack([params.lamp_on, params.sun_on], dim=1)[:, list(lights)]  # (B,L)
     if not bool(on.any()):
-        return visibility
+        return torch.ones(batch, len(lights), height, width, dtype=dtype, device=device)
+    if geometry is None:
+        geometry = shadow_geometry(scene, max_side)
+    pairs = on.nonzero()  # (P,2): image, channel, image-major
+    image, light = pairs[:, 0], torch.tensor(list(lights), device=device)[pairs[:, 1]]
+    points = geometry.points[image]
+    to_sun = params.sun_direction[image][:, :, None, None]  # one direction per image
+    lamps = int((light == 0).sum())
+    if lamps == 0:  # suns only: no per-pixel directions
+        to_light, reach = to_sun, geometry.extent[image]
+    else:
+        to_lamp = params.lamp_position[image][:, :, None, None] - points
+        lamp_distance = length(to_lamp).clamp_min(1e-6)
+        to_light, reach = to_lamp / lamp_distance, lamp_distance
+        if lamps < len(light):
+            is_lamp = (light == 0).view(-1, 1, 1, 1)
+            to_light = torch.where(is_lamp, to_light, to_sun)
+            reach = torch.where(is_lamp, reach, geometry.extent[image])
+    traced = screen_space_visibility(points, geometry.depth[image], geometry.K[image], to_light,
+                                     reach, steps=steps)
+    # 1 - strength (1 - traced), in place and before upsampling (the blend is affine, bilinear
+    # upsampling linear and exact on constants): (traced - 1) = -(1 - traced) exactly.
+    strength = params.shadow_strength[image].view(-1, 1, 1, 1).to(dtype)
+    traced = traced.sub_(1.0).mul_(strength).add_(1.0)
+    if geometry.scaled:
+        traced = F.interpolate(traced, size=(height, width), mode="bilinear",
+                               align_corners=False)
+    if len(pairs) == on.numel():  # every light wanted is on in every image: no 1s to fill in
+        return traced.view(batch, len(lights), height, width)
+    visibility = torch.ones(batch, len(lights), height, width, dtype=dtype, device=device)
+    visibility[pairs[:, 0], pairs[:, 1]] = traced[:, 0]
+    return visibility
     if geometry is None:
         geometry = shadow_geometry(scene, max_side)
     pairs = on.nonzero()  # (P,2): image, light (0 lamp, 1 sun)

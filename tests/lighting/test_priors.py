@@ -224,6 +224,18 @@ def test_visibility_traces_only_the_lights_that_are_on() -> None:
         alone = relight_visibility(scene.select(index), params.select(index))
         torch.testing.assert_close(visibility[index : index + 1], alone, atol=0, rtol=0)
     assert float(visibility.min()) < 1.0  # something is shadowed at severity 5 strength
+    # Only the channels asked for, in the order asked (what the transform shades with).
+    for lights in ([1], [0], [1, 0]):
+        torch.testing.assert_close(relight_visibility(scene, params, lights=lights),
+                                   visibility[:, lights], atol=0, rtol=0)
+    both_on = replace(params, lamp_on=torch.ones(3, dtype=torch.bool),
+                      sun_on=torch.ones(3, dtype=torch.bool))
+    every = relight_visibility(scene, both_on)  # every pair traced: no 1s filled in
+    for index in range(3):
+        torch.testing.assert_close(every[index : index + 1],
+                                   relight_visibility(scene.select(index), both_on.select(index)),
+                                   atol=0, rtol=0)
+    torch.testing.assert_close(every[2], visibility[2], atol=0, rtol=0)
 
 
 def test_white_balanced_colours_equal_kelvin_to_rgb() -> None:
