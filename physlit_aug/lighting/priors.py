@@ -776,29 +776,3 @@ def relight_visibility(scene: SceneEstimate, params: RelightParams,
     visibility = torch.ones(batch, len(lights), height, width, dtype=dtype, device=device)
     visibility[pairs[:, 0], pairs[:, 1]] = traced[:, 0]
     return visibility
-    if geometry is None:
-        geometry = shadow_geometry(scene, max_side)
-    pairs = on.nonzero()  # (P,2): image, light (0 lamp, 1 sun)
-    image, light = pairs[:, 0], pairs[:, 1]
-    points = geometry.points[image]
-    to_sun = params.sun_direction[image][:, :, None, None]  # one direction per image
-    lamps = int((light == 0).sum())
-    if lamps == 0:  # suns only: no per-pixel directions
-        to_light, reach = to_sun, geometry.extent[image]
-    else:
-        to_lamp = params.lamp_position[image][:, :, None, None] - points
-        lamp_distance = length(to_lamp).clamp_min(1e-6)
-        to_light, reach = to_lamp / lamp_distance, lamp_distance
-        if lamps < len(light):
-            is_lamp = (light == 0).view(-1, 1, 1, 1)
-            to_light = torch.where(is_lamp, to_light, to_sun)
-            reach = torch.where(is_lamp, reach, geometry.extent[image])
-    traced = screen_space_visibility(points, geometry.depth[image], geometry.K[image], to_light,
-                                     reach, steps=steps)
-    if geometry.scaled:
-        traced = F.interpolate(traced, size=(height, width), mode="bilinear",
-                               align_corners=False)
-    # 1 - strength (1 - traced), in place: (traced - 1) = -(1 - traced) exactly.
-    strength = params.shadow_strength[image].view(-1, 1, 1, 1)
-    visibility[image, light] = traced.sub_(1.0).mul_(strength).add_(1.0)[:, 0]
-    return visibility
