@@ -73,6 +73,7 @@ from physlit_aug.latent import scene_latent
 from physlit_aug.latent.directions import DirectionBank, default_layer_ranges
 from physlit_aug.latent.inversion import ssim_map
 from physlit_aug.latent.loaders import DEFAULT_GENERATOR_PATH, load_generator
+from physlit_aug.latent.relight import physics_draw
 from physlit_aug.latent.stylegan2 import Generator
 from physlit_aug.physics.color import luminance, srgb_to_linear
 from physlit_aug.physics.lights import Lighting
@@ -203,8 +204,8 @@ class HeldOutTargets:
         relighter = self.estimators.relighter
         relighter.generator.manual_seed(first)  # the same target draws for every bank
         context = relighter.prepare(image, scene)  # draws nothing: the target draws stay
-        params, lighting, centre = td.target_lighting(relighter, scene, context,
-                                                      self.config.physics)
+        params, lighting, centre = physics_draw(relighter, scene, context,
+                                                self.config.physics.keep_exposure)
         out = {"z": z, "ws": ws, "image": image, "scene": scene, "lighting": lighting,
                "own_lighting": context.base, "centre": centre,
                "target": relighter.transform(image, scene, params, context=context)}

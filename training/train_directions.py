@@ -88,9 +88,8 @@ from physlit_aug.latent.stylegan2 import Generator
 from physlit_aug.lighting import RelightParams, scale_change
 from physlit_aug.physics.color import linear_to_srgb, srgb_to_linear
 from physlit_aug.physics.geometry import sobel_normals
-from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
-from physlit_aug.transforms import PhysicsRelight, RelightContext
+from physlit_aug.transforms import PhysicsRelight
 from training import losses
 from training.config import ConfigError, as_dict, parse_section, read_yaml
 from training.scalars import ScalarLog
@@ -426,14 +425,6 @@ def direction_params(config: Config) -> RelightParams:
         mired_shift=level.mireds * (2.0 * torch.rand(k, generator=gen) - 1.0))
 
 
-def target_lighting(relighter: PhysicsRelight, scene: SceneEstimate, context: RelightContext,
-                    physics: PhysicsConfig) -> tuple[RelightParams, Lighting, Tensor]:
-    """A physics target's draw, the new lighting it makes and the scenes' centres: the
-    product's :func:`~physlit_aug.latent.relight.physics_draw` (what the latent mode of a
-    ``shading`` bank follows), exposure kept with ``physics.keep_exposure``."""
-    return physics_draw(relighter, scene, context, physics.keep_exposure)
-
-
 def lambert_phong(scene: SceneEstimate, light: Tensor, physics: PhysicsConfig
                   ) -> tuple[Tensor, Tensor]:
     """The seed's prototype renderer: ``S = k_a + I_L max(0, n.l)`` and the image
@@ -478,7 +469,8 @@ def draw_batch(model: DirectionModel, estimators: Estimators, config: Config,
     # middle of train.alpha), so the targets are consistent across the drawn strengths.
     strength = (alpha / (0.5 * (t.alpha[0] + t.alpha[1]))).to(device)
     if m.light_conditioned:
-        params, lighting, centre = target_lighting(relighter, scene, context, config.physics)
+        params, lighting, centre = physics_draw(relighter, scene, context,
+                                                config.physics.keep_exposure)
         target = relighter.transform(image, scene, scale_change(params, strength),
                                      context=context)
         # A shading bank reads the whole change (strength 1), like its SH part: alpha scales it.
@@ -661,8 +653,8 @@ def condition_prior(model: DirectionModel, estimators: Estimators, config: Confi
         image = image.clamp(0.0, 1.0)
         scene = estimators.scene(image, config.physics)
         context = estimators.relighter.prepare(image, scene)
-        _, lighting, centre = target_lighting(estimators.relighter, scene, context,
-                                              config.physics)
+        _, lighting, centre = physics_draw(estimators.relighter, scene, context,
+                                           config.physics.keep_exposure)
         conditions.append(model.bank.condition_of(lighting, context.base, centre))
     stream.set_state(state)
     return gaussian_sh(torch.cat(conditions))

@@ -196,10 +196,10 @@ class LatentRelight(nn.Module):
         if ws is None:
             raise TypeError("a bank conditioned on the shading change draws its conditions from "
                             "the images: give ws")
-        self.relighter.generator.manual_seed(
-            int(torch.randint(0, 2**62, (1,), generator=generator)))
         if ws.shape[0] not in (1, batch):
             raise ValueError(f"ws has batch size {ws.shape[0]}; expected 1 or {batch}")
+        self.relighter.generator.manual_seed(
+            int(torch.randint(0, 2**62, (1,), generator=generator)))
         physics = self.physics
         image = self.synthesize(ws)
         scene = self.relighter.estimate_scene(image).with_uniform_materials(

@@ -29,12 +29,13 @@ from physlit_aug.physics.cached import (
     prepare_diffuse,
     prepare_relight,
     relight_prepared,
+    zonal_factors,
 )
 from physlit_aug.physics.color import kelvin_to_rgb, luminance, mired_to_kelvin, srgb_to_linear
 from physlit_aug.physics.geometry import depth_to_points
 from physlit_aug.physics.lights import DirectionalLights, Lighting, PointLights
 from physlit_aug.physics.scene import SceneEstimate
-from physlit_aug.physics.sh import SH_BAND, SH_C00, SH_ZONAL_A, sh_basis, sh_rotate
+from physlit_aug.physics.sh import SH_C00, sh_basis, sh_rotate
 from physlit_aug.physics.shading import diffuse_shading
 from physlit_aug.physics.shadows import screen_space_visibility
 from physlit_aug.physics.vectors import length
@@ -214,17 +215,12 @@ def _constant(name: str, dtype: torch.dtype, device: torch.device) -> Tensor:
     """Constants of this module, built once per dtype and device as normal tensors (outside
     ``torch.inference_mode`` even when first asked for inside it, so autograd can use them
     later, as :func:`physlit_aug.physics.color._cmf_quadrature` does): ``"neutral"`` the colour
-    of the neutral black body, ``"zonal"`` ``A_l / pi`` per coefficient ``(9,)``, ``"sphere"``
-    the shading weights at :data:`_SPHERE` ``(D,9)``."""
+    of the neutral black body, ``"sphere"`` the shading weights at :data:`_SPHERE` ``(D,9)``."""
     with torch.inference_mode(False), torch.no_grad():
         if name == "neutral":
             return kelvin_to_rgb(torch.tensor(NEUTRAL_KELVIN, dtype=dtype, device=device))
-        zonal = torch.tensor([SH_ZONAL_A[band] / math.pi for band in SH_BAND], dtype=dtype,
-                             device=device)
-        if name == "zonal":
-            return zonal
         assert name == "sphere", name
-        return sh_basis(_SPHERE.to(device=device, dtype=dtype)) * zonal
+        return sh_basis(_SPHERE.to(device=device, dtype=dtype)) * zonal_factors(dtype, device)
 
 
 def white_balanced_rgb(temperature_k: Tensor) -> Tensor:
@@ -419,8 +415,8 @@ def mean_sh_basis(scene: SceneEstimate, basis: Tensor | None = None,
 
 
 def _zonal(like: Tensor) -> Tensor:
-    """``A_l / pi`` per coefficient ``(9,)`` (shading from radiance), cached per dtype/device."""
-    return _constant("zonal", like.dtype, like.device)
+    """``A_l / pi`` per coefficient ``(9,)`` in the dtype and device of ``like``."""
+    return zonal_factors(like.dtype, like.device)
 
 
 def _mean_shading(sh: Tensor, mean_basis: Tensor) -> Tensor:

@@ -151,14 +151,15 @@ def _zonal_scaled(sh: Tensor) -> Tensor:
         factors = torch.tensor([SH_ZONAL_A[band] / math.pi for band in SH_BAND],
                                dtype=sh.dtype, device=sh.device)
     else:
-        factors = _zonal_factors(sh.dtype, sh.device)
+        factors = zonal_factors(sh.dtype, sh.device)
     return sh * factors[None, :, None]
 
 
 @functools.lru_cache(maxsize=8)
-def _zonal_factors(dtype: torch.dtype, device: torch.device) -> Tensor:
-    """``A_l / pi`` per coefficient ``(9,)``, built once per dtype and device (a normal tensor
-    even under ``torch.inference_mode``, as in :mod:`physlit_aug.physics.color`)."""
+def zonal_factors(dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``A_l / pi`` per coefficient ``(9,)`` (shading from radiance), built once per dtype and
+    device (a normal tensor even under ``torch.inference_mode``, as in
+    :mod:`physlit_aug.physics.color`)."""
     with torch.inference_mode(False), torch.no_grad():
         return torch.tensor([SH_ZONAL_A[band] / math.pi for band in SH_BAND], dtype=dtype,
                             device=device)

@@ -315,8 +315,6 @@ def luminance(linear_rgb: Tensor, dim: int = -3) -> Tensor:
                                device=linear_rgb.device)
     else:
         weights = _luma_weights(linear_rgb.dtype, linear_rgb.device)
-    if dim in (-1, linear_rgb.ndim - 1):  # colours: one small matrix product
-        return (linear_rgb @ weights)[..., None]
     shape = [1] * linear_rgb.ndim
     shape[dim] = 3
     return (linear_rgb * weights.view(shape)).sum(dim=dim, keepdim=True)
