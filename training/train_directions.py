@@ -36,13 +36,6 @@ magnitude of ``alpha Delta W+``, saturation, and (``method.light_encoder``) the 
 ``g(z) -> SH`` fitted to the image's own lighting: the distribution of ``g(z)`` is the learned
 lighting prior saved with the bank.
 
-Refit (``refit.latents > 0``, light-conditioned banks): after the iterations the light encoder
-alone is fitted again over the now frozen directions, ``refit.passes`` passes of Adam on the light
-branch's terms over a fixed pool of ``refit.latents`` latents drawn like training's (their own
-seed). During training the encoder chases directions that move under it, from draws it sees
-once; the refit matches its weights to the directions the bank ships with. It counts as training
-time, is skipped once the time budget is spent, and runs once (a resume after it keeps it).
-
 Gradient flow: the estimators run under ``no_grad`` on images detached from the graph; the relit
 intrinsics are formed so that gradients reach the edit through the relit image only
 (``S_relit = lin(I_relit) / A``, albedo fixed: the seed's refinement with ``A`` fixed;
@@ -105,9 +98,6 @@ KINDS = ("impl1", "impl2", "baseline")
 RENDERERS = ("sh_cook_torrance", "lambert_phong")
 TERMS = ("albedo", "geometric", "photometric", "perceptual", "distinction", "diversity",
          "magnitude", "saturation", "lighting")
-LIGHT_BRANCH_TERMS = ("albedo", "geometric", "photometric", "perceptual", "saturation",
-                      "magnitude")
-"""The terms of the light-conditioned edit (:func:`light_branch_loss`)."""
 ALBEDO_FLOOR = 0.02
 """Albedo below this is clamped when dividing by it (relit shading ``lin(I) / A``)."""
 SHADING_FLOOR = 1e-3
@@ -119,8 +109,6 @@ CONDITION_PRIOR_DRAWS = 256
 """Target draws (on generated images) whose conditions define a ``change`` bank's prior."""
 VALIDATION_SEED = 4_000_000
 """Generator seed of the fixed validation latents (disjoint from training draws)."""
-REFIT_SEED = 5_000_000
-"""Generator seed of the refit's pool of latents (disjoint from training and validation)."""
 CURVE_TERMS = ("total", "photometric", "distinction", "albedo", "perceptual")
 
 
@@ -185,14 +173,6 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
-class RefitConfig:
-    latents: int = 0                  # 0: no refit. After the iterations, the light encoder alone
-    passes: int = 15                  # is fitted again over the frozen directions: this many
-    lr: float = 0.003                 # passes of Adam over a fixed pool of this many latents,
-    terms: tuple[str, ...] = ()       # on these light-branch terms (empty: all configured ones)
-
-
-@dataclass(frozen=True)
 class LossConfig:
     albedo: float = 1.0
     geometric: float = 0.1
@@ -223,7 +203,6 @@ class Config:
     estimators: EstimatorConfig = field(default_factory=EstimatorConfig)
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
-    refit: RefitConfig = field(default_factory=RefitConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
@@ -265,16 +244,8 @@ def validate_config(config: Config) -> None:
             "train.checkpoint_every, log_every and sample_every must be >= 1")
     require(t.validation_batches >= 0, "train.validation_batches must be >= 0")
     require(t.time_budget_minutes >= 0, "train.time_budget_minutes must be >= 0")
-    r = config.refit
-    require(r.latents >= 0 and r.passes >= 1 and r.lr > 0,
-            "refit.latents >= 0, refit.passes >= 1 and refit.lr > 0")
-    require(r.latents == 0 or m.light_conditioned,
-            "refit.latents > 0 refits the light encoder: method.light_conditioned must be true")
     weights = {term: getattr(lo, term) for term in TERMS}
     require(all(w >= 0 for w in weights.values()), "loss weights must be >= 0")
-    unknown = [term for term in r.terms if term not in LIGHT_BRANCH_TERMS or weights[term] == 0]
-    require(not unknown, f"refit.terms {unknown}: each must be one of {LIGHT_BRANCH_TERMS} "
-            "with a loss weight > 0")
     if m.kind == "baseline":
         physical = [t for t in ("geometric", "photometric", "perceptual") if weights[t] > 0]
         require(not physical and not m.light_conditioned,
@@ -555,25 +526,6 @@ def _relit_terms(model: DirectionModel, batch: dict[str, Any], raw: Tensor,
     return terms
 
 
-def _light_edit(model: DirectionModel, batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
-    """The light branch's edited image (unclamped) and its offset ``alpha Delta W+(L)``."""
-    delta = batch["alpha"].view(-1, 1, 1) * model.bank.delta(batch["target_sh"])
-    return model.synthesize(batch["ws"] + delta), delta
-
-
-def light_branch_loss(model: DirectionModel, batch: dict[str, Any], weights: dict[str, float],
-                      perceptual: losses.Perceptual | None) -> Tensor:
-    """The weighted terms of :func:`edit_losses`' light branch alone (what the refit fits; a
-    term missing from ``weights`` or weighted 0 is not computed)."""
-    weights = {term: weights.get(term, 0.0) for term in TERMS}
-    raw, delta = _light_edit(model, batch)
-    terms = _relit_terms(model, batch, raw, weights, batch["target"], batch["target_shading"],
-                         False, perceptual)
-    if weights["magnitude"] > 0:
-        terms["magnitude"] = losses.magnitude_penalty(delta)
-    return torch.stack([weights[name] * value for name, value in terms.items()]).sum()
-
-
 def edit_losses(model: DirectionModel, batch: dict[str, Any], weights: dict[str, float],
                 perceptual: losses.Perceptual | None) -> dict[str, Tensor]:
     """All configured terms and their weighted ``total`` for one batch."""
@@ -598,10 +550,11 @@ def edit_losses(model: DirectionModel, batch: dict[str, Any], weights: dict[str,
     deltas = [alpha.view(-1, 1, 1) * delta_k]
     # Light branch: light-conditioned weights over the bank.
     if "target_sh" in batch:
-        raw_l, delta_l = _light_edit(model, batch)
+        delta_l = model.bank.delta(batch["target_sh"])
+        raw_l = model.synthesize(ws + alpha.view(-1, 1, 1) * delta_l)
         add(_relit_terms(model, batch, raw_l, weights, batch["target"],
                          batch["target_shading"], False, perceptual))
-        deltas.append(delta_l)
+        deltas.append(alpha.view(-1, 1, 1) * delta_l)
     if weights["magnitude"] > 0:
         add({"magnitude": torch.stack([losses.magnitude_penalty(d) for d in deltas]).mean()})
     if weights["lighting"] > 0 and model.light_encoder is not None:
@@ -615,63 +568,20 @@ def edit_losses(model: DirectionModel, batch: dict[str, Any], weights: dict[str,
 
 
 @torch.no_grad()
-def fixed_batches(model: DirectionModel, estimators: Estimators, config: Config,
-                  lights: Tensor | None, device: torch.device, count: int,
-                  seed: int) -> list[dict[str, Any]]:
-    """``count`` batches drawn like training's from their own ``seed`` (latents and lighting
-    draws); the relighter's random stream is left as it was (training draws unchanged)."""
-    gen = torch.Generator().manual_seed(seed + config.seed)
+def validation_batches(model: DirectionModel, estimators: Estimators, config: Config,
+                       lights: Tensor | None, device: torch.device) -> list[dict[str, Any]]:
+    """``train.validation_batches`` fixed batches of held-out latents with their targets: their
+    own seed, and the relighter's random stream is left as it was (training draws unchanged)."""
+    gen = torch.Generator().manual_seed(VALIDATION_SEED + config.seed)
     stream = estimators.relighter.generator
     state = stream.get_state()
-    stream.manual_seed(seed + config.seed + 1)
-    batches = [draw_batch(model, estimators, config, gen, lights, device) for _ in range(count)]
+    stream.manual_seed(VALIDATION_SEED + config.seed + 1)
+    batches = [draw_batch(model, estimators, config, gen, lights, device)
+               for _ in range(config.train.validation_batches)]
     stream.set_state(state)
     for batch in batches:
         batch["scale_invariant"] = config.loss.photometric_scale_invariant
     return batches
-
-
-def validation_batches(model: DirectionModel, estimators: Estimators, config: Config,
-                       lights: Tensor | None, device: torch.device) -> list[dict[str, Any]]:
-    """``train.validation_batches`` fixed batches of held-out latents with their targets."""
-    return fixed_batches(model, estimators, config, lights, device,
-                         config.train.validation_batches, VALIDATION_SEED)
-
-
-def refit_encoder(model: DirectionModel, pool: list[dict[str, Any]], weights: dict[str, float],
-                  perceptual: losses.Perceptual | None, refit: RefitConfig,
-                  log: Callable[[str], None]) -> list[float]:
-    """Fit the bank's light encoder again, from where training left it, over the frozen
-    directions: ``refit.passes`` passes of Adam over the fixed batches ``pool`` on
-    :func:`light_branch_loss`; returns each pass's mean.
-
-    During training the encoder chases directions that move under it, from draws it sees once;
-    fitted to the final directions, on one pool seen several times, its weights match them.
-    Everything but the encoder stays as it is.
-    """
-    encoder = model.bank.encoder
-    trainable = [p for p in model.parameters() if p.requires_grad]
-    for parameter in trainable:
-        parameter.requires_grad_(False)
-    encoder.requires_grad_(True)
-    optimiser = torch.optim.Adam(encoder.parameters(), lr=refit.lr)
-    means = []
-    try:
-        for index in range(refit.passes):
-            total = 0.0
-            for batch in pool:
-                loss = light_branch_loss(model, batch, weights, perceptual)
-                optimiser.zero_grad(set_to_none=True)
-                loss.backward()
-                optimiser.step()
-                total += float(loss.detach())
-            means.append(total / len(pool))
-            log(f"refit pass {index + 1}/{refit.passes}: light-branch loss {means[-1]:.4f}")
-    finally:
-        encoder.requires_grad_(False)
-        for parameter in trainable:
-            parameter.requires_grad_(True)
-    return means
 
 
 @torch.no_grad()
@@ -912,7 +822,6 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     gen = torch.Generator().manual_seed(config.seed * 1009 + rank)
     step, train_seconds = 0, 0.0
     history: list[dict[str, float]] = []
-    refit_losses: list[float] = []  # each refit pass's mean loss (empty: not refitted yet)
     validation: dict[str, dict[str, float]] = {}  # "first" (before training) and "last" scores
     checkpoint_path = out / "checkpoint.pt"
     if args.resume and checkpoint_path.exists():
@@ -923,7 +832,6 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         gen.set_state(state["rng"][rank] if rank < len(state["rng"]) else state["rng"][0])
         history = [dict(zip(state["history_keys"], row, strict=True)) for row in state["history"]]
         validation = state.get("validation", {})
-        refit_losses = list(state.get("refit", []))
         log(f"resumed from {checkpoint_path} at iteration {step}")
     runner: nn.Module = model
     if world > 1:
@@ -953,7 +861,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         keys = sorted({k for row in history for k in row})
         state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                  "step": step, "train_seconds": train_seconds, "rng": rngs,
-                 "history_keys": keys, "validation": validation, "refit": refit_losses,
+                 "history_keys": keys, "validation": validation,
                  "history": [[row.get(k, float("nan")) for k in keys] for row in history]}
         tmp = checkpoint_path.with_suffix(".tmp")
         torch.save(state, tmp)
@@ -973,8 +881,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         validation["last"] = values
         if scalars is not None:
             scalars.write("validation", step, values)
-        when = "after the refit" if label == "refitted" else f"at iteration {step}"
-        log(f"validation {when}: " + ", ".join(f"{k} {v:.4f}" for k, v in values.items()))
+        log(f"validation at iteration {step}: " + ", ".join(
+            f"{k} {v:.4f}" for k, v in values.items()))
 
     if step == 0:
         score("first")
@@ -1011,25 +919,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             score("during")
     if step % config.train.sample_every:
         score("last")
-    if config.refit.latents and not refit_losses:
-        if budget > 0 and train_seconds >= budget:
-            log("time budget spent: no refit")
-        else:
-            tick = time.time()
-            count = math.ceil(config.refit.latents / config.train.batch_size)
-            pool = fixed_batches(model, estimators, config, lights, device, count, REFIT_SEED)
-            fit = {term: weights[term] for term in config.refit.terms or LIGHT_BRANCH_TERMS}
-            log(f"refit of the light encoder over the frozen directions: {count} batches "
-                f"({count * config.train.batch_size} latents), {config.refit.passes} passes on "
-                f"{sorted(t for t, w in fit.items() if w > 0)}")
-            refit_losses = refit_encoder(model, pool, fit, perceptual, config.refit, log)
-            del pool
-            train_seconds += time.time() - tick
-            score("refitted")
     checkpoint()
     metrics = summarize(history, config.method.num_directions)
-    if refit_losses:
-        metrics["refit_first"], metrics["refit_last"] = refit_losses[0], refit_losses[-1]
     for name, value in validation.get("first", {}).items():
         metrics[f"val_{name}_first"] = value
     for name, value in validation.get("last", {}).items():

@@ -340,60 +340,6 @@ def test_tiny_run_writes_outputs_and_resumes(tmp_path: Path, generator_path: Pat
     assert meta["generator"]["sha256"] == bank.generator_identity["sha256"]
 
 
-def test_the_refit_fits_only_the_encoder_and_lowers_its_loss(tmp_path: Path,
-                                                             generator_path: Path) -> None:
-    model, _, config, estimators = _model_and_batch("impl2", tmp_path, generator_path)
-    device = torch.device("cpu")
-    pool = td.fixed_batches(model, estimators, config, None, device, 2, td.REFIT_SEED)
-    weights = td.loss_weights(config)
-    before = {name: p.detach().clone() for name, p in model.named_parameters()}
-    trainable = {name for name, p in model.named_parameters() if p.requires_grad}
-
-    def pool_loss() -> float:
-        with torch.no_grad():
-            return sum(float(td.light_branch_loss(model, b, weights, None)) for b in pool)
-
-    start = pool_loss()
-    means = td.refit_encoder(model, pool, weights, None,
-                             td.RefitConfig(latents=6, passes=4, lr=0.01), lambda _: None)
-    assert len(means) == 4
-    assert pool_loss() < start
-    for name, p in model.named_parameters():
-        changed = not torch.equal(p.detach(), before[name])
-        assert changed == name.startswith("bank.encoder."), name
-    # What was trainable before is trainable again (and nothing else).
-    assert {name for name, p in model.named_parameters() if p.requires_grad} == trainable
-
-
-def test_a_run_refits_once_and_a_resume_keeps_it(tmp_path: Path, generator_path: Path) -> None:
-    config_path = _tiny("impl2", tmp_path, generator_path)
-    raw = yaml.safe_load(config_path.read_text())
-    raw["refit"] = {"latents": 6, "passes": 2, "lr": 0.01, "terms": ["photometric"]}
-    config_path.write_text(yaml.safe_dump(raw))
-    out = tmp_path / "impl2"
-    metrics = td.main(["--config", str(config_path)])
-    assert metrics["refit_first"] > 0 and metrics["refit_last"] > 0
-    log = (out / "log.txt").read_text()
-    assert log.count("refit pass") == 2 and "validation after the refit" in log
-    assert "2 passes on ['photometric']" in log
-    bank = DirectionBank.load(out / "directions.safetensors")
-    again = td.main(["--config", str(config_path), "--resume"])
-    assert (out / "log.txt").read_text().count("refit pass") == 2  # not refitted twice
-    assert again["refit_last"] == metrics["refit_last"]
-    resumed = DirectionBank.load(out / "directions.safetensors")
-    assert torch.equal(bank.encoder[0].weight, resumed.encoder[0].weight)
-    raw["refit"]["terms"] = ["distinction"]  # not a term of the light branch
-    config_path.write_text(yaml.safe_dump(raw))
-    with pytest.raises(ConfigError, match=r"refit.terms \['distinction'\]"):
-        td.load_config(config_path)
-    raw["refit"]["terms"] = []
-    with pytest.raises(ConfigError, match="refit"):
-        raw["method"]["light_conditioned"] = False
-        raw["method"]["condition"] = "lighting"
-        config_path.write_text(yaml.safe_dump(raw))
-        td.load_config(config_path)
-
-
 def test_torchrun_with_two_processes(tmp_path: Path, generator_path: Path) -> None:
     config_path = _tiny("stylitgan_baseline", tmp_path, generator_path)
     torchrun = Path(sys.executable).parent / "torchrun"
