@@ -173,22 +173,24 @@ class HeldOutTargets:
     """Held-out latents, their images, scene estimates and physics targets, chunk by chunk: the
     same for every bank (and the oracle) of an evaluation."""
 
-    def __init__(self, G: Generator, severity: int, embedded: bool, keep_exposure: bool) -> None:
-        self.G, self.embedded = G, embedded
+    def __init__(self, G: Generator, severity: int, embedded: bool, keep_exposure: bool,
+                 offset: int = 0) -> None:
+        self.G, self.embedded, self.offset = G, embedded, offset
         self.config = td.Config(physics=td.PhysicsConfig(severity=severity,
                                                          keep_exposure=keep_exposure))
         self.estimators = td.make_estimators(self.config, seed=0)  # the trainer's (impl2) targets
         self._chunks: dict[tuple[int, int], dict[str, Any]] = {}
 
     def latents(self, first: int, stop: int) -> Tensor:
-        seeds = list(range(SEED_START + first, SEED_START + stop))
+        seeds = list(range(SEED_START + self.offset + first, SEED_START + self.offset + stop))
         if self.embedded:
             return scene_latent.latent_seed_z(seeds)
         return torch.stack([torch.randn(self.G.z_dim, generator=torch.Generator().manual_seed(s))
                             for s in seeds])
 
     def chunk(self, first: int, stop: int) -> dict[str, Any]:
-        """Latents ``first..stop-1`` (offsets from :data:`SEED_START`) with their targets and,
+        """Latents ``first..stop-1`` (offsets from :data:`SEED_START` + ``offset``, the set's
+        first latent) with their targets and,
         on the embedded generator, their true scenes (``render``), the scenes' light basis
         (:func:`training.light_basis.light_basis`) and the residuals of the unedited images;
         kept, so that every bank of an evaluation reuses them."""
@@ -202,7 +204,8 @@ class HeldOutTargets:
         image = _synth(self.G, ws)
         scene = self.estimators.scene(image, self.config.physics)
         relighter = self.estimators.relighter
-        relighter.generator.manual_seed(first)  # the same target draws for every bank
+        # The same target draws for every bank.
+        relighter.generator.manual_seed(self.offset + first)
         context = relighter.prepare(image, scene)  # draws nothing: the target draws stay
         params, lighting, centre = physics_draw(relighter, scene, context,
                                                 self.config.physics.keep_exposure)
@@ -498,7 +501,8 @@ def markdown(results: dict[str, dict[str, float]], setup: dict[str, Any]) -> str
                ("sh_residual", "SH-only residual", ".3f"),
                ("photometric_reduction", "photometric reduction", ".0%"),
                ("val_photometric_reduction", "in training (val)", ".0%")]
-    lines = [f"{setup['latents']} held-out latents (seeds from {SEED_START}), severity "
+    lines = [f"{setup['latents']} held-out latents (seeds from "
+             f"{SEED_START + setup.get('first', 0)}), severity "
              f"{setup['severity']}, exposure {setup.get('exposure', 'varied')}, generator "
              f"{setup['generator']}. Photometric reduction: 1 - (the trainer's photometric loss "
              "of the edit against the target) / (that of the unedited image); in training: the "
@@ -530,6 +534,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("banks", nargs="+", help="direction bank .safetensors files")
     parser.add_argument("--seeds", type=int, default=200, help="held-out latents")
+    parser.add_argument("--first", type=int, default=0,
+                        help="first held-out latent (offset from SEED_START): e.g. 1000 scores a "
+                             "choice made on the default set on latents it never saw")
     parser.add_argument("--alpha", type=float, default=None,
                         help="edit strength (default: the middle of the bank's training range)")
     parser.add_argument("--severity", type=int, default=4)
@@ -546,6 +553,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     args = parser.parse_args(argv)
     if args.seeds < 2:
         parser.error("--seeds must be >= 2")
+    if args.first < 0:
+        parser.error("--first must be >= 0")
     torch.set_num_threads(args.threads)
     G = load_generator(args.generator).eval()
     embedded = args.generator is None or Path(args.generator).resolve() == (
@@ -554,7 +563,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     started = time.time()
     results = {}
-    targets = HeldOutTargets(G, args.severity, embedded, keep_exposure=not args.vary_exposure)
+    targets = HeldOutTargets(G, args.severity, embedded, keep_exposure=not args.vary_exposure,
+                             offset=args.first)
     for bank_path in args.banks:
         path = Path(bank_path)
         results[_name(path)] = evaluate_bank(path, G, args.seeds, args.severity, args.alpha,
@@ -577,7 +587,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             evaluate_fitted(G, targets, fitted))
     command = ["python", "-m", "training.eval_directions",
                *(sys.argv[1:] if argv is None else argv)]
-    setup = {"command": shlex.join(command), "latents": args.seeds, "severity": args.severity,
+    setup = {"command": shlex.join(command), "latents": args.seeds, "first": args.first,
+             "severity": args.severity,
              "exposure": "varied" if args.vary_exposure else "kept",
              "generator": args.generator or "embedded",
              "oracle_relightings": args.oracle_relightings if embedded else 0,

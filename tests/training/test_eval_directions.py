@@ -98,6 +98,11 @@ def test_a_bank_evaluates_end_to_end(tiny_bank: tuple[Path, Path]) -> None:
         again = ed.evaluate_bank(bank_path, G, seeds=4, severity=3, alpha=1.0, embedded=True,
                                  log=lambda _: None, targets=shared)
         assert again == metrics
+    # A set further on: other latents and other target draws, where the sets overlap the same.
+    later = ed.HeldOutTargets(G, severity=3, embedded=True, keep_exposure=True, offset=2)
+    assert torch.equal(later.latents(0, 2), shared.latents(2, 4))
+    assert not torch.equal(later.chunk(0, 2)["ws"], shared.chunk(0, 2)["ws"])
+    assert torch.equal(later.chunk(0, 2)["target"], shared.chunk(2, 4)["target"])
 
 
 def test_photometric_reduction_is_zero_without_an_edit_and_one_on_the_target(
