@@ -1,11 +1,12 @@
 """Evaluate direction banks on held-out latents: fidelity to physics targets, material stability,
 edit strength, diversity, distinction and (embedded generator) the physics residual.
 
-    python -m training.eval_directions BANK.safetensors [BANK ...] [--seeds 200] [--alpha A]
-        [--generator PATH] [--out DIR] [--severity 4]
+    python -m training.eval_directions BANK.safetensors [BANK ...] [--seeds 200] [--first 0]
+        [--alpha A] [--generator PATH] [--out DIR] [--severity 4]
 
-For each held-out latent (seeds ``SEED_START..``, never drawn in training) the image ``I = G(w+)``
-is estimated (bundled depth + intrinsics) and a target lighting ``L`` is drawn from the product's
+For each held-out latent (seeds ``SEED_START + first..``, never drawn in training; ``--first``
+picks a further set, to score a choice made on the default one) the image ``I = G(w+)`` is
+estimated (bundled depth + intrinsics) and a target lighting ``L`` is drawn from the product's
 prior at ``--severity`` (one seeded draw per latent, the same for every bank), keeping the
 image's exposure (stops 0: the embedded generator renders auto-exposed rooms; ``--vary-exposure``
 draws stops too); the physics target ``I_phys`` is the product's relight of ``I`` under ``L``.
@@ -189,11 +190,10 @@ class HeldOutTargets:
                             for s in seeds])
 
     def chunk(self, first: int, stop: int) -> dict[str, Any]:
-        """Latents ``first..stop-1`` (offsets from :data:`SEED_START` + ``offset``, the set's
-        first latent) with their targets and,
-        on the embedded generator, their true scenes (``render``), the scenes' light basis
-        (:func:`training.light_basis.light_basis`) and the residuals of the unedited images;
-        kept, so that every bank of an evaluation reuses them."""
+        """Latents ``first..stop-1`` (offsets from :data:`SEED_START` + ``offset``) with their
+        targets and, on the embedded generator, their true scenes (``render``), the scenes'
+        light basis (:func:`training.light_basis.light_basis`) and the residuals of the unedited
+        images; kept, so that every bank of an evaluation reuses them."""
         if (first, stop) not in self._chunks:
             self._chunks[(first, stop)] = self._chunk(first, stop)
         return self._chunks[(first, stop)]
