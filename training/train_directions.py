@@ -34,7 +34,9 @@ geometric, photometric, perceptual (VGG with ``loss.vgg_weights``, otherwise MS-
 the log says which), distinction (a small classifier names ``k`` from ``I_k - I``), diversity,
 magnitude of ``alpha Delta W+``, saturation, and (``method.light_encoder``) the light encoder
 ``g(z) -> SH`` fitted to the image's own lighting: the distribution of ``g(z)`` is the learned
-lighting prior saved with the bank.
+lighting prior saved with the bank. Beside the terms, not in the total, rows and validation report
+``photometric_light``: the photometric term of the light-conditioned edits alone
+(``photometric`` averages both branches); the bank's metrics carry both validation reductions.
 
 Gradient flow: the estimators run under ``no_grad`` on images detached from the graph; the relit
 intrinsics are formed so that gradients reach the edit through the relit image only
@@ -110,6 +112,9 @@ CONDITION_PRIOR_DRAWS = 256
 VALIDATION_SEED = 4_000_000
 """Generator seed of the fixed validation latents (disjoint from training draws)."""
 CURVE_TERMS = ("total", "photometric", "distinction", "albedo", "perceptual")
+DIAGNOSTICS = ("photometric_light",)
+"""Values :func:`edit_losses` reports beside the terms, not in the total: the photometric term
+of the light-conditioned edits alone (``photometric`` averages both branches)."""
 
 
 # --- config -------------------------------------------------------------------------------------
@@ -552,8 +557,9 @@ def edit_losses(model: DirectionModel, batch: dict[str, Any], weights: dict[str,
     if "target_sh" in batch:
         delta_l = model.bank.delta(batch["target_sh"])
         raw_l = model.synthesize(ws + alpha.view(-1, 1, 1) * delta_l)
-        add(_relit_terms(model, batch, raw_l, weights, batch["target"],
-                         batch["target_shading"], False, perceptual))
+        light = _relit_terms(model, batch, raw_l, weights, batch["target"],
+                             batch["target_shading"], False, perceptual)
+        add(light)
         deltas.append(alpha.view(-1, 1, 1) * delta_l)
     if weights["magnitude"] > 0:
         add({"magnitude": torch.stack([losses.magnitude_penalty(d) for d in deltas]).mean()})
@@ -564,6 +570,8 @@ def edit_losses(model: DirectionModel, batch: dict[str, Any], weights: dict[str,
     for name, value in out.items():
         total = total + weights[name] * value
     out["total"] = total
+    if "target_sh" in batch and "photometric" in light:
+        out["photometric_light"] = light["photometric"].detach()
     return out
 
 
@@ -925,9 +933,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         metrics[f"val_{name}_first"] = value
     for name, value in validation.get("last", {}).items():
         metrics[f"val_{name}_last"] = value
-    if metrics.get("val_photometric_first", 0.0) > 0:
-        metrics["val_photometric_reduction"] = (
-            1.0 - metrics["val_photometric_last"] / metrics["val_photometric_first"])
+    for name in ("photometric", "photometric_light"):
+        if metrics.get(f"val_{name}_first", 0.0) > 0:
+            metrics[f"val_{name}_reduction"] = (
+                1.0 - metrics[f"val_{name}_last"] / metrics[f"val_{name}_first"])
     metrics["iterations"] = float(step)
     metrics["train_seconds"] = round(train_seconds, 1)
     if main_process:

@@ -270,7 +270,18 @@ def test_every_configured_term_reaches_the_trainable_parameters(
     weights = td.loss_weights(config)
     parts = model(batch, weights, None)
     configured = {t for t in td.TERMS if weights[t] > 0}
-    assert configured == set(parts) - {"total"}, "a configured term was not computed"
+    assert configured == set(parts) - {"total", *td.DIAGNOSTICS}, (
+        "a configured term was not computed")
+    # Beside the terms: the light-conditioned edits' own photometric term (impl2 only).
+    assert ("photometric_light" in parts) == config.method.light_conditioned
+    if config.method.light_conditioned:
+        with torch.no_grad():
+            alpha = batch["alpha"].view(-1, 1, 1)
+            edit = model.synthesize(batch["ws"] + alpha * model.bank.delta(batch["target_sh"]))
+            by_hand = losses.photometric_loss(
+                td.image_shading(edit.clamp(0.0, 1.0), batch["scene"].albedo),
+                batch["target_shading"])
+        assert torch.allclose(parts["photometric_light"], by_hand)
     # The total is exactly the weighted sum: dropping any term changes it.
     total = sum(weights[t] * parts[t] for t in configured)
     assert torch.allclose(parts["total"], total)
@@ -325,6 +336,8 @@ def test_tiny_run_writes_outputs_and_resumes(tmp_path: Path, generator_path: Pat
     assert metrics["val_photometric_first"] == pytest.approx(float(first[0]["photometric"]))
     assert metrics["val_photometric_reduction"] == pytest.approx(
         1.0 - metrics["val_photometric_last"] / metrics["val_photometric_first"])
+    assert metrics["val_photometric_light_reduction"] == pytest.approx(
+        1.0 - metrics["val_photometric_light_last"] / metrics["val_photometric_light_first"])
     assert "resumed from" in (out / "log.txt").read_text()
     G = load_generator(generator_path)
     bank = DirectionBank.load(out / "directions.safetensors", generator=G)
