@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 from physlit_aug import checks
-from physlit_aug.physics.color import REC709_LUMA_WEIGHTS
+from physlit_aug.physics.color import luminance
 
 _CHANNELS = (1, 3, 4)
 
@@ -40,7 +40,8 @@ class ImageFormat:
     pil_mode: str | None = None
 
 
-def _to_float(name: str, batch: Tensor) -> Tensor:
+def to_float(name: str, batch: Tensor) -> Tensor:
+    """A uint8 image as float in [0, 1]; a float image checked (finite, in [0, 1]) and kept."""
     if batch.dtype == torch.uint8:
         return batch.float() / 255.0
     if not batch.is_floating_point():
@@ -93,7 +94,7 @@ def to_batch(name: str, image: object) -> tuple[Tensor, Tensor | None, ImageForm
                          f"(shape {tuple(batch.shape)})")
     if batch.shape[-1] == 0 or batch.shape[-2] == 0:
         raise ValueError(f"{name} is empty: shape {tuple(batch.shape)}")
-    batch = _to_float(name, batch)
+    batch = to_float(name, batch)
     alpha = None
     if fmt.channels == 4:
         alpha = batch[:, 3:4]
@@ -107,8 +108,7 @@ def from_batch(rgb: Tensor, alpha: Tensor | None, fmt: ImageFormat) -> Any:
     """Inverse of :func:`to_batch` (``rgb`` float sRGB in [0, 1])."""
     out = rgb
     if fmt.channels == 1:
-        weights = torch.tensor(REC709_LUMA_WEIGHTS, dtype=rgb.dtype, device=rgb.device)
-        out = (rgb * weights.view(1, 3, 1, 1)).sum(dim=1, keepdim=True)
+        out = luminance(rgb, dim=1)
     elif fmt.channels == 4:
         assert alpha is not None
         out = torch.cat([rgb, alpha.to(rgb.dtype)], dim=1)

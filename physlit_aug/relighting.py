@@ -8,18 +8,19 @@ dtype. The maths lives in :mod:`physlit_aug.physics`.
 from __future__ import annotations
 
 import copy
-import math
 from dataclasses import fields, replace
 
 import torch
 from torch import Tensor
 
 from physlit_aug import checks
+from physlit_aug.image_types import to_float
 from physlit_aug.physics import shading
+from physlit_aug.physics.cached import zonal_factors
 from physlit_aug.physics.color import srgb_to_linear
 from physlit_aug.physics.lights import DirectionalLights, Lighting, PointLights
 from physlit_aug.physics.scene import SceneEstimate
-from physlit_aug.physics.sh import SH_BAND, SH_COEFFICIENTS, SH_ZONAL_A, sh_basis
+from physlit_aug.physics.sh import SH_COEFFICIENTS, sh_basis
 
 ALBEDO_FIT_FLOOR = 0.03
 
@@ -38,13 +39,7 @@ def image_to_batch(name: str, image: object) -> tuple[Tensor, bool, torch.dtype]
             f"{name} must have 3 channels in dim {0 if unbatched else 1} (channel-first RGB), "
             f"got shape {tuple(image.shape)}"
         )
-    dtype = image.dtype
-    if dtype == torch.uint8:
-        return batch.float() / 255.0, unbatched, dtype
-    if not image.is_floating_point():
-        raise TypeError(f"{name} must be uint8 or floating point, got {dtype}")
-    checks.check_finite_in_range(name, batch, 0.0, 1.0)
-    return batch, unbatched, dtype
+    return to_float(name, batch), unbatched, image.dtype
 
 
 def batch_to_image(batch: Tensor, unbatched: bool, dtype: torch.dtype) -> Tensor:
@@ -271,9 +266,8 @@ def fit_linear_lighting(image_linear: Tensor, scene: SceneEstimate, ridge: float
     count = count.clamp_min(1.0)  # (B,1,1)
     eye = torch.eye(SH_COEFFICIENTS, dtype=gram.dtype, device=gram.device)
     coefficients = torch.linalg.solve(gram / count + ridge * eye, rhs / count)  # (B,9,3)
-    zonal = torch.tensor([math.pi / SH_ZONAL_A[band] for band in SH_BAND], dtype=gram.dtype,
-                         device=gram.device)
-    return Lighting(sh=coefficients * zonal[:, None])
+    # Shading coefficients back to radiance: divided by A_l / pi.
+    return Lighting(sh=coefficients / zonal_factors(gram.dtype, gram.device)[:, None])
 
 
 def with_shading(scene: SceneEstimate, shading_map: Tensor) -> SceneEstimate:

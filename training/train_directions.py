@@ -553,6 +553,7 @@ def edit_losses(model: DirectionModel, batch: dict[str, Any], weights: dict[str,
     if weights["diversity"] > 0:
         add({"diversity": losses.diversity_loss(effect, k)})
     deltas = [alpha.view(-1, 1, 1) * delta_k]
+    diagnostics: dict[str, Tensor] = {}
     # Light branch: light-conditioned weights over the bank.
     if "target_sh" in batch:
         delta_l = model.bank.delta(batch["target_sh"])
@@ -560,6 +561,8 @@ def edit_losses(model: DirectionModel, batch: dict[str, Any], weights: dict[str,
         light = _relit_terms(model, batch, raw_l, weights, batch["target"],
                              batch["target_shading"], False, perceptual)
         add(light)
+        if "photometric" in light:
+            diagnostics["photometric_light"] = light["photometric"].detach()
         deltas.append(alpha.view(-1, 1, 1) * delta_l)
     if weights["magnitude"] > 0:
         add({"magnitude": torch.stack([losses.magnitude_penalty(d) for d in deltas]).mean()})
@@ -570,9 +573,7 @@ def edit_losses(model: DirectionModel, batch: dict[str, Any], weights: dict[str,
     for name, value in out.items():
         total = total + weights[name] * value
     out["total"] = total
-    if "target_sh" in batch and "photometric" in light:
-        out["photometric_light"] = light["photometric"].detach()
-    return out
+    return {**out, **diagnostics}
 
 
 @torch.no_grad()
@@ -933,7 +934,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         metrics[f"val_{name}_first"] = value
     for name, value in validation.get("last", {}).items():
         metrics[f"val_{name}_last"] = value
-    for name in ("photometric", "photometric_light"):
+    for name in ("photometric", *DIAGNOSTICS):
         if metrics.get(f"val_{name}_first", 0.0) > 0:
             metrics[f"val_{name}_reduction"] = (
                 1.0 - metrics[f"val_{name}_last"] / metrics[f"val_{name}_first"])

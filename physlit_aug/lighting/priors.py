@@ -414,14 +414,9 @@ def mean_sh_basis(scene: SceneEstimate, basis: Tensor | None = None,
     return total / count.clamp_min(1.0)
 
 
-def _zonal(like: Tensor) -> Tensor:
-    """``A_l / pi`` per coefficient ``(9,)`` in the dtype and device of ``like``."""
-    return zonal_factors(like.dtype, like.device)
-
-
 def _mean_shading(sh: Tensor, mean_basis: Tensor) -> Tensor:
     """Mean shading ``(B,3)`` of SH lighting ``sh`` (B,9,3) given :func:`mean_sh_basis`."""
-    weights = (mean_basis.to(sh.dtype) * _zonal(sh))[:, None, :]  # (B,1,9)
+    weights = (mean_basis.to(sh.dtype) * zonal_factors(sh.dtype, sh.device))[:, None, :]
     return torch.matmul(weights, sh)[:, 0]
 
 
@@ -665,7 +660,8 @@ def ratio_scene(scene: SceneEstimate, base: Lighting, basis: Tensor | None = Non
         points = depth_to_points(scene.depth, scene.K)
         shading = diffuse_shading(scene.normals, base, points)
     else:
-        coefficients = (base.sh.to(basis.dtype) * _zonal(basis)[:, None]).transpose(1, 2)
+        zonal = zonal_factors(basis.dtype, basis.device)[:, None]
+        coefficients = (base.sh.to(basis.dtype) * zonal).transpose(1, 2)
         shading = torch.bmm(coefficients, basis).clamp_min_(0.0).view_as(scene.albedo)
     return _with_shading(scene, shading)
 

@@ -28,7 +28,6 @@ The result equals the reference path (tested in float64 to 1e-9).
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
 
@@ -36,7 +35,7 @@ import torch
 from torch import Tensor
 
 from physlit_aug.physics.brdf import MIN_ROUGHNESS
-from physlit_aug.physics.compiling import is_compiling
+from physlit_aug.physics.compiling import constant
 from physlit_aug.physics.geometry import depth_to_points
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
@@ -147,22 +146,16 @@ def prepare_diffuse(normals: Tensor, points: Tensor, albedo: Tensor) -> Prepared
 
 def _zonal_scaled(sh: Tensor) -> Tensor:
     """``A_l L_lm / pi``: SH coefficients that give shading ``E / pi`` against the basis."""
-    if is_compiling():  # traced into the graph as a constant (dynamo skips lru_cache)
-        factors = torch.tensor([SH_ZONAL_A[band] / math.pi for band in SH_BAND],
-                               dtype=sh.dtype, device=sh.device)
-    else:
-        factors = zonal_factors(sh.dtype, sh.device)
-    return sh * factors[None, :, None]
+    return sh * zonal_factors(sh.dtype, sh.device)[None, :, None]
 
 
-@functools.lru_cache(maxsize=8)
+_ZONAL_FACTORS = tuple(SH_ZONAL_A[band] / math.pi for band in SH_BAND)
+
+
 def zonal_factors(dtype: torch.dtype, device: torch.device) -> Tensor:
-    """``A_l / pi`` per coefficient ``(9,)`` (shading from radiance), built once per dtype and
-    device (a normal tensor even under ``torch.inference_mode``, as in
-    :mod:`physlit_aug.physics.color`)."""
-    with torch.inference_mode(False), torch.no_grad():
-        return torch.tensor([SH_ZONAL_A[band] / math.pi for band in SH_BAND], dtype=dtype,
-                            device=device)
+    """``A_l / pi`` per coefficient ``(9,)`` (shading from radiance), a kept constant
+    (:func:`~physlit_aug.physics.compiling.constant`)."""
+    return constant(_ZONAL_FACTORS, dtype, device)
 
 
 def _lamp_terms(x_norm2: Tensor, n_dot_x: Tensor, inv_x_norm: Tensor, p_norm2: Tensor,

@@ -15,7 +15,7 @@ from typing import overload
 import torch
 from torch import Tensor
 
-from physlit_aug.physics.compiling import is_compiling
+from physlit_aug.physics.compiling import constant, is_compiling
 
 # IEC 61966-2-1:1999 sRGB transfer function (with the 0.04045 decode breakpoint of the standard).
 SRGB_DECODE_BREAKPOINT = 0.04045
@@ -151,6 +151,11 @@ def _power(x: Tensor, exponent: float) -> Tensor:
     return torch.exp2(torch.log2(x) * exponent)
 
 
+_DECODE_HIGH_AT_BREAKPOINT = ((SRGB_DECODE_BREAKPOINT + SRGB_OFFSET) / (1.0 + SRGB_OFFSET)
+                              ) ** SRGB_GAMMA
+"""The power branch of the decode at its breakpoint (where the float32 form adds the two)."""
+
+
 def srgb_to_linear(srgb: Tensor) -> Tensor:
     """Decode sRGB values to linear light with the exact IEC 61966-2-1 piecewise curve.
 
@@ -186,10 +191,6 @@ def srgb_to_linear(srgb: Tensor) -> Tensor:
         return torch.where(srgb <= SRGB_DECODE_BREAKPOINT, srgb / SRGB_LINEAR_SLOPE, high)
     low = srgb.clamp_max(SRGB_DECODE_BREAKPOINT) / SRGB_LINEAR_SLOPE
     return high.sub(_DECODE_HIGH_AT_BREAKPOINT).clamp_min_(0.0).add_(low)
-
-
-_DECODE_HIGH_AT_BREAKPOINT = ((SRGB_DECODE_BREAKPOINT + SRGB_OFFSET) / (1.0 + SRGB_OFFSET)
-                              ) ** SRGB_GAMMA
 
 
 def linear_to_srgb(linear: Tensor) -> Tensor:
@@ -310,22 +311,10 @@ def luminance(linear_rgb: Tensor, dim: int = -3) -> Tensor:
         >>> luminance(torch.tensor([[0.0, 1.0, 0.0]]), dim=-1)
         tensor([[0.7152]])
     """
-    if is_compiling():  # a graph constant (dynamo does not trace through lru_cache)
-        weights = torch.tensor(REC709_LUMA_WEIGHTS, dtype=linear_rgb.dtype,
-                               device=linear_rgb.device)
-    else:
-        weights = _luma_weights(linear_rgb.dtype, linear_rgb.device)
+    weights = constant(REC709_LUMA_WEIGHTS, linear_rgb.dtype, linear_rgb.device)
     shape = [1] * linear_rgb.ndim
     shape[dim] = 3
     return (linear_rgb * weights.view(shape)).sum(dim=dim, keepdim=True)
-
-
-@functools.lru_cache(maxsize=8)
-def _luma_weights(dtype: torch.dtype, device: torch.device) -> Tensor:
-    """:data:`REC709_LUMA_WEIGHTS` as a ``(3,)`` tensor, built once per dtype and device (as a
-    normal tensor even under ``torch.inference_mode``, like :func:`_cmf_quadrature`)."""
-    with torch.inference_mode(False), torch.no_grad():
-        return torch.tensor(REC709_LUMA_WEIGHTS, dtype=dtype, device=device)
 
 
 def _working_dtype(dtype: torch.dtype) -> torch.dtype:

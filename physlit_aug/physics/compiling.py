@@ -1,4 +1,5 @@
-"""Whether ``torch.compile`` is tracing: code that picks a form inductor fuses better asks this.
+"""Whether ``torch.compile`` is tracing (code that picks a form inductor fuses better asks this),
+and small constant tensors that stay constants there.
 
 ``torch.compiler.is_compiling`` came with torch 2.3; on 2.1 and 2.2 the same answer comes from
 ``torch._dynamo``. Under tracing the answer is a constant, so the branch costs nothing.
@@ -6,7 +7,10 @@
 
 from __future__ import annotations
 
+import functools
+
 import torch
+from torch import Tensor
 
 if hasattr(torch.compiler, "is_compiling"):
     is_compiling = torch.compiler.is_compiling
@@ -17,3 +21,19 @@ else:  # torch 2.1 and 2.2
         import torch._dynamo
 
         return bool(torch._dynamo.is_compiling())
+
+
+def constant(values: tuple[float, ...], dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``values`` as a 1-d tensor, built once per dtype and device and kept (a normal tensor even
+    when first asked for under ``torch.inference_mode``, so autograd can use it later); while
+    compiling, built in the graph instead (dynamo does not trace through ``lru_cache``), where it
+    is a constant."""
+    if is_compiling():
+        return torch.tensor(values, dtype=dtype, device=device)
+    return _kept(values, dtype, device)
+
+
+@functools.lru_cache(maxsize=32)
+def _kept(values: tuple[float, ...], dtype: torch.dtype, device: torch.device) -> Tensor:
+    with torch.inference_mode(False), torch.no_grad():
+        return torch.tensor(values, dtype=dtype, device=device)
