@@ -68,6 +68,7 @@ from physlit_aug.physics.color import linear_to_srgb_clipped, srgb_to_linear
 from physlit_aug.physics.compiling import is_compiling
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
+from physlit_aug.physics.shadows import screen_space_visibility
 from physlit_aug.relighting import (
     fit_linear_lighting,
     image_to_batch,
@@ -156,6 +157,13 @@ def _compiled_shade_srgb() -> Any:
     return torch.compile(shade_srgb)
 
 
+@functools.cache
+def _compiled_trace() -> Any:
+    """:func:`~physlit_aug.physics.shadows.screen_space_visibility` under ``torch.compile`` (its
+    fused marching loop), one per process, shared by all transforms, sizes as above."""
+    return torch.compile(screen_space_visibility)
+
+
 def _bank_prior(directions: Any) -> dict[str, Any]:
     """The lighting prior of a direction bank (object or file), checked to be present."""
     from physlit_aug.latent.directions import DirectionBank
@@ -201,9 +209,11 @@ class PhysicsRelight(nn.Module):
             (None: the bundled one).
         generator: latent mode: the bank's generator (None: the embedded one).
         alpha_range: latent mode: range of the edit strength.
-        compiled: shade with the per-pixel stage (relight + sRGB encoding) compiled by
-            ``torch.compile`` (:func:`shade_srgb`): faster per call once compiled, the same
-            image to float rounding (sRGB within 5e-7). Needs what inductor needs (a C++
+        compiled: shade with the per-pixel stage (relight + sRGB encoding) and trace the
+            shadows compiled by ``torch.compile`` (:func:`shade_srgb`,
+            :func:`~physlit_aug.physics.shadows.screen_space_visibility`): faster per call once
+            compiled, the same image to float rounding (sRGB within 5e-7; the shadow test is the
+            eager one's, sample for sample). Needs what inductor needs (a C++
             compiler on CPU, Triton on CUDA); each process compiles on its first calls (seconds,
             less with inductor's disk cache warm), again for new light combinations, and once
             more, for any size, when a second image size comes. In a ``DataLoader``, pass
@@ -482,8 +492,9 @@ class PhysicsRelight(nn.Module):
         visibility = None
         # Visibility multiplies only lights that are on; with none on it is skipped (exactly 1).
         if self.shadows and lit:
-            visibility = relight_visibility(context.scene, params, geometry=context.shadow,
-                                            lights=lit)
+            visibility = relight_visibility(
+                context.scene, params, geometry=context.shadow, lights=lit,
+                trace=_compiled_trace() if self.compiled else screen_space_visibility)
         if context.prepared is None:
             out = self._relight_strips(context, lighting, visibility)
         elif self.compiled:

@@ -334,19 +334,25 @@ def test_a_4096_image_with_a_given_scene_stays_within_the_stated_memory_bound() 
     assert 0 < report["growth_bytes"] < bound, report
 
 
-def test_compiled_shading_gives_the_eager_image(monkeypatch: pytest.MonkeyPatch) -> None:
-    # PhysicsRelight(compiled=True): the per-pixel stage under torch.compile (the pixelwise
-    # arrangement and the polynomial sRGB branch) against the eager transform, same draw.
+def test_compiled_shading_and_shadows_give_the_eager_image(monkeypatch: pytest.MonkeyPatch) -> None:
+    # PhysicsRelight(compiled=True): the per-pixel stage (the pixelwise arrangement and the
+    # polynomial sRGB branch) and the shadow trace under torch.compile against the eager
+    # transform, same draw.
     from physlit_aug import transforms
 
-    calls = []
-    compiled_stage = transforms._compiled_shade_srgb()
+    calls: dict[str, int] = {"shade": 0, "trace": 0}
+    compiled_stage, compiled_trace = transforms._compiled_shade_srgb(), transforms._compiled_trace()
 
-    def counted(*args: object) -> torch.Tensor:
-        calls.append(1)
+    def counted_stage(*args: object) -> torch.Tensor:
+        calls["shade"] += 1
         return compiled_stage(*args)
 
-    monkeypatch.setattr(transforms, "_compiled_shade_srgb", lambda: counted)
+    def counted_trace(*args: object, **kwargs: object) -> torch.Tensor:
+        calls["trace"] += 1
+        return compiled_trace(*args, **kwargs)
+
+    monkeypatch.setattr(transforms, "_compiled_shade_srgb", lambda: counted_stage)
+    monkeypatch.setattr(transforms, "_compiled_trace", lambda: counted_trace)
     eager, compiled = _transform(severity=4), _transform(severity=4, compiled=True)
     image = _image(batch=2)
     scene = eager.estimate_scene(image, _depth(2))
@@ -355,7 +361,7 @@ def test_compiled_shading_gives_the_eager_image(monkeypatch: pytest.MonkeyPatch)
     assert bool(params.lamp_on.any() | params.sun_on.any())  # shading with a light, not SH only
     torch.testing.assert_close(compiled(image, scene=scene, params=params), expected,
                                atol=2e-6, rtol=0)
-    assert calls  # the compiled stage shaded it, not the eager one
+    assert calls["shade"] and calls["trace"]  # compiled stages shaded and traced, not eager ones
     pixels = (image * 255).round().to(torch.uint8)
     codes = compiled(pixels, scene=scene, params=params).int() - eager(
         pixels, scene=scene, params=params).int()

@@ -15,7 +15,7 @@ from __future__ import annotations
 import copy
 import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields, replace
 
 import torch
@@ -713,7 +713,8 @@ def shadow_geometry(scene: SceneEstimate, max_side: int = SHADOW_MAX_SIDE) -> Sh
 def relight_visibility(scene: SceneEstimate, params: RelightParams,
                        steps: int = SHADOW_STEPS, max_side: int = SHADOW_MAX_SIDE,
                        geometry: ShadowGeometry | None = None,
-                       lights: Sequence[int] = (0, 1)) -> Tensor:
+                       lights: Sequence[int] = (0, 1),
+                       trace: Callable[..., Tensor] = screen_space_visibility) -> Tensor:
     """Per-light visibility ``(B,L,H,W)`` with the draw's shadow strength, for the ``lights``
     (0 the lamp, 1 the sun; by default both, ``(B,2,H,W)``).
 
@@ -730,6 +731,8 @@ def relight_visibility(scene: SceneEstimate, params: RelightParams,
         max_side: longer side of the shadow working resolution.
         geometry: :func:`shadow_geometry` of ``scene`` at ``max_side``, if already computed.
         lights: the channels wanted, in this order (e.g. :func:`lit_lights_only`'s).
+        trace: ``screen_space_visibility`` or the same function under ``torch.compile`` (what
+            ``PhysicsRelight(compiled=True)`` passes).
     """
     batch = scene.batch_size
     height, width = scene.size
@@ -754,8 +757,7 @@ def relight_visibility(scene: SceneEstimate, params: RelightParams,
             is_lamp = (light == 0).view(-1, 1, 1, 1)
             to_light = torch.where(is_lamp, to_light, to_sun)
             reach = torch.where(is_lamp, reach, geometry.extent[image])
-    traced = screen_space_visibility(points, geometry.depth[image], geometry.K[image], to_light,
-                                     reach, steps=steps)
+    traced = trace(points, geometry.depth[image], geometry.K[image], to_light, reach, steps=steps)
     # 1 - strength (1 - traced), in place and before upsampling (the blend is affine, bilinear
     # upsampling linear and exact on constants): (traced - 1) = -(1 - traced) exactly.
     strength = params.shadow_strength[image].view(-1, 1, 1, 1).to(dtype)

@@ -18,6 +18,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from physlit_aug.physics.compiling import is_compiling
+
 EPS = 1e-6
 DEFAULT_STEPS = 24
 # Occluders are assumed to be at most this thick along the view ray, relative to their depth;
@@ -95,8 +97,10 @@ def screen_space_visibility(points: Tensor, depth: Tensor, K: Tensor, to_light: 
     # z / (1 + thickness) < seen < z (1 - margin), i.e. |seen / z - centre| < half. The smallest
     # |seen / z - centre| over the steps is kept (a float minimum is cheaper than a comparison).
     low, high = 1.0 / (1.0 + thickness), 1.0 - DEPTH_MARGIN
-    centre = torch.tensor((low + high) / 2, dtype=dtype, device=device)
     half = (high - low) / 2
+    if is_compiling():
+        return _march_fused(h0u, h0v, h0z, dhu, dhv, dhz, depth, steps, (low + high) / 2, half)
+    centre = torch.tensor((low + high) / 2, dtype=dtype, device=device)
     eps = torch.tensor(EPS, dtype=dtype, device=device)
     # Behind (or at) the camera z is clamped to EPS: seen / EPS is far above the interval unless
     # the buffer itself holds depths near EPS, which only then needs the explicit test.
@@ -124,3 +128,31 @@ def screen_space_visibility(points: Tensor, depth: Tensor, K: Tensor, to_light: 
         torch.minimum(closest, offset, out=closest)
     # NaN offsets (none from finite inputs) would count as unblocked, as a failed test does.
     return (~(closest < half)).to(dtype)
+
+
+def _march_fused(h0u: Tensor, h0v: Tensor, h0z: Tensor, dhu: Tensor, dhv: Tensor, dhz: Tensor,
+                 depth: Tensor, steps: int, centre: float, half: float) -> Tensor:
+    """The marching loop of :func:`screen_space_visibility` arranged for ``torch.compile``.
+
+    The same samples and the same arithmetic (what ``grid_sample`` does with ``mode="nearest"``
+    and ``align_corners=True``: unnormalise, round half to even, read 0 outside the frame),
+    written as an indexed read so that inductor emits one loop over pixels that marches all
+    steps and keeps only the closest offset; eager, the chunked ``grid_sample`` form is faster.
+    Inputs are the ``(B,1,H,W)`` ray terms of the caller; returns its ``(B,1,H,W)`` visibility.
+    """
+    batch, _, height, width = depth.shape
+    fractions = torch.tensor([(i + 1) / steps for i in range(steps)], dtype=depth.dtype,
+                             device=depth.device).view(1, steps, 1, 1)
+    z = torch.addcmul(h0z, fractions, dhz)  # (B,S,H,W)
+    near = z.clamp_min(EPS)
+    # grid_sample's unnormalisation with align_corners=True: (g + 1) (size - 1) / 2.
+    u = ((torch.addcmul(h0u, fractions, dhu) / near + 1.0) * ((width - 1) / 2)).round()
+    v = ((torch.addcmul(h0v, fractions, dhv) / near + 1.0) * ((height - 1) / 2)).round()
+    inside = (u >= 0.0) & (u <= width - 1) & (v >= 0.0) & (v <= height - 1)  # False for NaN
+    # Outside the frame (or NaN) the index is 0 and the read is replaced by 0: no stray access.
+    first = (torch.arange(batch, device=depth.device) * (height * width)).view(-1, 1, 1, 1)
+    index = torch.where(inside, v * width + u, 0.0).to(torch.int64) + first
+    seen = torch.where(inside, depth.reshape(-1)[index], 0.0)
+    offset = torch.where(z > EPS, (seen / near - centre).abs(), math.inf)
+    closest = offset.amin(dim=1, keepdim=True)
+    return (~(closest < half)).to(depth.dtype)
