@@ -18,6 +18,7 @@ import platform
 import resource
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import albumentations as A
@@ -33,6 +34,7 @@ from physlit_aug.estimators.api import DEFAULT_DEPTH_ESTIMATOR
 from physlit_aug.estimators.base import EstimatorNotAvailableError, get_depth_estimator
 from physlit_aug.lighting import sample_relight_params, shadow_geometry
 from physlit_aug.lighting.priors import SHADOW_STEPS
+from physlit_aug.physics.color import linear_to_srgb_clipped, srgb_to_linear
 from physlit_aug.physics.shadows import screen_space_visibility
 from physlit_aug.relighting import fit_lighting
 
@@ -94,7 +96,8 @@ def main() -> None:
     report: dict[str, object] = {
         "what": f"{args.n} photo crops at {args.size}x{args.size}, {args.variants} variants, "
                 f"{args.workers} DataLoader workers, {args.threads} torch threads; per-image "
-                f"times: medians of {args.rounds} interleaved rounds",
+                f"times: medians of {args.rounds} interleaved rounds, each drawing contender's "
+                f"turn starting from seed 0",
         "depth": "synthetic plane (default estimator unavailable)" if plane
                  else transform.estimator_identity(),
         "machine": {"platform": platform.platform(), "torch": torch.__version__,
@@ -120,12 +123,23 @@ def main() -> None:
     sun = torch.tensor([0.3, -0.8, -0.52]).view(1, 3, 1, 1)
     sun = sun / sun.norm(dim=1, keepdim=True)
 
-    def trace_sun() -> torch.Tensor:
-        return screen_space_visibility(geometry.points, geometry.depth, geometry.K, sun,
-                                       geometry.extent, steps=SHADOW_STEPS)
+    def trace_sun(trace: Callable[..., torch.Tensor] = screen_space_visibility) -> torch.Tensor:
+        return trace(geometry.points, geometry.depth, geometry.K, sun, geometry.extent,
+                     steps=SHADOW_STEPS)
+
+    compiled_trace = torch.compile(screen_space_visibility)
 
     array = (image[0].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
     pixels = photos[0]["image"]
+    # The least a relight with a cached scene does per call, with this library's own encoding:
+    # the cached linear image times one gain per pixel, encoded, to uint8 (no geometry, no draw,
+    # no input conversion).
+    gain = 0.5 + torch.rand(1, args.size, args.size, generator=torch.Generator().manual_seed(0))
+    cached_linear = srgb_to_linear(pixels.float() / 255.0)
+
+    def cached_floor() -> torch.Tensor:
+        encoded = linear_to_srgb_clipped(cached_linear * gain)
+        return encoded.mul_(255.0).round_().to(torch.uint8)
     # compiled=True: the first calls compile (each light combination they meet, once).
     compiled = pa.PhysicsRelight(severity=3, seed=0, compiled=True)
     start = time.perf_counter()
@@ -136,22 +150,32 @@ def main() -> None:
     # what the per-image cost is once the per-call work is shared.
     batch16 = pixels[None].expand(16, -1, -1, -1).contiguous()
     scene16 = scene.select(torch.zeros(16, dtype=torch.long))
+    user_call = "PhysicsRelight(uint8 image, scene=scene) (the call users make)"
+    compiled_call = "PhysicsRelight(uint8 image, scene=scene), compiled=True"
+    batch_call = "PhysicsRelight(uint8 batch of 16, scene=scene), per image"
+    cached_call = "PhysicsRelight, cached scene (draw + fit-free relight + shadows)"
+    # Each turn of a drawing contender starts from seed 0: the same draws (which lights are on
+    # decides most of a call's cost) in every turn and for every contender.
+    resets = {cached_call: lambda: generator.manual_seed(0),
+              user_call: lambda: transform.generator.manual_seed(0),
+              compiled_call: lambda: compiled.generator.manual_seed(0),
+              batch_call: lambda: transform.generator.manual_seed(0)}
     timings = interleaved_ms({
-        "PhysicsRelight, cached scene (draw + fit-free relight + shadows)": (relight_cached, 1),
-        "PhysicsRelight(uint8 image, scene=scene) (the call users make)": (
-            lambda: transform(pixels, scene=scene), 1),
-        "PhysicsRelight(uint8 image, scene=scene), compiled=True": (
-            lambda: compiled(pixels, scene=scene), 1),
-        "PhysicsRelight(uint8 batch of 16, scene=scene), per image": (
-            lambda: transform(batch16, scene=scene16), 16),
+        cached_call: (relight_cached, 1),
+        user_call: (lambda: transform(pixels, scene=scene), 1),
+        compiled_call: (lambda: compiled(pixels, scene=scene), 1),
+        batch_call: (lambda: transform(batch16, scene=scene16), 16),
         f"shadow trace, one sun, {SHADOW_STEPS} steps at the shadow resolution "
         f"({geometry.depth.shape[-1]}x{geometry.depth.shape[-2]})": (trace_sun, 1),
+        "the same trace, compiled (what compiled=True runs)": (
+            lambda: trace_sun(compiled_trace), 1),
+        "floor: cached linear image x one gain per pixel, encoded to uint8": (cached_floor, 1),
         "A.Illumination": (lambda: A.Illumination(p=1.0)(image=array), 1),
         "A.RandomShadow": (lambda: A.RandomShadow(p=1.0)(image=array), 1),
         "A.PlanckianJitter": (lambda: A.PlanckianJitter(p=1.0)(image=array), 1),
         "kornia RandomLinearIllumination": (
             lambda: KA.RandomLinearIllumination(p=1.0)(image), 1),
-    }, args.rounds)
+    }, args.rounds, resets)
     report["per image ms"] = timings
 
     # 2. DataLoader throughput, cache cold (estimation) then warm (shading only).
