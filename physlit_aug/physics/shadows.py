@@ -150,8 +150,11 @@ def _march_fused(h0u: Tensor, h0v: Tensor, h0z: Tensor, dhu: Tensor, dhv: Tensor
     v = ((torch.addcmul(h0v, fractions, dhv) / near + 1.0) * ((height - 1) / 2)).round()
     inside = (u >= 0.0) & (u <= width - 1) & (v >= 0.0) & (v <= height - 1)  # False for NaN
     # Outside the frame (or NaN) the index is 0 and the read is replaced by 0: no stray access.
+    # Integer arithmetic for the flat index (float32 holds integers exactly only up to 2^24).
+    column = torch.where(inside, u, 0.0).to(torch.int64)
+    row = torch.where(inside, v, 0.0).to(torch.int64)
     first = (torch.arange(batch, device=depth.device) * (height * width)).view(-1, 1, 1, 1)
-    index = torch.where(inside, v * width + u, 0.0).to(torch.int64) + first
+    index = row * width + column + first
     seen = torch.where(inside, depth.reshape(-1)[index], 0.0)
     offset = torch.where(z > EPS, (seen / near - centre).abs(), math.inf)
     closest = offset.amin(dim=1, keepdim=True)
