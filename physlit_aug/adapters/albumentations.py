@@ -133,7 +133,7 @@ class PhysicsRelight(ImageOnlyTransform):
         p: probability of applying the transform (albumentations' convention, default 0.5).
         auto_exposure: re-expose after an added lamp or sun (see
             :class:`physlit_aug.PhysicsRelight`).
-        compiled: shade with the ``torch.compile``'d per-pixel stage (see
+        compiled: shade and trace shadows with the ``torch.compile``'d stages (see
             :class:`physlit_aug.PhysicsRelight`).
 
     Targets:

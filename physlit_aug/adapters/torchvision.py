@@ -261,7 +261,7 @@ class PhysicsRelight(v2.Transform):
             in the scene's ``mask``) or ``"error"``.
         auto_exposure: re-expose after an added lamp or sun (see
             :class:`physlit_aug.PhysicsRelight`).
-        compiled: shade with the ``torch.compile``'d per-pixel stage (see
+        compiled: shade and trace shadows with the ``torch.compile``'d stages (see
             :class:`physlit_aug.PhysicsRelight`).
 
     Example:
