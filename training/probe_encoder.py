@@ -3,11 +3,11 @@
     python -m training.probe_encoder [BANK] [--conditions change shading] [--train 200]
                                      [--test 60] [--passes 15]
 
-For each condition a fresh encoder (the bank's width, linear weights) is trained over BANK's
-directions, which stay frozen, on the held-out targets of ``eval_directions`` for latents
-``[TRAIN_START, TRAIN_START + train)`` (``--passes`` passes of Adam, chunks of 20), and scored by
-the photometric reduction on latents ``[0, test)`` (the start of the evaluation's held-out set,
-which the probe never trains on). The two conditions see the same targets, directions and
+For each condition a fresh encoder (the bank's width and ``weights_per``, linear weights) is trained
+over BANK's directions, which stay frozen, on the held-out targets of ``eval_directions`` for
+latents ``[TRAIN_START, TRAIN_START + train)`` (``--passes`` passes of Adam, chunks of 20), and
+scored by the photometric reduction on latents ``[0, test)`` (the start of the evaluation's held-out
+set, which the probe never trains on). The two conditions see the same targets, directions and
 optimiser: the difference is what the encoder reads (``DirectionBank.condition_of``).
 """
 
@@ -37,7 +37,7 @@ def probe(G: Generator, bank: DirectionBank, condition: str, train: list[dict[st
     torch.manual_seed(0)
     fresh = DirectionBank(bank.num_directions, bank.num_ws, bank.w_dim, bank.coarse_layers,
                           bank.mid_layers, bank.hidden_features, weighting="linear",
-                          condition=condition)
+                          condition=condition, weights_per=bank.weights_per)
     with torch.no_grad():
         fresh.coarse.copy_(bank.coarse)
         fresh.mid.copy_(bank.mid)

@@ -20,7 +20,8 @@ method:
   weighting: linear          # w(L) in R^K (the seed's Sec. 5.5), not a convex combination
   condition: shading         # the whole lighting change seen from the scene and where the
                              # physics target changes the image (4x4 cells)
-  weights_per: direction     # one weight per direction
+  weights_per: layer         # one weight per direction and W+ layer (direction: one each;
+                             # at batch 16 held-out 52% vs 50%, val 48% vs 46%)
   light_encoder: true
   train_generator: false
 estimators:
