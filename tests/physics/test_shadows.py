@@ -79,30 +79,6 @@ def test_point_light_shadow_is_the_slab_projected_from_the_lamp(
     assert not bool(shadow[depth[0, 0] == 4.0].any())
 
 
-@pytest.mark.parametrize("skew", [0.0, 2.5])
-def test_marching_steps_together_equals_one_step_at_a_time(skew: float,
-                                                           monkeypatch: pytest.MonkeyPatch
-                                                           ) -> None:
-    from physlit_aug.physics import shadows
-
-    gen = torch.Generator().manual_seed(0)
-    depth = 2.0 + F.avg_pool2d(3.0 * torch.rand(2, 1, 37, 45, generator=gen), 5, 1)
-    depth = torch.where(torch.rand(2, 1, 33, 41, generator=gen) < 0.1, 0.6 * depth, depth)
-    K = intrinsics_from_fov(60.0, 33, 41, batch_size=2)
-    K[:, 0, 1] = skew
-    points = depth_to_points(depth, K)
-    lamp = torch.tensor([[0.5, -1.0, 1.0], [-0.8, -0.5, 2.0]]).view(2, 3, 1, 1)
-    to_lamp = lamp - points
-    distance = to_lamp.norm(dim=1, keepdim=True)
-    runs = []
-    for chunk in (1, 1 << 20):  # one step per pass; all steps in one pass
-        monkeypatch.setattr(shadows, "CHUNK_SAMPLES", chunk)
-        runs.append(screen_space_visibility(points, depth, K, to_lamp / distance, distance,
-                                            steps=24))
-    assert torch.equal(runs[0], runs[1])
-    assert 0 < int((runs[0] == 0).sum()) < runs[0].numel()  # some shadow, not all
-
-
 def _rough_scene(batch: int = 2, height: int = 33, width: int = 41, skew: float = 0.0
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Depth with bumps and 10% of pixels pulled forward (occluders), its K and points."""
@@ -114,6 +90,25 @@ def _rough_scene(batch: int = 2, height: int = 33, width: int = 41, skew: float 
     K = intrinsics_from_fov(60.0, height, width, batch_size=batch)
     K[:, 0, 1] = skew
     return depth, K, depth_to_points(depth, K)
+
+
+@pytest.mark.parametrize("skew", [0.0, 2.5])
+def test_marching_steps_together_equals_one_step_at_a_time(skew: float,
+                                                           monkeypatch: pytest.MonkeyPatch
+                                                           ) -> None:
+    from physlit_aug.physics import shadows
+
+    depth, K, points = _rough_scene(skew=skew)
+    lamp = torch.tensor([[0.5, -1.0, 1.0], [-0.8, -0.5, 2.0]]).view(2, 3, 1, 1)
+    to_lamp = lamp - points
+    distance = to_lamp.norm(dim=1, keepdim=True)
+    runs = []
+    for chunk in (1, 1 << 20):  # one step per pass; all steps in one pass
+        monkeypatch.setattr(shadows, "CHUNK_SAMPLES", chunk)
+        runs.append(screen_space_visibility(points, depth, K, to_lamp / distance, distance,
+                                            steps=24))
+    assert torch.equal(runs[0], runs[1])
+    assert 0 < int((runs[0] == 0).sum()) < runs[0].numel()  # some shadow, not all
 
 
 @pytest.mark.parametrize("skew", [0.0, 2.5])
