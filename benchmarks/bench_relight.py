@@ -37,6 +37,7 @@ from physlit_aug.lighting.priors import SHADOW_STEPS
 from physlit_aug.physics.color import linear_to_srgb_clipped, srgb_to_linear
 from physlit_aug.physics.shadows import screen_space_visibility
 from physlit_aug.relighting import fit_lighting
+from physlit_aug.transforms import _compiled_trace
 
 PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "hubble_deep_field", "immunohistochemistry")
 
@@ -127,7 +128,7 @@ def main() -> None:
         return trace(geometry.points, geometry.depth, geometry.K, sun, geometry.extent,
                      steps=SHADOW_STEPS)
 
-    compiled_trace = torch.compile(screen_space_visibility)
+    compiled_trace = _compiled_trace()  # the function compiled=True traces with, shared
 
     array = (image[0].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
     pixels = photos[0]["image"]
