@@ -4,9 +4,10 @@
 
 Copies ``<runs>/impl2/directions.safetensors`` (+ ``.json``) into ``physlit_aug/assets/``, adding
 the held-out results of ``training/eval_directions.py`` (``<eval>/eval.json``: the impl2 row, the
-oracle and fitted rows, the setup) to the bank's metrics, and copies the evaluation report and
-each run's curves, alpha grid and scalars into ``benchmarks/results/directions/``. Every file is
-written atomically; nothing is written when an input is missing.
+oracle, true-relighting and fitted rows, the setup) to the bank's metrics, and copies the
+evaluation report and each run's curves, alpha grid and scalars into
+``benchmarks/results/directions/``. Every file is written atomically; nothing is written when an
+input is missing.
 """
 
 from __future__ import annotations
@@ -54,7 +55,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                                        "runs/directions/*/directions.safetensors"),
         "setup": report["setup"],
         **{name: row for name, row in report["results"].items()
-           if name == "impl2" or name.startswith(("oracle", "fitted"))}}
+           if name == "impl2" or name.startswith(("oracle", "true relightings", "fitted"))}}
     results.mkdir(parents=True, exist_ok=True)
     for name in ("eval.json", "eval.md"):
         _copy(evaluation / name, results / name)

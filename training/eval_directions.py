@@ -43,6 +43,10 @@ On the embedded generator an **oracle** row bounds what any edit can reach: for 
 best of ``--oracle-relightings`` true relightings by the generator itself (the latent's lighting
 block replaced, :func:`evaluate_oracle`). Its photometric reduction is the ceiling of an edit that
 stays within the lighting the generator learnt; a bank near it has learnt what there is to learn.
+A **true-relightings** row scores the generator's own relightings unchosen (each room under the
+first ``--true-relightings`` of the oracle's lighting blocks, :func:`evaluate_relightings`): its
+physics residual is what the measure gives a true lighting change of the room, the generator's
+imperfections included, the reference an edit's residual is read against.
 
 A **fitted** row (``--fitted-seeds``, the first latents only) bounds any bank on the layers banks
 edit: a W+ offset on the coarse + mid layers optimised for each image against its own target
@@ -94,6 +98,8 @@ CENTROID_SIZE = 16
 ORACLE_SEED = 8_500_000
 """Seed of the oracle's lighting blocks."""
 ORACLE_RELIGHTINGS = 64
+TRUE_RELIGHTINGS = 4
+"""Lighting blocks per room of the true-relighting row (the first of the oracle's)."""
 FITTED_SEEDS = 32
 """Latents of the fitted-offset row (its optimisation is the slow part of an evaluation)."""
 FIT_STEPS = 150
@@ -277,6 +283,22 @@ def edit_metrics(edit: Tensor, held_out: dict[str, Any], decomposer: Any) -> dic
     return values
 
 
+def true_relighting(G: Generator, z: Tensor, block: Tensor) -> Tensor:
+    """``G(z)`` with the lighting block of every latent replaced by ``block``
+    ``(LIGHTING_DIMS,)``: the same rooms under another lighting the generator learnt."""
+    relit_z = z.clone()
+    relit_z[:, scene_latent.LIGHTING_SLICE] = block
+    return _synth(G, G.mapping(relit_z))
+
+
+def oracle_blocks(count: int) -> Tensor:
+    """The ``(count, LIGHTING_DIMS)`` lighting blocks of the oracle and true-relighting rows,
+    drawn one row at a time, so that the first ``n`` are the same for any ``count >= n``."""
+    gen = torch.Generator().manual_seed(ORACLE_SEED)
+    return torch.stack([torch.randn(scene_latent.LIGHTING_DIMS, generator=gen)
+                        for _ in range(count)])
+
+
 @torch.no_grad()
 def best_relighting(G: Generator, z: Tensor, target: Tensor, albedo: Tensor,
                     blocks: Tensor) -> tuple[Tensor, Tensor]:
@@ -286,9 +308,7 @@ def best_relighting(G: Generator, z: Tensor, target: Tensor, albedo: Tensor,
     best = _synth(G, G.mapping(z))
     best_loss = photometric(best, target, albedo)
     for block in blocks:
-        relit_z = z.clone()
-        relit_z[:, scene_latent.LIGHTING_SLICE] = block
-        candidate = _synth(G, G.mapping(relit_z))
+        candidate = true_relighting(G, z, block)
         loss = photometric(candidate, target, albedo)
         better = loss < best_loss
         best[better], best_loss[better] = candidate[better], loss[better]
@@ -307,8 +327,7 @@ def evaluate_oracle(G: Generator, seeds: int, severity: int, relightings: int,
     own lighting reaches bounds the photometric reduction a bank can show."""
     if targets is None:
         targets = HeldOutTargets(G, severity, embedded=True, keep_exposure=keep_exposure)
-    blocks = torch.randn(relightings, scene_latent.LIGHTING_DIMS,
-                         generator=torch.Generator().manual_seed(ORACLE_SEED))
+    blocks = oracle_blocks(relightings)
     per_image: dict[str, list[Tensor]] = {}
     count = 0
     for start in range(0, seeds, CHUNK):
@@ -318,6 +337,29 @@ def evaluate_oracle(G: Generator, seeds: int, severity: int, relightings: int,
         _collect(per_image, edit_metrics(best, held_out, targets.estimators.decomposer))
         count += best.shape[0]
         log(f"oracle: {count}/{seeds} latents")
+    metrics = _means(per_image)
+    metrics["latents"] = float(count)
+    metrics["relightings"] = float(relightings)
+    return metrics
+
+
+@torch.no_grad()
+def evaluate_relightings(G: Generator, seeds: int, relightings: int,
+                         targets: HeldOutTargets, log: Any = print) -> dict[str, float]:
+    """The generator's own relightings, not chosen for any target: each held-out room under the
+    first ``relightings`` oracle lighting blocks (:func:`oracle_blocks`), every (room, block)
+    pair scored as an edit. On the embedded generator its physics residual is what the measure
+    gives edits that are true lighting changes of the room, drawn by the generator itself."""
+    blocks = oracle_blocks(relightings)
+    per_image: dict[str, list[Tensor]] = {}
+    count = 0
+    for start in range(0, seeds, CHUNK):
+        held_out = targets.chunk(start, min(seeds, start + CHUNK))
+        for block in blocks:
+            relit = true_relighting(G, held_out["z"], block)
+            _collect(per_image, edit_metrics(relit, held_out, targets.estimators.decomposer))
+        count += held_out["z"].shape[0]
+        log(f"true relightings: {count}/{seeds} latents")
     metrics = _means(per_image)
     metrics["latents"] = float(count)
     metrics["relightings"] = float(relightings)
@@ -510,6 +552,8 @@ def markdown(results: dict[str, dict[str, float]], setup: dict[str, Any]) -> str
              "row is the best (lowest photometric loss) of "
              f"{setup.get('oracle_relightings', 0)} true relightings of each room by the "
              "generator itself: what an edit within the generator's own lighting can reach; "
+             "the true-relightings row scores the generator's own relightings, unchosen (its "
+             "physics residual is the measure's value for true lighting changes of the room); "
              "the targets row scores the physics targets as if they were edits; the fitted row "
              "(its first latents only) fits a W+ offset on the banks' layers to each image's "
              "own target: a bound for any bank. "
@@ -546,6 +590,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--oracle-relightings", type=int, default=ORACLE_RELIGHTINGS,
                         help="true relightings per room for the oracle row (embedded generator "
                              "only; 0: no oracle)")
+    parser.add_argument("--true-relightings", type=int, default=TRUE_RELIGHTINGS,
+                        help="lighting blocks per room for the true-relighting row, the "
+                             "generator's own relightings unchosen (embedded generator only; "
+                             "0: no such row)")
     parser.add_argument("--fitted-seeds", type=int, default=FITTED_SEEDS,
                         help="latents of the fitted-offset row (0: no such row)")
     parser.add_argument("--out", default="runs/eval_directions")
@@ -575,6 +623,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         results[f"oracle: best of {args.oracle_relightings} true relightings"] = evaluate_oracle(
             G, args.seeds, args.severity, args.oracle_relightings,
             keep_exposure=not args.vary_exposure, targets=targets)
+    if embedded and args.true_relightings > 0:
+        results[f"true relightings: the generator's own, {args.true_relightings} random lighting "
+                "blocks per room"] = evaluate_relightings(G, args.seeds, args.true_relightings,
+                                                          targets)
     fitted = min(args.fitted_seeds, args.seeds)
     if fitted > 0:
         for bank_path in args.banks:

@@ -21,6 +21,8 @@ def _runs(tmp_path: Path) -> tuple[Path, Path]:
     evaluation.mkdir()
     rows = {"impl2": {"photometric_reduction": 0.4}, "impl1": {"photometric_reduction": 0.1},
             "oracle: best of 64 true relightings": {"photometric_reduction": 0.16},
+            "true relightings: the generator's own, 4 random lighting blocks per room": {
+                "physics_residual": 0.03},
             "fitted: a W+ offset optimised per image (32 latents)": {"photometric_reduction": 0.9}}
     setup = {"latents": 200, "command": "python -m training.eval_directions a b"}
     (evaluation / "eval.json").write_text(json.dumps({"setup": setup,
@@ -38,8 +40,9 @@ def test_bundle_copies_the_bank_with_its_evaluation(tmp_path: Path) -> None:
     report = bank.metrics["eval"]
     assert report["impl2"]["photometric_reduction"] == 0.4 and "impl1" not in report
     assert report["command"] == "python -m training.eval_directions a b"
-    assert {key for key in report if key.startswith(("oracle", "fitted"))} == {
+    assert {key for key in report if key.startswith(("oracle", "true", "fitted"))} == {
         "oracle: best of 64 true relightings",
+        "true relightings: the generator's own, 4 random lighting blocks per room",
         "fitted: a W+ offset optimised per image (32 latents)"}
     assert (results / "impl1_curves.png").read_text() == "impl1 curves.png"
     assert (results / "eval.md").read_text() == "| bank |"

@@ -10,6 +10,7 @@ import pytest
 import torch
 import yaml
 
+from physlit_aug.latent import scene_latent
 from physlit_aug.latent.directions import DirectionBank
 from physlit_aug.latent.loaders import load_generator, save_generator
 from physlit_aug.latent.stylegan2 import Generator
@@ -187,3 +188,22 @@ def test_fitted_weights_do_no_worse_than_the_encoder(tiny_bank: tuple[Path, Path
                                         log=lambda _: None)
     assert fitted["latents"] == 3.0
     assert fitted["photometric"] < own["photometric"]  # Adam from the encoder's weights
+
+
+def test_true_relightings_are_the_oracles_candidates_unchosen(
+        tiny_bank: tuple[Path, Path]) -> None:
+    G = load_generator(tiny_bank[1])
+    assert torch.equal(ed.oracle_blocks(2), ed.oracle_blocks(5)[:2])  # prefix-stable draws
+    targets = ed.HeldOutTargets(G, severity=3, embedded=True, keep_exposure=True)
+    row = ed.evaluate_relightings(G, seeds=3, relightings=2, targets=targets,
+                                  log=lambda _: None)
+    oracle = ed.evaluate_oracle(G, seeds=3, severity=3, relightings=2, log=lambda _: None,
+                                targets=targets)
+    assert row["relightings"] == 2 and math.isfinite(row["physics_residual"])
+    # The oracle picks, per room, the best of the same relightings (or no edit): never worse.
+    assert oracle["photometric"] <= row["photometric"]
+    held_out = targets.chunk(0, 3)
+    relit = ed.true_relighting(G, held_out["z"], ed.oracle_blocks(1)[0])
+    z = held_out["z"].clone()
+    z[:, scene_latent.LIGHTING_SLICE] = ed.oracle_blocks(1)[0]
+    assert torch.equal(relit, ed._synth(G, G.mapping(z)))
