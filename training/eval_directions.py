@@ -18,7 +18,9 @@ The edit of a bank is:
 
 Metrics (means over latents):
 
-* ``psnr_db``, ``ssim`` of the edit against ``I_phys``;
+* ``psnr_db``, ``ssim`` of the edit against ``I_phys``, and ``lpips`` with local VGG16 weights
+  (``--vgg-weights``, calibrated with ``--lpips-weights``: :class:`~physlit_aug.latent.
+  inversion.LPIPS`);
 * ``albedo_mse``: mean squared difference of the bundled-intrinsics albedo of ``I`` and of the
   edit (the seed reports 7.2e-3);
 * ``edit_strength``: mean absolute change of linear luminance; ``strength_vs_init``: that
@@ -76,7 +78,7 @@ from torch import Tensor
 
 from physlit_aug.latent import scene_latent
 from physlit_aug.latent.directions import DirectionBank, default_layer_ranges
-from physlit_aug.latent.inversion import ssim_map
+from physlit_aug.latent.inversion import LPIPS, ssim_map
 from physlit_aug.latent.loaders import DEFAULT_GENERATOR_PATH, load_generator
 from physlit_aug.latent.relight import physics_draw
 from physlit_aug.latent.stylegan2 import Generator
@@ -106,7 +108,7 @@ FIT_STEPS = 150
 FIT_LR = 0.02
 FIT_WEIGHTS_LR = 0.05
 """Adam steps and rates of the fitted rows (offsets; weights, a few numbers per image)."""
-WITH_ERROR = ("psnr_db", "physics_residual")
+WITH_ERROR = ("psnr_db", "lpips", "physics_residual")
 """Columns shown with the standard error of their mean."""
 
 
@@ -181,8 +183,8 @@ class HeldOutTargets:
     same for every bank (and the oracle) of an evaluation."""
 
     def __init__(self, G: Generator, severity: int, embedded: bool, keep_exposure: bool,
-                 offset: int = 0) -> None:
-        self.G, self.embedded, self.offset = G, embedded, offset
+                 offset: int = 0, lpips: LPIPS | None = None) -> None:
+        self.G, self.embedded, self.offset, self.lpips = G, embedded, offset, lpips
         self.config = td.Config(physics=td.PhysicsConfig(severity=severity,
                                                          keep_exposure=keep_exposure))
         self.estimators = td.make_estimators(self.config, seed=0)  # the trainer's (impl2) targets
@@ -259,9 +261,11 @@ def photometric(image: Tensor, target: Tensor, albedo: Tensor) -> Tensor:
                                    td.image_shading(target, albedo), per_image=True)
 
 
-def edit_metrics(edit: Tensor, held_out: dict[str, Any], decomposer: Any) -> dict[str, Tensor]:
+def edit_metrics(edit: Tensor, held_out: dict[str, Any], decomposer: Any,
+                 lpips: LPIPS | None = None) -> dict[str, Tensor]:
     """Per-image metrics of edits of the held-out images (the physics residuals when the chunk
-    carries its true scenes, :meth:`HeldOutTargets.chunk`)."""
+    carries its true scenes, :meth:`HeldOutTargets.chunk`; LPIPS against the target when
+    ``lpips`` is given)."""
     image, target, scene = held_out["image"], held_out["target"], held_out["scene"]
     albedo = decomposer(image, scene.normals)[0]
     albedo_edit = decomposer(edit, None)[0]
@@ -271,6 +275,8 @@ def edit_metrics(edit: Tensor, held_out: dict[str, Any], decomposer: Any) -> dic
               "edit_strength": (luminance(srgb_to_linear(edit)) - lum).abs().flatten(1).mean(1),
               "photometric": photometric(edit, target, scene.albedo),
               "photometric_unedited": photometric(image, target, scene.albedo)}
+    if lpips is not None:
+        values["lpips"] = lpips(edit, target)
     if "render" in held_out:
         render = held_out["render"]
         change = (srgb_to_linear(edit) - srgb_to_linear(image)).abs().flatten(1).mean(1)
@@ -334,7 +340,8 @@ def evaluate_oracle(G: Generator, seeds: int, severity: int, relightings: int,
         held_out = targets.chunk(start, min(seeds, start + CHUNK))
         best, _ = best_relighting(G, held_out["z"], held_out["target"],
                                   held_out["scene"].albedo, blocks)
-        _collect(per_image, edit_metrics(best, held_out, targets.estimators.decomposer))
+        _collect(per_image, edit_metrics(best, held_out, targets.estimators.decomposer,
+                                         targets.lpips))
         count += best.shape[0]
         log(f"oracle: {count}/{seeds} latents")
     metrics = _means(per_image)
@@ -357,7 +364,8 @@ def evaluate_relightings(G: Generator, seeds: int, relightings: int,
         held_out = targets.chunk(start, min(seeds, start + CHUNK))
         for block in blocks:
             relit = true_relighting(G, held_out["z"], block)
-            _collect(per_image, edit_metrics(relit, held_out, targets.estimators.decomposer))
+            _collect(per_image, edit_metrics(relit, held_out, targets.estimators.decomposer,
+                                                 targets.lpips))
         count += held_out["z"].shape[0]
         log(f"true relightings: {count}/{seeds} latents")
     metrics = _means(per_image)
@@ -422,7 +430,8 @@ def evaluate_fitted_weights(bank: DirectionBank, G: Generator, targets: HeldOutT
         held_out = targets.chunk(start, min(seeds, start + CHUNK))
         edit = fit_weights(bank, G, held_out["ws"], _condition(bank, held_out), alpha,
                            held_out["target"], held_out["scene"].albedo)
-        _collect(per_image, edit_metrics(edit, held_out, targets.estimators.decomposer))
+        _collect(per_image, edit_metrics(edit, held_out, targets.estimators.decomposer,
+                                         targets.lpips))
         log(f"fitted weights: {min(seeds, start + CHUNK)}/{seeds} latents")
     metrics = _means(per_image)
     metrics["latents"] = float(seeds)
@@ -441,7 +450,8 @@ def evaluate_fitted(G: Generator, targets: HeldOutTargets, seeds: int,
         held_out = targets.chunk(start, min(seeds, start + CHUNK))
         edit = fit_offsets(G, held_out["ws"], held_out["target"], held_out["scene"].albedo,
                            (coarse[0], mid[1]))
-        _collect(per_image, edit_metrics(edit, held_out, targets.estimators.decomposer))
+        _collect(per_image, edit_metrics(edit, held_out, targets.estimators.decomposer,
+                                         targets.lpips))
         log(f"fitted offsets: {min(seeds, start + CHUNK)}/{seeds} latents")
     metrics = _means(per_image)
     metrics["latents"] = float(seeds)
@@ -457,7 +467,8 @@ def evaluate_targets(targets: HeldOutTargets, seeds: int) -> dict[str, float]:
     for start in range(0, seeds, CHUNK):
         held_out = targets.chunk(start, min(seeds, start + CHUNK))
         values = edit_metrics(held_out["target"], held_out, targets.estimators.decomposer)
-        _collect(per_image, {k: v for k, v in values.items() if k not in ("psnr_db", "ssim")})
+        _collect(per_image, {k: v for k, v in values.items()
+                             if k not in ("psnr_db", "ssim", "lpips")})
     metrics = _means(per_image)
     metrics["latents"] = float(seeds)
     return metrics
@@ -490,7 +501,7 @@ def evaluate_bank(path: Path, G: Generator, seeds: int, severity: int, alpha: fl
         else:
             edit = light
         _, ref_k = _bank_edits(reference, G, ws, alpha, held_out)
-        values = edit_metrics(edit, held_out, decomposer)
+        values = edit_metrics(edit, held_out, decomposer, targets.lpips)
         lum = luminance(srgb_to_linear(image))
         ref_strength = (luminance(srgb_to_linear(ref_k)) - lum).abs().flatten(2).mean(
             2).mean(0)
@@ -535,6 +546,7 @@ def centroid_accuracy(effects: Tensor) -> float:
 
 def markdown(results: dict[str, dict[str, float]], setup: dict[str, Any]) -> str:
     columns = [("psnr_db", "PSNR vs physics (dB)", ".1f"), ("ssim", "SSIM", ".3f"),
+               ("lpips", "LPIPS vs physics", ".3f"),
                ("albedo_mse", "albedo MSE", ".2e"), ("edit_strength", "edit strength", ".4f"),
                ("strength_vs_init", "x init", ".1f"),
                ("direction_similarity", "direction |cos|", ".2f"),
@@ -543,6 +555,8 @@ def markdown(results: dict[str, dict[str, float]], setup: dict[str, Any]) -> str
                ("sh_residual", "SH-only residual", ".3f"),
                ("photometric_reduction", "photometric reduction", ".0%"),
                ("val_photometric_reduction", "in training (val)", ".0%")]
+    if not any("lpips" in m for m in results.values()):  # no local VGG weights given
+        columns = [c for c in columns if c[0] != "lpips"]
     lines = [f"{setup['latents']} held-out latents (seeds from "
              f"{SEED_START + setup.get('first', 0)}), severity "
              f"{setup['severity']}, exposure {setup.get('exposure', 'varied')}, generator "
@@ -557,7 +571,9 @@ def markdown(results: dict[str, dict[str, float]], setup: dict[str, Any]) -> str
              "the targets row scores the physics targets as if they were edits; the fitted row "
              "(its first latents only) fits a W+ offset on the banks' layers to each image's "
              "own target: a bound for any bank. "
-             "± : standard error of the mean over latents.",
+             "± : standard error of the mean over latents."
+             + (f" LPIPS: VGG16 from local weights, {setup['lpips']}." if setup.get("lpips")
+                else ""),
              "",
              "| bank | " + " | ".join(c[1] for c in columns) + " |",
              "|---|" + "---|" * len(columns)]
@@ -596,6 +612,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                              "0: no such row)")
     parser.add_argument("--fitted-seeds", type=int, default=FITTED_SEEDS,
                         help="latents of the fitted-offset row (0: no such row)")
+    parser.add_argument("--vgg-weights", default=None,
+                        help="a local torchvision vgg16 state dict: adds LPIPS against the "
+                             "physics targets (nothing is downloaded)")
+    parser.add_argument("--lpips-weights", default=None,
+                        help="LPIPS's calibrated VGG linear layers (its v0.1 vgg.pth), with "
+                             "--vgg-weights; without them LPIPS weighs every channel 1")
     parser.add_argument("--out", default="runs/eval_directions")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
@@ -603,6 +625,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         parser.error("--seeds must be >= 2")
     if args.first < 0:
         parser.error("--first must be >= 0")
+    if args.lpips_weights and not args.vgg_weights:
+        parser.error("--lpips-weights needs --vgg-weights (the VGG16 the layers weigh)")
     torch.set_num_threads(args.threads)
     G = load_generator(args.generator).eval()
     embedded = args.generator is None or Path(args.generator).resolve() == (
@@ -611,8 +635,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     started = time.time()
     results = {}
+    lpips = LPIPS(args.vgg_weights, args.lpips_weights) if args.vgg_weights else None
     targets = HeldOutTargets(G, args.severity, embedded, keep_exposure=not args.vary_exposure,
-                             offset=args.first)
+                             offset=args.first, lpips=lpips)
     for bank_path in args.banks:
         path = Path(bank_path)
         results[_name(path)] = evaluate_bank(path, G, args.seeds, args.severity, args.alpha,
@@ -644,6 +669,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
              "exposure": "varied" if args.vary_exposure else "kept",
              "generator": args.generator or "embedded",
              "oracle_relightings": args.oracle_relightings if embedded else 0,
+             "lpips": ("calibrated" if args.lpips_weights else "uniform channel weights")
+             if args.vgg_weights else None,
              "seconds": round(time.time() - started)}
     report = {"setup": setup, "results": results}
     (out / "eval.json").write_text(json.dumps(report, indent=2) + "\n")

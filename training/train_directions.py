@@ -30,9 +30,10 @@ proportion, so ``w+ + alpha_ref Delta W+(L)`` aims at ``L`` itself and weaker or
 proportionally smaller or larger changes, never at one target for every strength.
 
 Losses (``training/losses.py``; a term with weight 0 is not computed): albedo consistency,
-geometric, photometric, perceptual (VGG with ``loss.vgg_weights``, otherwise MS-SSIM + gradient;
-the log says which), distinction (a small classifier names ``k`` from ``I_k - I``), diversity,
-magnitude of ``alpha Delta W+``, saturation, and (``method.light_encoder``) the light encoder
+geometric, photometric, perceptual (VGG with ``loss.vgg_weights``, LPIPS with
+``loss.lpips_weights`` too, otherwise MS-SSIM + gradient; the log says which), distinction (a
+small classifier names ``k`` from ``I_k - I``), diversity, magnitude of ``alpha Delta W+``,
+saturation, and (``method.light_encoder``) the light encoder
 ``g(z) -> SH`` fitted to the image's own lighting: the distribution of ``g(z)`` is the learned
 lighting prior saved with the bank. Beside the terms, not in the total, rows and validation report
 ``photometric_light``: the photometric term of the light-conditioned edits alone
@@ -190,6 +191,7 @@ class LossConfig:
     saturation: float = 1.0
     lighting: float = 1.0
     vgg_weights: str | None = None
+    lpips_weights: str | None = None
 
 
 @dataclass(frozen=True)
@@ -258,6 +260,8 @@ def validate_config(config: Config) -> None:
                 "method.light_conditioned false")
     require(not (m.direction_targets and p.renderer != "sh_cook_torrance"),
             "method.direction_targets needs physics.renderer sh_cook_torrance")
+    require(not (lo.lpips_weights and not lo.vgg_weights),
+            "loss.lpips_weights needs loss.vgg_weights (the VGG16 its linear layers weigh)")
     require(not (weights["lighting"] > 0 and not m.light_encoder),
             "loss.lighting > 0 needs method.light_encoder: true")
     require(config.device == "auto" or config.device == "cpu"
@@ -767,6 +771,13 @@ def build_perceptual(config: Config, device: torch.device,
                      log: Callable[[str], None]) -> losses.Perceptual | None:
     if config.loss.perceptual <= 0:
         return None
+    if config.loss.vgg_weights and config.loss.lpips_weights:
+        from physlit_aug.latent.inversion import LPIPS
+
+        log(f"perceptual loss: LPIPS, VGG16 features from {config.loss.vgg_weights} weighed by "
+            f"the linear layers in {config.loss.lpips_weights}")
+        metric = LPIPS(config.loss.vgg_weights, config.loss.lpips_weights).to(device)
+        return lambda x, y: metric(x, y).mean()
     if config.loss.vgg_weights:
         from physlit_aug.latent.inversion import VGGPerceptualLoss
 

@@ -16,7 +16,7 @@ from physlit_aug.latent.directions import (
     scene_centre,
     shading_change,
 )
-from physlit_aug.latent.inversion import VGGPerceptualLoss, invert, multiscale_ssim_loss
+from physlit_aug.latent.inversion import LPIPS, VGGPerceptualLoss, invert, multiscale_ssim_loss
 from physlit_aug.latent.loaders import (
     CheckpointError,
     UnsafeCheckpointError,
@@ -32,6 +32,7 @@ from physlit_aug.latent.stylegan2 import (
 )
 
 __all__ = [
+    "LPIPS",
     "CheckpointError",
     "DirectionBank",
     "Generator",

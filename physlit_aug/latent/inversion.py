@@ -20,7 +20,7 @@ References:
     Z. Wang, E. P. Simoncelli, A. C. Bovik, "Multiscale structural similarity for image quality
     assessment", Asilomar 2003 (SSIM over scales).
     R. Zhang et al., "The Unreasonable Effectiveness of Deep Features as a Perceptual Metric",
-    CVPR 2018 (channel-normalised deep feature distance).
+    CVPR 2018 (channel-normalised deep feature distance; LPIPS).
     K. Simonyan, A. Zisserman, "Very Deep Convolutional Networks for Large-Scale Image
     Recognition", ICLR 2015 (VGG16, configuration D).
 """
@@ -58,6 +58,8 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 # VGG16 (configuration D): conv widths per stage; ``features.{i}`` indices as in torchvision.
 VGG16_STAGES = ((64, 64), (128, 128), (256, 256, 256), (512, 512, 512), (512, 512, 512))
 VGG16_TAPS = ("relu1_2", "relu2_2", "relu3_3", "relu4_3", "relu5_3")
+LPIPS_MIN_SIDE = 32
+"""Smallest image side :class:`LPIPS` takes: ``relu5_3`` then has at least 2x2 pixels."""
 DEFAULT_VGG_TAPS = ("relu1_2", "relu2_2", "relu3_3", "relu4_3")
 
 Perceptual = Callable[[Tensor, Tensor], Tensor]
@@ -203,19 +205,99 @@ class VGGPerceptualLoss(nn.Module):
                              f"{missing[:4]}, wrong shapes {wrong[:4]}")
         self.features.load_state_dict({k[len("features."):]: state[k] for k in needed})
 
+    def activations(self, x: Tensor) -> list[Tensor]:
+        """The VGG16 activations of sRGB images ``x`` in ``[0, 1]`` at :attr:`taps`, in order
+        (fewer when the image is too small for the deeper stages)."""
+        out = (x - self.mean.to(x)) / self.std.to(x)
+        taps = []
+        for index, layer in enumerate(self.features):
+            out = layer(out)
+            if self._tap_after.get(index) in self.taps:
+                taps.append(out)
+            if min(out.shape[-2:]) < 2 and index < len(self.features) - 1:
+                break  # image too small for the deeper stages
+        return taps
+
     def forward(self, x: Tensor, y: Tensor) -> Tensor:
         """Mean over taps of the squared distance of unit-normalised features."""
-        both = (torch.cat([x, y]) - self.mean.to(x)) / self.std.to(x)
         total = x.new_zeros(())
-        for index, layer in enumerate(self.features):
-            both = layer(both)
-            if self._tap_after.get(index) in self.taps:
-                feats = both / (both.square().sum(dim=1, keepdim=True) + FEATURE_EPS).sqrt()
-                fx, fy = feats.chunk(2)
-                total = total + (fx - fy).square().sum(dim=1).mean()
-            if min(both.shape[-2:]) < 2 and index < len(self.features) - 1:
-                break  # image too small for the deeper stages
+        for both in self.activations(torch.cat([x, y])):
+            feats = both / (both.square().sum(dim=1, keepdim=True) + FEATURE_EPS).sqrt()
+            fx, fy = feats.chunk(2)
+            total = total + (fx - fy).square().sum(dim=1).mean()
         return total / len(self.taps)
+
+
+class LPIPS(nn.Module):
+    """The LPIPS distance, VGG16 variant (Zhang et al. 2018), from local weights (no download).
+
+    ``d(x, y) = sum_l mean_hw sum_c w_lc (u_l(x) - u_l(y))^2`` over the VGG16 activations at
+    :data:`VGG16_TAPS` (``relu1_2`` .. ``relu5_3``) of the ImageNet-normalised images, ``u_l`` each
+    activation divided by its channel norm at every pixel, ``w_l`` the metric's calibrated
+    non-negative channel weights. The paper's input scaling (``[-1, 1]`` images shifted by
+    ``(-0.030, -0.088, -0.188)`` and divided by ``(0.458, 0.448, 0.450)``) is the ImageNet
+    normalisation of ``[0, 1]`` images, which is what is applied.
+
+    Args:
+        vgg_weights: a torchvision ``vgg16`` state dict, as for :class:`VGGPerceptualLoss`.
+        linear_weights: the calibrated linear layers released with the metric (its v0.1
+            ``vgg.pth``): keys ``lin{l}.model.1.weight`` (or ``lin{l}.model.0.weight``, saved
+            without dropout) of shape ``(1, C_l, 1, 1)``, ``l = 0..4``. ``None``: every weight 1,
+            the paper's uncalibrated baseline.
+
+    ``forward(x, y)`` returns the ``(B,)`` distances of sRGB batches in ``[0, 1]`` at least
+    :data:`LPIPS_MIN_SIDE` pixels on a side (``relu5_3`` is at 1/16 of the resolution).
+
+    Example (random weights, for shape only)::
+
+        metric = LPIPS("vgg16.pth", "lpips_vgg_v0.1.pth")
+        metric(x, y)  # (B,), 0 where x == y
+    """
+
+    def __init__(self, vgg_weights: str | os.PathLike[str],
+                 linear_weights: str | os.PathLike[str] | None = None) -> None:
+        super().__init__()
+        self.backbone = VGGPerceptualLoss(vgg_weights, taps=VGG16_TAPS)
+        channels = [stage[-1] for stage in VGG16_STAGES]
+        weights = [torch.ones(1, c, 1, 1) for c in channels]
+        if linear_weights is not None:
+            weights = _lpips_linear_weights(Path(linear_weights), channels)
+        for index, weight in enumerate(weights):
+            self.register_buffer(f"lin{index}", weight)
+        self.requires_grad_(False).eval()
+
+    def forward(self, x: Tensor, y: Tensor) -> Tensor:
+        if x.shape != y.shape or x.ndim != 4 or min(x.shape[-2:]) < LPIPS_MIN_SIDE:
+            raise ValueError(f"LPIPS needs two (B,3,H,W) batches of one shape with H, W >= "
+                             f"{LPIPS_MIN_SIDE}, got {tuple(x.shape)} and {tuple(y.shape)}")
+        distance = x.new_zeros(x.shape[0])
+        for index, both in enumerate(self.backbone.activations(torch.cat([x, y]))):
+            unit = both / (both.square().sum(dim=1, keepdim=True).sqrt() + FEATURE_EPS)
+            ux, uy = unit.chunk(2)
+            weight = getattr(self, f"lin{index}").to(ux)
+            distance = distance + (weight * (ux - uy).square()).sum(dim=1).mean(dim=(1, 2))
+        return distance
+
+
+def _lpips_linear_weights(path: Path, channels: Sequence[int]) -> list[Tensor]:
+    """The ``(1, C, 1, 1)`` channel weights of LPIPS's five linear layers from ``path``."""
+    if path.suffix == ".safetensors":
+        state = safetensors.torch.load_file(str(path))
+    else:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    weights = []
+    for index, width in enumerate(channels):
+        keys = [f"lin{index}.model.1.weight", f"lin{index}.model.0.weight"]
+        found = [state[k] for k in keys if k in state]
+        if not found or tuple(found[0].shape) != (1, width, 1, 1):
+            raise ValueError(f"{path}: not LPIPS VGG linear weights: needs {keys[0]} (or "
+                             f"{keys[1]}) of shape (1, {width}, 1, 1), got "
+                             f"{tuple(found[0].shape) if found else 'nothing'}")
+        weight = found[0].float()
+        if not torch.isfinite(weight).all() or (weight < 0).any():
+            raise ValueError(f"{path}: {keys[0]} must be finite and non-negative")
+        weights.append(weight)
+    return weights
 
 
 def _learning_rate(step: int, steps: int, lr: float) -> float:

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from physlit_aug.latent.inversion import (
+    LPIPS,
     VGGPerceptualLoss,
     invert,
     multiscale_ssim_loss,
@@ -142,3 +143,66 @@ def test_inversion_on_cuda() -> None:
     G.cuda()
     ws = invert(target, G, steps=20, lr=0.1)
     assert ws.device.type == "cuda" and torch.isfinite(ws).all()
+
+
+def test_lpips_matches_the_papers_formula_on_torchvisions_vgg16(
+        tmp_path: Path, vgg16_features: tuple[Path, torch.nn.Sequential]) -> None:
+    vgg_path, features = vgg16_features
+    g = torch.Generator().manual_seed(12)
+    channels = (64, 128, 256, 512, 512)
+    lin = {f"lin{i}.model.1.weight": torch.rand(1, c, 1, 1, generator=g)
+           for i, c in enumerate(channels)}
+    lin_path = tmp_path / "lpips_vgg.pth"
+    torch.save(lin, lin_path)
+    x = torch.rand(2, 3, 48, 40, generator=g)
+    y = (x + 0.2 * torch.randn(2, 3, 48, 40, generator=g)).clamp(0, 1)
+
+    # Reference: torchvision's modules run one by one, taps after relu1_2 .. relu5_3.
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+
+    def taps(image: torch.Tensor) -> list[torch.Tensor]:
+        out, found = (image - mean) / std, []
+        for index, module in enumerate(features):
+            out = module(out)
+            if index in (3, 8, 15, 22, 29):
+                found.append(out.clone())
+        return found
+
+    with torch.no_grad():
+        expected = torch.zeros(2)
+        for i, (fx, fy) in enumerate(zip(taps(x), taps(y), strict=True)):
+            ux = fx / (fx.square().sum(1, keepdim=True).sqrt() + 1e-10)
+            uy = fy / (fy.square().sum(1, keepdim=True).sqrt() + 1e-10)
+            expected += (lin[f"lin{i}.model.1.weight"] * (ux - uy) ** 2).sum(1).mean((1, 2))
+        metric = LPIPS(vgg_path, lin_path)
+        got = metric(x, y)
+        torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-7)
+        assert torch.equal(metric(x, x), torch.zeros(2))
+        torch.testing.assert_close(metric(y, x), got)
+        # Weights saved without dropout (model.0) load the same; no weights: all ones.
+        torch.save({k.replace("model.1", "model.0"): v for k, v in lin.items()},
+                   tmp_path / "no_dropout.pth")
+        torch.testing.assert_close(LPIPS(vgg_path, tmp_path / "no_dropout.pth")(x, y), got)
+        uniform = LPIPS(vgg_path)(x, y)
+        torch.save({k: torch.ones_like(v) for k, v in lin.items()}, tmp_path / "ones.pth")
+        torch.testing.assert_close(LPIPS(vgg_path, tmp_path / "ones.pth")(x, y), uniform)
+
+
+def test_lpips_rejects_bad_weights_and_small_images(
+        tmp_path: Path, vgg16_features: tuple[Path, torch.nn.Sequential]) -> None:
+    vgg_path, _ = vgg16_features
+    bad = tmp_path / "bad.pth"
+    torch.save({f"lin{i}.model.1.weight": torch.ones(1, 8, 1, 1) for i in range(5)}, bad)
+    with pytest.raises(ValueError, match=r"bad.pth: not LPIPS VGG linear weights.*lin0"):
+        LPIPS(vgg_path, bad)
+    negative = tmp_path / "negative.pth"
+    torch.save({f"lin{i}.model.1.weight": -torch.ones(1, c, 1, 1)
+                for i, c in enumerate((64, 128, 256, 512, 512))}, negative)
+    with pytest.raises(ValueError, match="non-negative"):
+        LPIPS(vgg_path, negative)
+    with pytest.raises(ValueError, match=r"not VGG16 weights"):
+        LPIPS(_vgg_weights(tmp_path))  # two stages only
+    metric = LPIPS(vgg_path)
+    with pytest.raises(ValueError, match=r"H, W >= 32"):
+        metric(torch.rand(1, 3, 16, 16), torch.rand(1, 3, 16, 16))

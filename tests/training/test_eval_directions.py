@@ -207,3 +207,24 @@ def test_true_relightings_are_the_oracles_candidates_unchosen(
     z = held_out["z"].clone()
     z[:, scene_latent.LIGHTING_SLICE] = ed.oracle_blocks(1)[0]
     assert torch.equal(relit, ed._synth(G, G.mapping(z)))
+
+
+def test_lpips_column_from_local_vgg_weights(
+        tiny_bank: tuple[Path, Path], tmp_path: Path,
+        vgg16_features: tuple[Path, torch.nn.Sequential]) -> None:
+    bank_path, gen_path = tiny_bank
+    args = [str(bank_path), "--generator", str(gen_path), "--seeds", "3", "--fitted-seeds", "0",
+            "--out", str(tmp_path)]
+    report = ed.main([*args, "--vgg-weights", str(vgg16_features[0])])
+    row = report["results"][ed._name(bank_path)]
+    assert math.isfinite(row["lpips"]) and row["lpips"] > 0
+    assert "lpips" not in report["results"]["physics targets themselves"]  # it is the target
+    assert report["setup"]["lpips"] == "uniform channel weights"
+    assert "| LPIPS vs physics |" in (tmp_path / "eval.md").read_text()
+    assert "LPIPS: VGG16 from local weights, uniform channel weights." in (
+        tmp_path / "eval.md").read_text()
+    plain = ed.main(args)
+    assert "LPIPS" not in (tmp_path / "eval.md").read_text()
+    assert plain["results"][ed._name(bank_path)]["psnr_db"] == row["psnr_db"]
+    with pytest.raises(SystemExit):
+        ed.main([*args, "--lpips-weights", str(tmp_path / "lin.pth")])

@@ -110,6 +110,32 @@ def test_unknown_keys_and_inconsistent_configs_are_errors(tmp_path: Path) -> Non
     path.write_text(yaml.safe_dump(raw))
     with pytest.raises(ConfigError, match="method.weights_per must be one of"):
         td.load_config(path)
+    raw = yaml.safe_load((CONFIGS / "impl2.yaml").read_text())
+    raw["loss"]["lpips_weights"] = "lpips_vgg.pth"
+    path.write_text(yaml.safe_dump(raw))
+    with pytest.raises(ConfigError, match="loss.lpips_weights needs loss.vgg_weights"):
+        td.load_config(path)
+
+
+def test_perceptual_term_from_local_weights_and_the_log_says_which(
+        tmp_path: Path, vgg16_features: tuple[Path, torch.nn.Sequential]) -> None:
+    vgg = str(vgg16_features[0])
+    lin = tmp_path / "lpips_vgg.pth"
+    torch.save({f"lin{i}.model.1.weight": torch.full((1, c, 1, 1), 0.1)
+                for i, c in enumerate((64, 128, 256, 512, 512))}, lin)
+    x = torch.rand(2, 3, 32, 32, generator=torch.Generator().manual_seed(3))
+    y = x.flip(-1)
+    lines: list[str] = []
+    seen = {}
+    for name, extra in (("ssim", {}), ("vgg", {"vgg_weights": vgg}),
+                        ("lpips", {"vgg_weights": vgg, "lpips_weights": str(lin)})):
+        config = td.Config(loss=td.LossConfig(**extra))
+        features = td.build_perceptual(config, torch.device("cpu"), lines.append)
+        seen[name] = float(losses.perceptual_loss(x, y, features))
+        assert losses.perceptual_loss(x, x, features).abs() < 1e-6
+    assert ["multi-scale SSIM" in lines[0], "VGG16 features" in lines[1],
+            "LPIPS" in lines[2]] == [True] * 3
+    assert all(v > 0 for v in seen.values()) and len(set(seen.values())) == 3
 
 
 def test_learning_rate_schedules() -> None:

@@ -59,5 +59,6 @@ loss:
   saturation: 1.0
   lighting: 1.0
   vgg_weights: null          # a local torchvision vgg16 state dict enables the VGG perceptual loss
+  lpips_weights: null        # with vgg_weights: LPIPS's calibrated linear layers (its v0.1 vgg.pth)
 output:
   out: runs/directions/impl2

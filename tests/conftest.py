@@ -1,0 +1,23 @@
+"""Fixtures shared across test folders."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+
+@pytest.fixture(scope="session")
+def vgg16_features(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, torch.nn.Sequential]:
+    """torchvision's own VGG16 feature stack (configuration D), randomly initialised as
+    torchvision initialises it, and its state dict saved in torchvision's layout (the file a
+    user passes as local VGG16 weights; nothing is downloaded)."""
+    from torchvision.models import vgg
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(11)
+        features = vgg.make_layers(vgg.cfgs["D"]).eval()
+    path = tmp_path_factory.mktemp("vgg16") / "vgg16.pth"
+    torch.save({f"features.{k}": v for k, v in features.state_dict().items()}, path)
+    return path, features
