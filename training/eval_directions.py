@@ -355,17 +355,19 @@ def evaluate_relightings(G: Generator, seeds: int, relightings: int,
                          targets: HeldOutTargets, log: Any = print) -> dict[str, float]:
     """The generator's own relightings, not chosen for any target: each held-out room under the
     first ``relightings`` oracle lighting blocks (:func:`oracle_blocks`), every (room, block)
-    pair scored as an edit. On the embedded generator its physics residual is what the measure
-    gives edits that are true lighting changes of the room, drawn by the generator itself."""
+    pair scored as an edit and averaged per room (so ``±`` stays over latents). On the embedded
+    generator its physics residual is what the measure gives edits that are true lighting
+    changes of the room, drawn by the generator itself."""
     blocks = oracle_blocks(relightings)
     per_image: dict[str, list[Tensor]] = {}
     count = 0
     for start in range(0, seeds, CHUNK):
         held_out = targets.chunk(start, min(seeds, start + CHUNK))
-        for block in blocks:
-            relit = true_relighting(G, held_out["z"], block)
-            _collect(per_image, edit_metrics(relit, held_out, targets.estimators.decomposer,
-                                                 targets.lpips))
+        per_block = [edit_metrics(true_relighting(G, held_out["z"], block), held_out,
+                                  targets.estimators.decomposer, targets.lpips)
+                     for block in blocks]
+        _collect(per_image, {name: torch.stack([v[name] for v in per_block]).mean(0)
+                             for name in per_block[0]})
         count += held_out["z"].shape[0]
         log(f"true relightings: {count}/{seeds} latents")
     metrics = _means(per_image)

@@ -267,9 +267,12 @@ class LPIPS(nn.Module):
         self.requires_grad_(False).eval()
 
     def forward(self, x: Tensor, y: Tensor) -> Tensor:
-        if x.shape != y.shape or x.ndim != 4 or min(x.shape[-2:]) < LPIPS_MIN_SIDE:
+        if (x.shape != y.shape or x.ndim != 4 or x.shape[1] != 3
+                or min(x.shape[-2:]) < LPIPS_MIN_SIDE):
             raise ValueError(f"LPIPS needs two (B,3,H,W) batches of one shape with H, W >= "
                              f"{LPIPS_MIN_SIDE}, got {tuple(x.shape)} and {tuple(y.shape)}")
+        checks.check_finite("LPIPS x", x)
+        checks.check_finite("LPIPS y", y)
         distance = x.new_zeros(x.shape[0])
         for index, both in enumerate(self.backbone.activations(torch.cat([x, y]))):
             unit = both / (both.square().sum(dim=1, keepdim=True).sqrt() + FEATURE_EPS)

@@ -206,3 +206,9 @@ def test_lpips_rejects_bad_weights_and_small_images(
     metric = LPIPS(vgg_path)
     with pytest.raises(ValueError, match=r"H, W >= 32"):
         metric(torch.rand(1, 3, 16, 16), torch.rand(1, 3, 16, 16))
+    with pytest.raises(ValueError, match=r"\(B,3,H,W\)"):
+        metric(torch.rand(1, 1, 32, 32), torch.rand(1, 1, 32, 32))
+    nan = torch.rand(1, 3, 32, 32)
+    nan[0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="LPIPS y"):
+        metric(torch.rand(1, 3, 32, 32), nan)
