@@ -80,7 +80,7 @@ from physlit_aug.latent import scene_latent
 from physlit_aug.latent.directions import DirectionBank, default_layer_ranges
 from physlit_aug.latent.inversion import LPIPS, ssim_map
 from physlit_aug.latent.loaders import DEFAULT_GENERATOR_PATH, load_generator
-from physlit_aug.latent.relight import physics_draw
+from physlit_aug.latent.relight import DEFAULT_DIRECTIONS_PATH, physics_draw
 from physlit_aug.latent.stylegan2 import Generator
 from physlit_aug.physics.color import luminance, srgb_to_linear
 from physlit_aug.physics.lights import Lighting
@@ -151,7 +151,10 @@ def _alpha(bank: DirectionBank, alpha: float | None) -> float:
 
 
 def _name(path: Path) -> str:
-    """A bank's row name: its run folder for ``<run>/directions.safetensors``, else its stem."""
+    """A bank's row name: ``bundled`` for the product's default bank, its run folder for
+    ``<run>/directions.safetensors``, else its stem."""
+    if path.resolve() == DEFAULT_DIRECTIONS_PATH.resolve():
+        return "bundled"
     return path.parent.name if path.stem == "directions" else path.stem
 
 

@@ -228,3 +228,11 @@ def test_lpips_column_from_local_vgg_weights(
     assert plain["results"][ed._name(bank_path)]["psnr_db"] == row["psnr_db"]
     with pytest.raises(SystemExit):
         ed.main([*args, "--lpips-weights", str(tmp_path / "lin.pth")])
+
+
+def test_row_names() -> None:
+    from physlit_aug.latent.relight import DEFAULT_DIRECTIONS_PATH
+
+    assert ed._name(DEFAULT_DIRECTIONS_PATH) == "bundled"
+    assert ed._name(Path("runs/directions/impl2/directions.safetensors")) == "impl2"
+    assert ed._name(Path("elsewhere/my_bank.safetensors")) == "my_bank"
