@@ -193,10 +193,7 @@ class VGGPerceptualLoss(nn.Module):
     std: Tensor
 
     def _load(self, path: Path) -> None:
-        if path.suffix == ".safetensors":
-            state = safetensors.torch.load_file(str(path))
-        else:
-            state = torch.load(path, map_location="cpu", weights_only=True)
+        state = _read_state(path)
         needed = {f"features.{k}": v for k, v in self.features.state_dict().items()}
         missing = [k for k in needed if k not in state]
         wrong = [k for k in needed if k in state and state[k].shape != needed[k].shape]
@@ -282,12 +279,17 @@ class LPIPS(nn.Module):
         return distance
 
 
+def _read_state(path: Path) -> dict[str, Tensor]:
+    """A state dict from ``.safetensors``, or from ``.pth``/``.pt`` read with ``weights_only``."""
+    if path.suffix == ".safetensors":
+        return safetensors.torch.load_file(str(path))
+    state: dict[str, Tensor] = torch.load(path, map_location="cpu", weights_only=True)
+    return state
+
+
 def _lpips_linear_weights(path: Path, channels: Sequence[int]) -> list[Tensor]:
     """The ``(1, C, 1, 1)`` channel weights of LPIPS's five linear layers from ``path``."""
-    if path.suffix == ".safetensors":
-        state = safetensors.torch.load_file(str(path))
-    else:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+    state = _read_state(path)
     weights = []
     for index, width in enumerate(channels):
         keys = [f"lin{index}.model.1.weight", f"lin{index}.model.0.weight"]

@@ -202,11 +202,12 @@ def test_true_relightings_are_the_oracles_candidates_unchosen(
     assert row["relightings"] == 2 and math.isfinite(row["physics_residual"])
     # The oracle picks, per room, the best of the same relightings (or no edit): never worse.
     assert oracle["photometric"] <= row["photometric"]
-    held_out = targets.chunk(0, 3)
-    relit = ed.true_relighting(G, held_out["z"], ed.oracle_blocks(1)[0])
-    z = held_out["z"].clone()
-    z[:, scene_latent.LIGHTING_SLICE] = ed.oracle_blocks(1)[0]
-    assert torch.equal(relit, ed._synth(G, G.mapping(z)))
+    # A relighting replaces the lighting block alone: a room's own block gives back its image,
+    # the rest of the latent stays (another block changes the others).
+    z = targets.chunk(0, 3)["z"]
+    relit = ed.true_relighting(G, z, z[0, scene_latent.LIGHTING_SLICE])
+    unedited = ed._synth(G, G.mapping(z))
+    assert torch.equal(relit[0], unedited[0]) and not torch.equal(relit[1:], unedited[1:])
 
 
 def test_lpips_column_from_local_vgg_weights(
