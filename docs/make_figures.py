@@ -61,7 +61,8 @@ SEVERITIES = (1, 2, 3, 4, 5)
 PHOTOS = ("astronaut", "coffee", "chelsea")
 PHOTO_MAX_SIDE = 256
 """Photos are downscaled to this longer side before relighting (figures stay small)."""
-ROOM_SEEDS = (3, 11)
+ROOM_SEEDS = (3_000_003, 3_000_011)
+"""Rooms the estimators never trained on (their training seeds are 0..255)."""
 ROOM_SIZE = 128
 IMAGENET_C_BRIGHTNESS = (0.1, 0.2, 0.3, 0.4, 0.5)
 """ImageNet-C ``brightness`` constants ``c`` for severities 1..5 (Hendrycks & Dietterich 2019)."""
@@ -243,7 +244,7 @@ def save_png(figure: plt.Figure, path: Path) -> None:
 def rooms_figure(path: Path) -> None:
     """Rooms at severities 1..5: ours from the estimated scene (what users get), ours from the
     true scene, and the exact render of the room under its true lighting changed by the same
-    parameters (same draw as the true-scene row): rotation, exposure, colour temperature and
+    parameters (the same draws in all three rows): rotation, exposure, colour temperature and
     ambient applied to the renderer's own environment, the same lamp and sun added, the same
     auto-exposure, with the renderer's ray-traced shadows (a sun only enters through the
     window)."""
@@ -260,24 +261,25 @@ def rooms_figure(path: Path) -> None:
         exposure = original.exposure[b:b + 1]
         # The overcast preset is an SH environment only (its lamps and sun are off).
         true_light = Lighting(sh=original.lighting.sh[b:b + 1] * exposure[:, None, None])
+        # The same draws (one seed per severity) on both scenes: the same angles, stops,
+        # mireds, lamp anchor pixel and light shares, placed in each scene's own geometry.
         estimated_row = [image[0], *relit_severities(transform, image, seed=b)]
-        true_row, exact_row = [image[0]], [image[0]]
-        context = transform.prepare(image, true_scene)
+        draws: list[RelightParams] = []
+        true_row = [image[0], *relit_severities(transform, image, seed=b, scene=true_scene,
+                                                draws=draws)]
+        exact_row = [image[0]]
+        mean_basis = transform.prepare(image, true_scene).mean_basis
         # The camera of the exact render auto-exposes like ours, metering the true materials.
         meter = MeterGrid(normals=true_scene.normals, albedo=true_scene.albedo,
                           points=depth_to_points(true_scene.depth, true_scene.K))
-        for severity in SEVERITIES:
+        for params in draws:
             with torch.no_grad():
-                params = sample_relight_params(
-                    true_scene, severity, torch.Generator().manual_seed(100 * b + severity))
-                true_row.append(transform.transform(image, true_scene, params,
-                                                    context=context)[0])
-                new_light = auto_expose(relit_lighting(true_light, params, context.mean_basis),
+                new_light = auto_expose(relit_lighting(true_light, params, mean_basis),
                                         true_light, params, meter)
                 exact_row.append(render_room(room, scale_lighting(new_light, 1.0 / exposure),
                                              exposure=exposure).image_srgb[0])
         rows += [estimated_row, true_row, exact_row]
-        labels += [f"room {ROOM_SEEDS[b]}:\nours,\nestimated\nscene", "ours,\ntrue scene",
+        labels += [f"held-out\nroom {b + 1}:\nours,\nestimated\nscene", "ours,\ntrue scene",
                    "exact render,\ntrue light,\nsame change"]
     image_grid(rows, labels, ["original", *[f"severity {s}" for s in SEVERITIES]], path,
                title="PhysicsRelight on procedural rooms vs the exact render of the same change")

@@ -20,9 +20,16 @@ from physlit_aug.physics.cached import zonal_factors
 from physlit_aug.physics.color import srgb_to_linear
 from physlit_aug.physics.lights import DirectionalLights, Lighting, PointLights
 from physlit_aug.physics.scene import SceneEstimate
-from physlit_aug.physics.sh import SH_COEFFICIENTS, sh_basis
+from physlit_aug.physics.sh import sh_basis, sh_fit_regulariser
 
 ALBEDO_FIT_FLOOR = 0.03
+FIT_SMOOTHNESS = 0.03
+"""Default ``smoothness`` of :func:`fit_lighting`: the weight of the fitted shading's mean squared
+gradient over all orientations (:func:`physlit_aug.physics.sh.sh_fit_regulariser`). A view shows
+few orientations, and an unpenalised order-2 fit turns the unseen ones into deep negative lobes
+that the ambient floor then fills with uniform light. Chosen on procedural rooms (seeds 4000000+,
+``benchmarks/relight_accuracy.py``'s measure) between the value best for estimated scenes and the
+one best for true scenes; the benchmark reports on other rooms."""
 
 
 def image_to_batch(name: str, image: object) -> tuple[Tensor, bool, torch.dtype]:
@@ -169,13 +176,15 @@ def sh_basis_maps(normals: Tensor) -> Tensor:
     return sh_basis(normals.flatten(2), dim=1)
 
 
-def fit_lighting(image: Tensor, scene: SceneEstimate, ridge: float = 1e-3) -> Lighting:
+def fit_lighting(image: Tensor, scene: SceneEstimate, ridge: float = 1e-3,
+                 smoothness: float = FIT_SMOOTHNESS) -> Lighting:
     """Least-squares SH lighting that explains ``image`` given ``scene`` (albedo and normals).
 
     The diffuse part of the linear image divided by albedo is the observed shading ``S``; SH
     coefficients are fitted so that ``E(n) / pi ~ S`` over pixels with albedo above
     :data:`ALBEDO_FIT_FLOOR` (and inside ``scene.mask``), by the regularised normal equations of
-    :func:`physlit_aug.physics.sh.sh_fit`.
+    :func:`physlit_aug.physics.sh.sh_fit` (``ridge`` and ``smoothness`` as there; see
+    :data:`FIT_SMOOTHNESS`).
 
     Returns:
         :class:`Lighting` with ``sh`` only, batch ``B``.
@@ -183,7 +192,7 @@ def fit_lighting(image: Tensor, scene: SceneEstimate, ridge: float = 1e-3) -> Li
     batch, _, _ = image_to_batch("image", image)
     b, _, height, width = batch.shape
     scene = match_scene(scene, b, height, width, batch.device, batch.dtype)
-    return fit_linear_lighting(srgb_to_linear(batch), scene, ridge)
+    return fit_linear_lighting(srgb_to_linear(batch), scene, ridge, smoothness=smoothness)
 
 
 def row_strips(height: int, row_pixels: int, max_pixels: int | None) -> list[slice]:
@@ -220,12 +229,12 @@ def scene_rows(scene: SceneEstimate, rows: slice) -> SceneEstimate:
 
 def fit_linear_lighting(image_linear: Tensor, scene: SceneEstimate, ridge: float = 1e-3,
                         basis: Tensor | None = None, max_pixels: int | None = None,
-                        srgb: bool = False) -> Lighting:
+                        srgb: bool = False, smoothness: float = FIT_SMOOTHNESS) -> Lighting:
     """:func:`fit_lighting` of a linear ``(B,3,H,W)`` image on a matching scene, unchecked.
 
     For callers that validated already (:class:`~physlit_aug.transforms.PhysicsRelight`). The
     normal equations are those of :func:`physlit_aug.physics.sh.sh_fit` (mean data term plus
-    ``ridge``), built from the channel-first basis; the result agrees with it to float rounding.
+    its penalty), built from the channel-first basis; the result agrees with it to float rounding.
 
     Args:
         image_linear: the image in linear RGB (sRGB with ``srgb=True``).
@@ -236,6 +245,8 @@ def fit_linear_lighting(image_linear: Tensor, scene: SceneEstimate, ridge: float
             pixels (bounds the memory of huge images); None: in one pass.
         srgb: the image is sRGB and is linearised strip by strip (a whole linear copy of a huge
             image, and the temporaries of converting it, never exist).
+        smoothness: weight of the shading's mean squared gradient over the sphere (see
+            :data:`FIT_SMOOTHNESS`).
     """
     if basis is not None and max_pixels is not None:
         raise ValueError("fit_linear_lighting: give basis or max_pixels, not both")
@@ -264,8 +275,8 @@ def fit_linear_lighting(image_linear: Tensor, scene: SceneEstimate, ridge: float
             gram, rhs, count = gram + terms[0], rhs + terms[1], count + terms[2]
     assert gram is not None and rhs is not None and count is not None
     count = count.clamp_min(1.0)  # (B,1,1)
-    eye = torch.eye(SH_COEFFICIENTS, dtype=gram.dtype, device=gram.device)
-    coefficients = torch.linalg.solve(gram / count + ridge * eye, rhs / count)  # (B,9,3)
+    penalty = sh_fit_regulariser(ridge, smoothness, gram)
+    coefficients = torch.linalg.solve(gram / count + penalty, rhs / count)  # (B,9,3)
     # Shading coefficients back to radiance: divided by A_l / pi.
     return Lighting(sh=coefficients / zonal_factors(gram.dtype, gram.device)[:, None])
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import math
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -70,6 +71,7 @@ from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.physics.shadows import screen_space_visibility
 from physlit_aug.relighting import (
+    FIT_SMOOTHNESS,
     fit_linear_lighting,
     image_to_batch,
     match_lighting,
@@ -200,6 +202,9 @@ class PhysicsRelight(nn.Module):
         auto_exposure: scale each new lighting so the image's mean luminance changes by exactly
             the draw's ``stops`` (a camera metering the scene, :func:`~physlit_aug.lighting.
             auto_expose`); False: an added lamp or sun also brightens the whole image.
+        fit_smoothness: weight of the smoothness prior in the fit of each image's own lighting
+            (:data:`~physlit_aug.relighting.FIT_SMOOTHNESS`, :func:`~physlit_aug.relighting.
+            fit_lighting`); 0 is the plain ridge fit of earlier releases.
         mode: ``"physics"`` (relight any image through its estimated scene) or ``"latent"``
             (move W+ latents of a generator along a trained direction bank; see ``forward``).
         directions: a direction bank or its file (``training/train_directions.py``). In physics
@@ -247,7 +252,8 @@ class PhysicsRelight(nn.Module):
     def __init__(self, severity: int = 3, p: float = 1.0, seed: int | None = None,
                  depth: Any = None, intrinsics: Any = None, fov_deg: float | None = None,
                  shadows: bool = True, max_side: int = 512, *, auto_exposure: bool = True,
-                 mode: str = "physics", directions: Any = None, generator: Any = None,
+                 fit_smoothness: float = FIT_SMOOTHNESS, mode: str = "physics",
+                 directions: Any = None, generator: Any = None,
                  alpha_range: tuple[float, float] | None = None, compiled: bool = False) -> None:
         super().__init__()
         severity_level(severity)
@@ -268,6 +274,10 @@ class PhysicsRelight(nn.Module):
         self.shadows = shadows
         self.max_side = max_side
         self.auto_exposure = bool(auto_exposure)
+        if (isinstance(fit_smoothness, bool) or not isinstance(fit_smoothness, (int, float))
+                or not 0.0 <= fit_smoothness < math.inf):
+            raise ValueError(f"fit_smoothness must be a finite number >= 0, got {fit_smoothness!r}")
+        self.fit_smoothness = float(fit_smoothness)
         if not isinstance(compiled, bool):
             raise TypeError(f"compiled must be a bool, got {type(compiled).__name__}")
         self.compiled = compiled
@@ -291,6 +301,8 @@ class PhysicsRelight(nn.Module):
     def extra_repr(self) -> str:
         return (f"severity={self.severity}, p={self.p}, seed={self.seed}, shadows={self.shadows}, "
                 f"auto_exposure={self.auto_exposure}"
+                + ("" if self.fit_smoothness == FIT_SMOOTHNESS
+                   else f", fit_smoothness={self.fit_smoothness}")
                 + (", compiled=True" if self.compiled else ""))
 
     @property
@@ -409,7 +421,7 @@ class PhysicsRelight(nn.Module):
             # Huge batch: global terms strip by strip, shading buffers only while shading.
             if base is None:
                 base = fit_linear_lighting(batch_image, scene, max_pixels=STRIP_PIXELS,
-                                           srgb=True)
+                                           srgb=True, smoothness=self.fit_smoothness)
             else:
                 base = match_lighting(base, b, batch_image.device, batch_image.dtype)
             mean_basis = mean_sh_basis(scene, max_pixels=STRIP_PIXELS)
@@ -423,7 +435,8 @@ class PhysicsRelight(nn.Module):
         # One SH basis serves the fit, the metering and the ratio shading.
         basis = sh_basis_maps(scene.normals)
         if base is None:
-            base = fit_linear_lighting(linear, scene, basis=basis)
+            base = fit_linear_lighting(linear, scene, basis=basis,
+                                       smoothness=self.fit_smoothness)
         else:
             base = match_lighting(base, b, batch_image.device, batch_image.dtype)
         mean_basis = mean_sh_basis(scene, basis=basis)

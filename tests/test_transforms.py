@@ -168,6 +168,26 @@ def test_bad_arguments_are_named() -> None:
         PhysicsRelight(seed="0")  # type: ignore[arg-type]
     with pytest.raises(TypeError, match="params must be RelightParams"):
         _transform()(_image(), params={"stops": 1}, depth=_depth())  # type: ignore[arg-type]
+    for bad in (-0.1, float("nan"), float("inf"), True, "0.1"):
+        with pytest.raises(ValueError, match="fit_smoothness must be a finite number"):
+            PhysicsRelight(fit_smoothness=bad)  # type: ignore[arg-type]
+
+
+def test_fit_smoothness_is_the_prior_of_the_fit_the_relight_starts_from() -> None:
+    from physlit_aug.relighting import FIT_SMOOTHNESS, fit_lighting
+
+    scene, image = _given_scene(2, 24), _image(2)
+    params = PhysicsRelight(severity=4, seed=1).make_params(scene)
+    outputs = {}
+    for smoothness in (0.0, FIT_SMOOTHNESS):
+        t = PhysicsRelight(severity=4, fit_smoothness=smoothness)
+        outputs[smoothness] = t(image, scene=scene, params=params)
+        # the same as handing the transform that fit as the image's own lighting
+        base = fit_lighting(image, scene, smoothness=smoothness)
+        expected = t.transform(image, scene, params, base=base)
+        torch.testing.assert_close(outputs[smoothness], expected)
+    assert not torch.allclose(outputs[0.0], outputs[FIT_SMOOTHNESS], atol=1e-3)
+    assert "fit_smoothness=0.0" in repr(PhysicsRelight(fit_smoothness=0.0))
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])

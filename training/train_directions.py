@@ -92,6 +92,7 @@ from physlit_aug.lighting import RelightParams, scale_change
 from physlit_aug.physics.color import linear_to_srgb, srgb_to_linear
 from physlit_aug.physics.geometry import sobel_normals
 from physlit_aug.physics.scene import SceneEstimate
+from physlit_aug.relighting import FIT_SMOOTHNESS
 from physlit_aug.transforms import PhysicsRelight
 from training import losses
 from training.config import ConfigError, as_dict, parse_section, read_yaml
@@ -158,6 +159,7 @@ class PhysicsConfig:
     phong_exponent: float = 16.0
     elevation_deg: tuple[float, float] = (15.0, 60.0)
     keep_exposure: bool = False       # targets without exposure change (stops 0)
+    fit_smoothness: float = FIT_SMOOTHNESS  # the fit of each image's own lighting (the product's)
 
 
 @dataclass(frozen=True)
@@ -391,7 +393,8 @@ def make_estimators(config: Config, seed: int) -> Estimators:
     else:
         decomposer = get_decomposer("bundled")
     relighter = PhysicsRelight(severity=config.physics.severity, seed=seed,
-                               intrinsics=decomposer, shadows=config.physics.shadows)
+                               intrinsics=decomposer, shadows=config.physics.shadows,
+                               fit_smoothness=config.physics.fit_smoothness)
     return Estimators(config=e, relighter=relighter, decomposer=decomposer)
 
 

@@ -39,6 +39,7 @@ from physlit_aug.estimators.depth import GivenDepth
 from physlit_aug.image_types import to_batch
 from physlit_aug.lighting import RelightParams, sample_relight_params
 from physlit_aug.physics.scene import SceneEstimate
+from physlit_aug.relighting import FIT_SMOOTHNESS
 
 __all__ = ["PhysicsRelight", "params_from_dict"]
 
@@ -133,6 +134,8 @@ class PhysicsRelight(ImageOnlyTransform):
         p: probability of applying the transform (albumentations' convention, default 0.5).
         auto_exposure: re-expose after an added lamp or sun (see
             :class:`physlit_aug.PhysicsRelight`).
+        fit_smoothness: the smoothness prior of the fit of the image's own lighting (see
+            :class:`physlit_aug.PhysicsRelight`).
         compiled: shade and trace shadows with the ``torch.compile``'d stages (see
             :class:`physlit_aug.PhysicsRelight`).
 
@@ -173,14 +176,17 @@ class PhysicsRelight(ImageOnlyTransform):
         max_side: int = Field(default=512, ge=16, strict=True)
         depth_holes: Literal["error", "fill"] = "fill"
         auto_exposure: bool = Field(default=True, strict=True)
+        fit_smoothness: float = Field(default=FIT_SMOOTHNESS, ge=0.0, allow_inf_nan=False)
         compiled: bool = Field(default=False, strict=True)
 
     def __init__(self, severity: int = 3, depth: Any = None, intrinsics: Any = None,
                  fov_deg: float | None = None, shadows: bool = True, max_side: int = 512,
                  depth_holes: Literal["error", "fill"] = "fill", p: float = 0.5,
-                 auto_exposure: bool = True, compiled: bool = False) -> None:
+                 auto_exposure: bool = True, compiled: bool = False,
+                 fit_smoothness: float = FIT_SMOOTHNESS) -> None:
         super().__init__(p=p)
         self.auto_exposure = auto_exposure
+        self.fit_smoothness = fit_smoothness
         self.compiled = compiled
         self.severity = severity
         self.depth = _unbox(depth)
@@ -194,13 +200,14 @@ class PhysicsRelight(ImageOnlyTransform):
         self._relight = core.PhysicsRelight(severity=severity, p=1.0, seed=0, depth=self.depth,
                                             intrinsics=self.intrinsics, fov_deg=fov_deg,
                                             shadows=shadows, max_side=max_side,
-                                            auto_exposure=auto_exposure, compiled=compiled)
+                                            auto_exposure=auto_exposure, compiled=compiled,
+                                            fit_smoothness=fit_smoothness)
         # The scene estimated for the draw, reused by apply() when it receives the same array.
         self._scene_cache: tuple[np.ndarray, SceneEstimate] | None = None
 
     def get_transform_init_args_names(self) -> tuple[str, ...]:
         return ("severity", "depth", "intrinsics", "fov_deg", "shadows", "max_side",
-                "depth_holes", "auto_exposure", "compiled")
+                "depth_holes", "auto_exposure", "compiled", "fit_smoothness")
 
     def _scene(self, image: np.ndarray, depth: np.ndarray | None) -> SceneEstimate:
         rgb, _, _ = to_batch("image", image)

@@ -53,6 +53,7 @@ from physlit_aug.estimators.depth import HOLE_POLICIES, GivenDepth
 from physlit_aug.image_types import to_batch
 from physlit_aug.lighting import RelightParams
 from physlit_aug.physics.scene import SceneEstimate
+from physlit_aug.relighting import FIT_SMOOTHNESS
 
 __all__ = ["Depth", "PhysicsRelight", "depth_batch", "resample_depth"]
 
@@ -261,6 +262,8 @@ class PhysicsRelight(v2.Transform):
             in the scene's ``mask``) or ``"error"``.
         auto_exposure: re-expose after an added lamp or sun (see
             :class:`physlit_aug.PhysicsRelight`).
+        fit_smoothness: the smoothness prior of the fit of the image's own lighting (see
+            :class:`physlit_aug.PhysicsRelight`).
         compiled: shade and trace shadows with the ``torch.compile``'d stages (see
             :class:`physlit_aug.PhysicsRelight`).
 
@@ -282,14 +285,16 @@ class PhysicsRelight(v2.Transform):
     def __init__(self, severity: int = 3, p: float = 1.0, seed: int | None = None,
                  depth: Any = None, intrinsics: Any = None, fov_deg: float | None = None,
                  shadows: bool = True, max_side: int = 512, depth_holes: str = "fill", *,
-                 auto_exposure: bool = True, compiled: bool = False) -> None:
+                 auto_exposure: bool = True, compiled: bool = False,
+                 fit_smoothness: float = FIT_SMOOTHNESS) -> None:
         super().__init__()
         if depth_holes not in HOLE_POLICIES:
             raise ValueError(f"depth_holes must be one of {HOLE_POLICIES}, got {depth_holes!r}")
         self.relight = core.PhysicsRelight(severity=severity, p=p, seed=seed, depth=depth,
                                            intrinsics=intrinsics, fov_deg=fov_deg,
                                            shadows=shadows, max_side=max_side,
-                                           auto_exposure=auto_exposure, compiled=compiled)
+                                           auto_exposure=auto_exposure, compiled=compiled,
+                                           fit_smoothness=fit_smoothness)
         self.depth_holes = depth_holes
         self.last_params: RelightParams | None = None
         self._replay_params: RelightParams | None = None

@@ -103,10 +103,11 @@ def physics_draw(relighter: PhysicsRelight, scene: SceneEstimate, context: Relig
 def trained_physics(bank: DirectionBank) -> dict[str, Any]:
     """The physics targets ``bank`` was trained with (its training config; keys it lacks take the
     defaults of ``training/train_directions.py``'s ``PhysicsConfig``): ``severity``, ``shadows``,
-    ``roughness``, ``f0``, ``keep_exposure``."""
+    ``roughness``, ``f0``, ``keep_exposure``, and ``fit_smoothness`` (0 where the bank lacks it:
+    it was trained before the fit of the image's own lighting had its smoothness prior)."""
     recorded = bank.training_config.get("config", {}).get("physics", {})
-    physics = {"severity": 4, "shadows": True, "roughness": 0.4, "f0": 0.04,
-               "keep_exposure": False}
+    physics: dict[str, Any] = {"severity": 4, "shadows": True, "roughness": 0.4, "f0": 0.04,
+                               "keep_exposure": False, "fit_smoothness": 0.0}
     if isinstance(recorded, Mapping):
         physics.update({k: recorded[k] for k in physics if k in recorded})
     return physics
@@ -181,8 +182,9 @@ class LatentRelight(nn.Module):
         self.physics = trained_physics(self.bank)
         if self.bank.condition == "shading":  # the physics it was trained to follow
             # Seeded afresh from the caller's stream before every draw (conditions).
-            self.relighter = PhysicsRelight(severity=int(self.physics["severity"]),
-                                            shadows=bool(self.physics["shadows"]), seed=0)
+            self.relighter = PhysicsRelight(
+                severity=int(self.physics["severity"]), shadows=bool(self.physics["shadows"]),
+                fit_smoothness=float(self.physics["fit_smoothness"]), seed=0)
 
     @torch.no_grad()
     def conditions(self, batch: int, generator: torch.Generator,

@@ -304,14 +304,31 @@ def sh_project_equirect(env: Tensor) -> Tensor:
     return torch.matmul(weighted, basis.reshape(height * width, SH_COEFFICIENTS)).transpose(1, 2)
 
 
+def sh_fit_regulariser(ridge: float, smoothness: float, like: Tensor) -> Tensor:
+    """The ``(9,9)`` diagonal penalty of :func:`sh_fit` on the shading coefficients ``c``:
+    ``ridge ||c||^2 + smoothness * mean_sphere |grad S|^2``.
+
+    For ``S = sum_k c_k Y_k`` with orthonormal ``Y_k`` the spherical Laplacian gives
+    ``int_sphere |grad S|^2 = sum_k l_k (l_k + 1) c_k^2`` (Green's identity, ``Y_lm`` are its
+    eigenfunctions with eigenvalue ``-l(l+1)``), so the mean over the sphere is that sum over
+    ``4 pi``: band 0 is free, band 2 costs three times band 1.
+    """
+    if ridge < 0.0 or smoothness < 0.0:
+        raise ValueError(f"ridge and smoothness must be >= 0, got {ridge} and {smoothness}")
+    dirichlet = torch.tensor([band * (band + 1) for band in SH_BAND], dtype=like.dtype,
+                             device=like.device) / (4.0 * math.pi)
+    return torch.diag(ridge + smoothness * dirichlet)
+
+
 def sh_fit(normals: Tensor, shading: Tensor, mask: Tensor | None = None,
-           ridge: float = 1e-3) -> Tensor:
+           ridge: float = 1e-3, smoothness: float = 0.0) -> Tensor:
     """Least-squares SH environment explaining a diffuse shading map.
 
     The shading model is ``S(n) = sh_irradiance(n, L) / pi = sum_k c_k Y_k(n)`` with the shading
     coefficients ``c_k = A_l L_k / pi``. Per batch element and channel this solves
 
-        ``min_c 1/n sum_{i in mask} (sum_k c_k Y_k(n_i) - s_i)^2 + ridge ||c||^2``
+        ``min_c 1/n sum_{i in mask} (sum_k c_k Y_k(n_i) - s_i)^2 + ridge ||c||^2
+        + smoothness * mean_sphere |grad S|^2``
 
     by the normal equations (Tikhonov regularisation) and returns ``L_k = pi c_k / A_l``. The data
     term is a mean over the ``n`` selected pixels, so ``ridge`` does not depend on the image size,
@@ -320,13 +337,16 @@ def sh_fit(normals: Tensor, shading: Tensor, mask: Tensor | None = None,
     (1.2% for the default), in every band alike. Where the normals cover only part of the sphere
     (a camera sees one hemisphere) the ridge keeps the poorly observed combinations small. With
     ``ridge > 0`` the system is solvable even when the mask selects fewer than 9 pixels; an empty
-    mask gives ``L = 0``.
+    mask gives ``L = 0``. ``smoothness`` (:func:`sh_fit_regulariser`) penalises the shading's
+    gradient over all orientations, leaving the ambient term free: where a view shows few
+    orientations (a room's walls, floor and ceiling) it keeps the unseen ones from ringing.
 
     Args:
         normals: ``(B,3,H,W)`` unit normals.
         shading: ``(B,C,H,W)`` diffuse shading ``E / pi`` (linear).
         mask: optional ``(B,1,H,W)`` bool, pixels to use (others may hold anything, NaN included).
         ridge: Tikhonov weight (``>= 0``; 0 needs at least 9 well-spread normals).
+        smoothness: weight of the mean squared gradient of the shading over the sphere (``>= 0``).
 
     Returns:
         ``(B,9,C)`` radiance coefficients ``L``.
@@ -358,8 +378,8 @@ def sh_fit(normals: Tensor, shading: Tensor, mask: Tensor | None = None,
     design_t = (design * weights[..., None]).transpose(1, 2)  # (B, 9, N)
     gram = torch.matmul(design_t, design) / count
     rhs = torch.matmul(design_t, target) / count
-    eye = torch.eye(SH_COEFFICIENTS, dtype=design.dtype, device=design.device)
-    shading_coefficients = torch.linalg.solve(gram + ridge * eye, rhs)
+    penalty = sh_fit_regulariser(ridge, smoothness, design)
+    shading_coefficients = torch.linalg.solve(gram + penalty, rhs)
     return shading_coefficients * (math.pi / _per_coefficient(SH_ZONAL_A, design))[:, None]
 
 

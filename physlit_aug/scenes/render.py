@@ -362,13 +362,13 @@ def shade(geometry: RoomGeometry, lighting: Lighting, visibility: Tensor
         visibility ``(B,N+M,H,W)`` -> shading ``(B,3,H,W)``, specular ``(B,3,H,W)``.
     """
     on = lights_on(lighting)
-    patterns, group = torch.unique(on, dim=0, return_inverse=True)
-    if patterns.shape[0] == 1:
-        lit = [k for k, flag in enumerate(patterns[0].tolist()) if flag]
-        everyone = torch.arange(lighting.batch_size, device=on.device)
-        parts = [(everyone, lit)]
+    everyone = torch.arange(lighting.batch_size, device=on.device)
+    parts: list[tuple[Tensor, list[int]]]
+    if on.shape[1] == 0:  # an environment alone (torch.unique cannot group zero columns)
+        parts = [(everyone, [])]
     else:
-        parts = [((group == g).nonzero().squeeze(1),
+        patterns, group = torch.unique(on, dim=0, return_inverse=True)
+        parts = [((group == g).nonzero().squeeze(1) if patterns.shape[0] > 1 else everyone,
                   [k for k, flag in enumerate(pattern.tolist()) if flag])
                  for g, pattern in enumerate(patterns)]
     shading = geometry.normals.new_empty(geometry.normals.shape)

@@ -62,6 +62,8 @@ def _compose(transforms: list[Any], seed: int | None = 0) -> A.Compose:
     ({"p": -0.1}, "p"), ({"fov_deg": 0.0}, "fov_deg"), ({"max_side": 8}, "max_side"),
     ({"depth_holes": "zero"}, "depth_holes"), ({"shadows": "yes"}, "shadows"),
     ({"auto_exposure": "no"}, "auto_exposure"), ({"compiled": 1}, "compiled"),
+    ({"fit_smoothness": -0.1}, "fit_smoothness"), ({"fit_smoothness": float("nan")},
+                                                    "fit_smoothness"),
     ({"depth": np.ones((4, 4))}, "'depth' target"), ({"intrinsics": 3}, "estimator name"),
 ])
 def test_init_schema_refuses_bad_arguments(kwargs: dict[str, Any], message: str) -> None:
@@ -84,6 +86,7 @@ def test_init_keeps_valid_arguments_and_estimator_objects() -> None:
     assert t._relight.auto_exposure
     assert not PhysicsRelight(auto_exposure=False)._relight.auto_exposure
     assert not t._relight.compiled and PhysicsRelight(compiled=True)._relight.compiled
+    assert PhysicsRelight(fit_smoothness=0.0)._relight.fit_smoothness == 0.0
     assert PhysicsRelight().p == 0.5  # albumentations' default probability
 
 
@@ -220,7 +223,7 @@ def test_serialisation_round_trip() -> None:
     t = PhysicsRelight(severity=2, intrinsics="retinex", fov_deg=55.0, shadows=False, p=0.75)
     assert t.get_transform_init_args_names() == (
         "severity", "depth", "intrinsics", "fov_deg", "shadows", "max_side", "depth_holes",
-        "auto_exposure", "compiled")
+        "auto_exposure", "compiled", "fit_smoothness")
     saved = json.loads(json.dumps(A.to_dict(A.Compose([t]))))
     entry = saved["transform"]["transforms"][0]
     assert entry["__class_fullname__"] == "physlit_aug.adapters.albumentations.PhysicsRelight"

@@ -214,6 +214,7 @@ def test_hyperparameters_are_forwarded() -> None:
     assert (t.severity, t.p, t.seed, t.relight.shadows) == (2, 0.25, 9, False)
     assert not t.relight.auto_exposure and _relight().relight.auto_exposure
     assert _relight(compiled=True).relight.compiled and not t.relight.compiled
+    assert _relight(fit_smoothness=0.0).relight.fit_smoothness == 0.0
     assert "severity=2" in repr(t) and "depth_holes='fill'" in repr(t)
     with pytest.raises(ValueError):
         _relight(severity=7)

@@ -173,6 +173,8 @@ def test_a_shading_bank_follows_a_physics_relighting_of_each_image(tmp_path: Pat
     ws = G.mapping(torch.randn(2, 12, generator=torch.Generator().manual_seed(2)))
     relight = LatentRelight(path, G, seed=5)
     assert relight.relighter is not None and relight.relighter.severity == 5
+    # a bank that does not record its fit was trained before the fit's smoothness prior
+    assert relight.relighter.fit_smoothness == 0.0
     params = relight.make_params(2, ws)
     assert params.sh.shape == (2, 75) and torch.isfinite(params.sh).all()
     assert params.sh[:, 27:].abs().sum() > 0  # the rendering changed the images
@@ -195,3 +197,16 @@ def test_a_shading_bank_follows_a_physics_relighting_of_each_image(tmp_path: Pat
     data = GeneratedRelit(relight, n=2, num_variants=2, seed=4)
     item = data[1]
     assert item["sh"].shape == (2, 75) and torch.equal(data[1]["variants"], item["variants"])
+
+
+def test_trained_physics_reads_what_the_bank_recorded_and_defaults_the_rest() -> None:
+    from physlit_aug.latent.relight import trained_physics
+
+    bank = DirectionBank(2, 4, 8, weighting="linear", condition="shading")
+    bank.training_config = {"config": {"physics": {"severity": 3, "fit_smoothness": 0.05,
+                                                   "unknown": 1}}}
+    physics = trained_physics(bank)
+    assert physics["severity"] == 3 and physics["fit_smoothness"] == 0.05
+    assert physics["shadows"] is True and "unknown" not in physics
+    bank.training_config = {}
+    assert trained_physics(bank)["fit_smoothness"] == 0.0

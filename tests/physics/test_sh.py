@@ -19,6 +19,7 @@ from physlit_aug.physics.sh import (
     SH_ZONAL_A,
     sh_basis,
     sh_fit,
+    sh_fit_regulariser,
     sh_irradiance,
     sh_project_directional,
     sh_project_disk,
@@ -508,21 +509,57 @@ def test_fit_ridge_shrinks_and_regularises_few_pixels() -> None:
     assert torch.equal(empty, torch.zeros_like(empty))
 
 
-def test_fit_ridge_shrinkage_is_uniform_on_a_spherical_design() -> None:
-    # the 12 icosahedron vertices (randomly rotated) average degree-4 polynomials exactly, so the
-    # mean of Y_a Y_b over them is delta_ab / (4 pi) and the ridge solution is L / (1 + 4 pi ridge)
+def spherical_design_normals(gen: torch.Generator) -> Tensor:
+    """The 12 icosahedron vertices, randomly rotated, as a ``(1,3,3,4)`` normal map: they average
+    polynomials of degree 4 exactly, so the mean of ``Y_a Y_b`` over them is
+    ``delta_ab / (4 pi)``."""
     golden = (1 + math.sqrt(5)) / 2
     base = [(0.0, s1, s2 * golden) for s1 in (1.0, -1.0) for s2 in (1.0, -1.0)]
     vertices = torch.tensor([v[k:] + v[:k] for v in base for k in range(3)], dtype=F64)
     vertices = vertices / vertices.norm(dim=-1, keepdim=True)
+    return (vertices @ random_rotations(1, gen)[0].T).T.reshape(1, 3, 3, 4)
+
+
+def test_fit_ridge_shrinkage_is_uniform_on_a_spherical_design() -> None:
+    # on the design the ridge solution is L / (1 + 4 pi ridge)
     gen = torch.Generator().manual_seed(25)
-    vertices = vertices @ random_rotations(1, gen)[0].T
-    normals = vertices.T.reshape(1, 3, 3, 4)
+    normals = spherical_design_normals(gen)
     sh = torch.randn(1, 9, 3, generator=gen, dtype=F64)
     shading = shading_of(normals, sh)
     for ridge in (0.0, 1e-3, 0.05):
         fitted = sh_fit(normals, shading, ridge=ridge)
         assert torch.allclose(fitted, sh / (1 + 4 * math.pi * ridge), atol=2e-5)
+
+
+def test_smoothness_penalty_is_the_mean_squared_surface_gradient() -> None:
+    # Monte Carlo over uniform directions: the tangential gradient of S(x / |x|) by autograd (the
+    # radial part of the gradient of a function of x / |x| is zero), against c^T P c
+    gen = torch.Generator().manual_seed(26)
+    coefficients = torch.randn(4, 9, generator=gen, dtype=F64)
+    directions = unit_vectors(200_000, gen).requires_grad_(True)
+    basis = literal_sloan_basis(directions / directions.norm(dim=-1, keepdim=True))
+    penalty = sh_fit_regulariser(0.0, 1.0, coefficients)
+    for c in coefficients:
+        (gradient,) = torch.autograd.grad((basis @ c).sum(), directions, retain_graph=True)
+        monte_carlo = float(gradient.pow(2).sum(dim=-1).mean())
+        assert float(c @ penalty @ c) == pytest.approx(monte_carlo, rel=0.02)
+    assert torch.equal(sh_fit_regulariser(0.5, 0.0, coefficients), 0.5 * torch.eye(9, dtype=F64))
+    with pytest.raises(ValueError, match="smoothness must be >= 0"):
+        sh_fit_regulariser(1e-3, -1.0, coefficients)
+
+
+def test_fit_smoothness_shrinks_band_l_by_its_dirichlet_eigenvalue() -> None:
+    # on the spherical design the data term is |c - c_true|^2 / (4 pi), so the solution is
+    # c_true / (1 + 4 pi ridge + smoothness l (l + 1)): band 0 untouched
+    gen = torch.Generator().manual_seed(27)
+    normals = spherical_design_normals(gen)
+    sh = torch.randn(1, 9, 3, generator=gen, dtype=F64)
+    shading = shading_of(normals, sh)
+    laplace = torch.tensor([band * (band + 1) for band in BAND], dtype=F64)[:, None]
+    for ridge, smoothness in ((0.0, 0.05), (1e-3, 0.3)):
+        fitted = sh_fit(normals, shading, ridge=ridge, smoothness=smoothness)
+        expected = sh / (1 + 4 * math.pi * ridge + smoothness * laplace)
+        assert torch.allclose(fitted, expected, atol=2e-5)
 
 
 def test_fit_float32_and_gradcheck() -> None:

@@ -205,7 +205,7 @@ def test_fit_lighting_recovers_the_environment() -> None:
     light = _lighting()
     env_only = pa.Lighting(sh=light.sh)
     image = linear_to_srgb(pa.render(scene, env_only))
-    fitted = pa.fit_lighting(image, scene, ridge=1e-8)
+    fitted = pa.fit_lighting(image, scene, ridge=1e-8, smoothness=0.0)
     reproduced = pa.render(scene, fitted)
     torch.testing.assert_close(reproduced, pa.render(scene, env_only), atol=1e-4, rtol=1e-3)
 

@@ -185,3 +185,14 @@ def test_shading_by_lit_groups_equals_shading_with_every_light() -> None:
                                          out.f0, out.visibility)
     assert torch.equal(diffuse, out.shading)
     assert torch.equal(specular, out.specular)
+
+
+def test_an_environment_without_discrete_lights_renders_like_lights_turned_off() -> None:
+    rooms = sample_rooms([5, 6], size=(24, 32))
+    overcast, _ = lighting_preset(rooms, "overcast", torch.Generator().manual_seed(0))
+    assert overcast.num_point_lights > 0  # carried, at zero intensity
+    with_lights = render_room(rooms, overcast)
+    alone = render_room(rooms, Lighting(sh=overcast.sh), exposure=with_lights.exposure)
+    assert alone.visibility.shape[1] == 0
+    torch.testing.assert_close(alone.image_srgb, with_lights.image_srgb, atol=1e-6, rtol=0)
+    torch.testing.assert_close(alone.shading, with_lights.shading, atol=1e-6, rtol=1e-6)

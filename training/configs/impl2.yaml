@@ -34,6 +34,7 @@ physics:
   roughness: 0.4
   f0: 0.04
   keep_exposure: true        # the embedded generator renders auto-exposed rooms: no stops
+  fit_smoothness: 0.03       # the product's fit of each image's own lighting (FIT_SMOOTHNESS)
 train:
   iterations: 500
   batch_size: 16               # the encoder reads 75 numbers: twice the draws per step

@@ -1,0 +1,268 @@
+"""Relight accuracy against ground truth: is a relit image what the room shows under the new light?
+
+    python benchmarks/relight_accuracy.py [--rooms 48] [--size 128] [--out benchmarks/results]
+
+Held-out procedural rooms (seeds from :data:`SEED_OFFSET`, far from the estimators' training
+seeds) under an overcast sky are relit at every severity, one draw per room and severity. The
+reference is the renderer's exact image of the same room under its true lighting changed by the
+same draw: rotation, exposure, colour temperature and ambient applied to the true environment,
+the same lamp and sun, the same auto-exposure, and the renderer's ray-traced shadows (a sun only
+enters through the window). Compared in one run, on the same rooms and draws:
+
+* **ours, estimated scene**: ``PhysicsRelight``'s default estimators (what users get); the draw
+  is made on the estimated scene with the same seed, so the lamp's anchor pixel, its depth
+  fraction, the lights' power shares and every angle are the same numbers;
+* **ours, true scene**: the same relight from the room's true depth, normals and albedo;
+* the same two with the image's own lighting fitted without the smoothness prior
+  (``fit_lighting(..., smoothness=0)``, passed as ``base``: the fit of earlier releases);
+* **unchanged**: the input image;
+* oracles that *see the reference* (no augmentation can): the best global gain per channel (all
+  an exposure / white-balance jitter can do), the best smooth gain field per channel (a quadratic
+  polynomial in x and y, fitted by least squares in linear RGB: it contains the linear and
+  corner gradients of albumentations' ``Illumination``), and our estimated-scene relight followed
+  by the best global gain (its spatial error alone).
+
+Reported: PSNR (sRGB, in [0, 1]) and SSIM to the exact render, mean over rooms with the
+standard error, per severity; and, pooled over severities, split by the lights the draw added
+(a lamp without a sun, a sun, neither): where geometry and shadows matter most.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make the repository importable
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import kornia
+import torch
+from torch import Tensor
+
+from physlit_aug.lighting import MeterGrid, auto_expose, relit_lighting, sample_relight_params
+from physlit_aug.physics.color import linear_to_srgb, srgb_to_linear
+from physlit_aug.physics.geometry import depth_to_points
+from physlit_aug.physics.lights import Lighting
+from physlit_aug.relighting import fit_lighting
+from physlit_aug.scenes import lighting_preset, render_room, sample_rooms, scale_lighting
+from physlit_aug.transforms import PhysicsRelight
+
+SEED_OFFSET = 3_000_000
+"""First room seed (the estimators trained on seeds 0..255 and chose on 500000..500015)."""
+SEVERITIES = (1, 2, 3, 4, 5)
+METHODS = ("ours, estimated scene", "ours, true scene",
+           "ours, estimated scene, unsmoothed fit", "ours, true scene, unsmoothed fit",
+           "unchanged", "oracle: best global gain", "oracle: best quadratic gain field",
+           "ours, estimated scene + oracle global gain")
+ORACLES = frozenset(METHODS[5:])
+LIGHT_GROUPS = ("lamp, no sun", "sun", "neither")
+
+
+def gain_basis(height: int, width: int, order: int, like: Tensor) -> Tensor:
+    """Monomials ``x^i y^j`` with ``i + j <= order`` over ``[-1, 1]^2``, ``(P, H*W)``."""
+    y, x = torch.meshgrid(torch.linspace(-1.0, 1.0, height, dtype=like.dtype),
+                          torch.linspace(-1.0, 1.0, width, dtype=like.dtype), indexing="ij")
+    terms = [x**i * y**j for i in range(order + 1) for j in range(order + 1 - i)]
+    return torch.stack(terms).reshape(len(terms), -1).to(like.device)
+
+
+def fit_gain_field(source: Tensor, target: Tensor, order: int) -> Tensor:
+    """Least-squares gain field ``G`` (a polynomial of ``order`` in x, y, one per image and
+    channel) minimising ``||G * source - target||^2`` over linear ``(B,3,H,W)`` images; returns
+    ``G * source`` (order 0: one gain per channel)."""
+    batch, channels, height, width = source.shape
+    basis = gain_basis(height, width, order, source.double())  # (P, N)
+    s = source.double().reshape(batch, channels, 1, -1)
+    design = (basis * s).transpose(-1, -2)  # (B, C, N, P)
+    t = target.double().reshape(batch, channels, -1, 1)
+    coef = torch.linalg.lstsq(design, t).solution  # (B, C, P, 1)
+    return (design @ coef).reshape(source.shape).to(source.dtype)
+
+
+def psnr(a: Tensor, b: Tensor) -> Tensor:
+    """Per-image PSNR in dB of ``[0, 1]`` images."""
+    mse = (a - b).pow(2).mean(dim=(1, 2, 3)).clamp_min(1e-12)
+    return -10.0 * torch.log10(mse)
+
+
+def ssim(a: Tensor, b: Tensor) -> Tensor:
+    """Per-image SSIM (11-px Gaussian window, kornia)."""
+    return kornia.metrics.ssim(a, b, window_size=11).mean(dim=(1, 2, 3))
+
+
+def encode(linear: Tensor) -> Tensor:
+    return linear_to_srgb(linear.clamp(0.0, 1.0))
+
+
+def relit_by_method(image: Tensor, ours: dict[str, Tensor], exact: Tensor) -> dict[str, Tensor]:
+    """Every method's output (sRGB ``(B,3,H,W)``) for one batch of draws, given ours."""
+    source, target = srgb_to_linear(image), srgb_to_linear(exact)
+    estimated = ours["ours, estimated scene"]
+    return {
+        **ours,
+        "unchanged": image,
+        "oracle: best global gain": encode(fit_gain_field(source, target, 0)),
+        "oracle: best quadratic gain field": encode(fit_gain_field(source, target, 2)),
+        "ours, estimated scene + oracle global gain":
+            encode(fit_gain_field(srgb_to_linear(estimated), target, 0)),
+    }
+
+
+def measure(n: int, size: int, log: Callable[[str], None] = print,
+            seed_offset: int = SEED_OFFSET) -> dict[str, object]:
+    rooms = sample_rooms(list(range(seed_offset, seed_offset + n)), size=size)
+    lighting, _ = lighting_preset(rooms, "overcast", torch.Generator().manual_seed(0))
+    original = render_room(rooms, lighting)
+    image, exposure = original.image_srgb, original.exposure
+    true_scene = original.image_scene
+    # The overcast preset is an SH environment only (its lamps and sun are off), so the product's
+    # relit lighting (which keeps the SH part of its base) changes it completely.
+    true_light = Lighting(sh=original.lighting.sh * exposure[:, None, None])
+    transform = PhysicsRelight()
+    with torch.no_grad():
+        start = time.perf_counter()
+        estimated_scene = transform.estimate_scene(image)
+        log(f"estimated {n} scenes in {time.perf_counter() - start:.1f} s")
+        # One context per (scene, fit): the scene and the image's own lighting it starts from.
+        scenes = {"estimated scene": estimated_scene, "true scene": true_scene}
+        contexts = {}
+        for name, scene in scenes.items():
+            contexts[f"ours, {name}"] = (scene, transform.prepare(image, scene))
+            plain = fit_lighting(image, scene, smoothness=0.0)
+            contexts[f"ours, {name}, unsmoothed fit"] = (scene, transform.prepare(image, scene,
+                                                                                   base=plain))
+        true_context = contexts["ours, true scene"][1]
+    # The exact render's camera auto-exposes like ours, metering the true materials.
+    meter = MeterGrid(normals=true_scene.normals, albedo=true_scene.albedo,
+                      points=depth_to_points(true_scene.depth, true_scene.K))
+    per_image: dict[str, dict[str, list[float]]] = {m: {"psnr": [], "ssim": []} for m in METHODS}
+    lamp_flags: list[bool] = []
+    sun_flags: list[bool] = []
+    severity_of: list[int] = []
+    for severity in SEVERITIES:
+        with torch.no_grad():
+            draws = {name: sample_relight_params(scene, severity,
+                                                 torch.Generator().manual_seed(severity))
+                     for name, scene in scenes.items()}
+            params = draws["true scene"]
+            ours = {method: transform.transform(image, scene, draws[_scene_name(method)],
+                                                context=context)
+                    for method, (scene, context) in contexts.items()}
+            new_light = auto_expose(relit_lighting(true_light, params, true_context.mean_basis),
+                                    true_light, params, meter)
+            exact = render_room(rooms, scale_lighting(new_light, 1.0 / exposure),
+                                exposure=exposure, geometry=original.geometry).image_srgb
+        for method, out in relit_by_method(image, ours, exact).items():
+            per_image[method]["psnr"] += psnr(out, exact).tolist()
+            per_image[method]["ssim"] += ssim(out, exact).tolist()
+        lamp_flags += params.lamp_on.tolist()
+        sun_flags += params.sun_on.tolist()
+        severity_of += [severity] * n
+        log(f"severity {severity}: " + ", ".join(
+            f"{m} {sum(per_image[m]['psnr'][-n:]) / n:.1f} dB" for m in METHODS[:5]))
+    return {"per_image": per_image, "lamp": lamp_flags, "sun": sun_flags, "severity": severity_of}
+
+
+def _scene_name(method: str) -> str:
+    """``"ours, true scene, unsmoothed fit"`` -> ``"true scene"``."""
+    return method.split(", ")[1]
+
+
+def summarise(values: list[float]) -> dict[str, float]:
+    t = torch.tensor(values, dtype=torch.float64)
+    error = float(t.std() / len(values) ** 0.5) if len(values) > 1 else 0.0
+    return {"mean": float(t.mean()), "se": error, "n": len(values)}
+
+
+def tables(raw: dict[str, object]) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
+    """``{method: {group: {metric: summary}}}``, groups ``severity 1``.. ``all``, and by the
+    lights the draw added: ``lamp, no sun``, ``sun``, ``neither``."""
+    per_image: dict[str, dict[str, list[float]]] = raw["per_image"]  # type: ignore[assignment]
+    severity_of: list[int] = raw["severity"]  # type: ignore[assignment]
+    lamp: list[bool] = raw["lamp"]  # type: ignore[assignment]
+    sun: list[bool] = raw["sun"]  # type: ignore[assignment]
+    groups: dict[str, list[bool]] = {f"severity {s}": [v == s for v in severity_of]
+                                     for s in SEVERITIES}
+    groups["all"] = [True] * len(severity_of)
+    groups["lamp, no sun"] = [a and not b for a, b in zip(lamp, sun, strict=True)]
+    groups["sun"] = list(sun)
+    groups["neither"] = [not (a or b) for a, b in zip(lamp, sun, strict=True)]
+    out: dict[str, dict[str, dict[str, dict[str, float]]]] = {}
+    for method, metrics in per_image.items():
+        out[method] = {}
+        for group, keep in groups.items():
+            if any(keep):
+                out[method][group] = {
+                    metric: summarise([v for v, k in zip(values, keep, strict=True) if k])
+                    for metric, values in metrics.items()}
+    return out
+
+
+def markdown(summary: dict[str, dict[str, dict[str, dict[str, float]]]], n: int,
+             size: int) -> str:
+    def cell(method: str, group: str, metric: str = "psnr") -> str:
+        s = summary[method].get(group)
+        if s is None:
+            return "-"
+        value = s[metric]
+        return (f"{value['mean']:.1f} ± {value['se']:.1f}" if metric == "psnr"
+                else f"{value['mean']:.3f}")
+
+    def name(method: str) -> str:
+        return f"*{method}*" if method in ORACLES else method
+
+    counts = {group: summary[METHODS[0]].get(group, {}).get("psnr", {}).get("n", 0)
+              for group in LIGHT_GROUPS}
+    lines = [f"Relight accuracy against the exact render of the same change: {n} held-out rooms "
+             f"at {size}x{size}, one draw per room and severity "
+             "(`python benchmarks/relight_accuracy.py`). PSNR in dB (± s.e. over rooms); "
+             "oracles in italics see the reference.", "",
+             "| method | " + " | ".join(f"s{s}" for s in SEVERITIES)
+             + " | all | SSIM (all) |", "|---|" + "---|" * (len(SEVERITIES) + 2)]
+    for method in METHODS:
+        lines.append(f"| {name(method)} | "
+                     + " | ".join(cell(method, f"severity {s}") for s in SEVERITIES)
+                     + f" | {cell(method, 'all')} | {cell(method, 'all', 'ssim')} |")
+    lines += ["", "Pooled over severities, by the lights the draw added ("
+              + ", ".join(f"{group}: {counts[group]} draws" for group in LIGHT_GROUPS) + "):",
+              "", "| method | " + " | ".join(f"{g}: PSNR | SSIM" for g in LIGHT_GROUPS) + " |",
+              "|---|" + "---|---|" * len(LIGHT_GROUPS)]
+    for method in METHODS:
+        lines.append(f"| {name(method)} | " + " | ".join(
+            f"{cell(method, group)} | {cell(method, group, 'ssim')}" for group in LIGHT_GROUPS)
+            + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> dict[str, object]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--rooms", type=int, default=48)
+    parser.add_argument("--size", type=int, default=128)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out", default="benchmarks/results")
+    args = parser.parse_args(argv)
+    if args.rooms < 2 or args.size < 32:
+        parser.error("--rooms must be >= 2 and --size >= 32")
+    torch.set_num_threads(args.threads)
+    start = time.perf_counter()
+    raw = measure(args.rooms, args.size)
+    summary = tables(raw)
+    report = {"setup": {"rooms": args.rooms, "size": args.size, "seed_offset": SEED_OFFSET,
+                        "lighting": "overcast", "severities": list(SEVERITIES),
+                        "seconds": round(time.perf_counter() - start, 1)},
+              "summary": summary, "per_image": raw}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "relight_accuracy.json").write_text(json.dumps(report, indent=1) + "\n")
+    text = markdown(summary, args.rooms, args.size)
+    (out / "relight_accuracy.md").write_text(text)
+    print(text)
+    return report
+
+
+if __name__ == "__main__":
+    main()

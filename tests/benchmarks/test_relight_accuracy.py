@@ -1,0 +1,52 @@
+"""benchmarks/relight_accuracy.py: the oracles fit what they claim; the report runs end to end."""
+
+import importlib.util
+import json
+from pathlib import Path
+from types import ModuleType
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _module() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("relight_accuracy",
+                                                  ROOT / "benchmarks" / "relight_accuracy.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_gain_field_oracles_recover_gains_of_their_family() -> None:
+    ra = _module()
+    gen = torch.Generator().manual_seed(0)
+    source = 0.05 + 0.9 * torch.rand(2, 3, 12, 16, generator=gen)
+    y, x = torch.meshgrid(torch.linspace(-1, 1, 12), torch.linspace(-1, 1, 16), indexing="ij")
+    quadratic = 1.0 + 0.3 * x - 0.2 * y + 0.25 * x * y - 0.1 * y**2  # inside the family
+    gains = torch.tensor([0.7, 1.1, 1.4])[None, :, None, None]
+    torch.testing.assert_close(ra.fit_gain_field(source, gains * source, 0), gains * source)
+    target = gains * quadratic * source
+    torch.testing.assert_close(ra.fit_gain_field(source, target, 2), target, atol=1e-5, rtol=0)
+    # a global gain cannot follow the gradient; the fit is then the least-squares gain
+    global_fit = ra.fit_gain_field(source, target, 0)
+    assert float((global_fit - target).abs().max()) > 0.05
+    g = (source * target).sum((2, 3)) / (source * source).sum((2, 3))
+    torch.testing.assert_close(global_fit, g[..., None, None] * source, atol=1e-5, rtol=1e-5)
+
+
+def test_relight_accuracy_report(tmp_path: Path) -> None:
+    ra = _module()
+    report = ra.main(["--rooms", "4", "--size", "48", "--threads", "1", "--out", str(tmp_path)])
+    assert json.loads((tmp_path / "relight_accuracy.json").read_text()) == report
+    text = (tmp_path / "relight_accuracy.md").read_text()
+    for method in ra.METHODS:
+        assert f"| {method} |" in text or f"| *{method}* |" in text
+    summary = report["summary"]
+    assert summary["unchanged"]["all"]["psnr"]["n"] == 4 * len(ra.SEVERITIES)
+    # From the true scene the relight is closer to the exact render than leaving it unchanged,
+    # most of all at high severity (measured on 48 rooms: 21.2 against 10.1 dB at severity 5).
+    truth, unchanged = summary["ours, true scene"], summary["unchanged"]
+    assert truth["all"]["psnr"]["mean"] > unchanged["all"]["psnr"]["mean"] + 2.0
+    assert truth["severity 5"]["psnr"]["mean"] > unchanged["severity 5"]["psnr"]["mean"] + 4.0
