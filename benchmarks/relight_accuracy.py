@@ -24,7 +24,9 @@ enters through the window). Compared in one run, on the same rooms and draws:
 
 Reported: PSNR (sRGB, in [0, 1]) and SSIM to the exact render, mean over rooms with the
 standard error, per severity; and, pooled over severities, split by the lights the draw added
-(a lamp without a sun, a sun, neither): where geometry and shadows matter most.
+(a lamp without a sun, a sun, neither): where geometry and shadows matter most. Then, on
+``skimage.data`` photos (no ground truth), what the smoothness prior of the fit changes there
+(:func:`photo_fits`).
 """
 
 from __future__ import annotations
@@ -119,8 +121,8 @@ def measure(n: int, size: int, log: Callable[[str], None] = print,
     original = render_room(rooms, lighting)
     image, exposure = original.image_srgb, original.exposure
     true_scene = original.image_scene
-    # The overcast preset is an SH environment only (its lamps and sun are off), so the product's
-    # relit lighting (which keeps the SH part of its base) changes it completely.
+    # The overcast preset's lamps and sun are off: its lighting is the SH environment, all that
+    # relit_lighting keeps of a base, so the draw changes the whole true lighting.
     true_light = Lighting(sh=original.lighting.sh * exposure[:, None, None])
     transform = PhysicsRelight()
     with torch.no_grad():
@@ -170,6 +172,65 @@ def measure(n: int, size: int, log: Callable[[str], None] = print,
 def _scene_name(method: str) -> str:
     """``"ours, true scene, unsmoothed fit"`` -> ``"true scene"``."""
     return method.split(", ")[1]
+
+
+PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "camera")
+"""``skimage.data`` photos for the fit check (no ground truth; ``camera`` is grey)."""
+
+
+def photo_fits(max_side: int = 256) -> dict[str, dict[str, float]]:
+    """On photos, per fit (``smoothness`` 0 and the default): how much of the observed shading
+    (linear image over estimated albedo) the fitted environment leaves unexplained (mean
+    absolute residual over the mean), and how much uniform light the ambient floor then adds
+    (share of the view's mean shading): light the image does not show, which dims every
+    change the relight makes."""
+    import skimage.data
+    import torch.nn.functional as F
+
+    from physlit_aug.lighting import ambient_floor, mean_sh_basis
+    from physlit_aug.physics.color import luminance
+    from physlit_aug.physics.shading import diffuse_shading
+    from physlit_aug.relighting import FIT_SMOOTHNESS
+
+    transform = PhysicsRelight()
+    rows: dict[str, dict[str, float]] = {}
+    for name in PHOTOS:
+        array = getattr(skimage.data, name)()
+        array = array[..., None].repeat(3, axis=-1) if array.ndim == 2 else array[..., :3]
+        image = torch.from_numpy(array.copy()).permute(2, 0, 1)[None].float() / 255.0
+        scale = max_side / max(image.shape[-2:])
+        if scale < 1.0:
+            image = F.interpolate(image, scale_factor=scale, mode="area").clamp(0.0, 1.0)
+        with torch.no_grad():
+            scene = transform.estimate_scene(image)
+            mean_basis = mean_sh_basis(scene)
+            observed = srgb_to_linear(image) / scene.albedo.clamp_min(0.03)
+            row: dict[str, float] = {}
+            for label, smoothness in (("unsmoothed", 0.0), ("default", FIT_SMOOTHNESS)):
+                fit = fit_lighting(image, scene, smoothness=smoothness)
+                floored = ambient_floor(fit, mean_basis)
+                fitted = diffuse_shading(scene.normals, fit)
+                row[f"{label}_residual"] = float((fitted - observed).abs().mean()
+                                                 / observed.mean())
+                before = luminance(fitted, dim=1).mean()
+                after = luminance(diffuse_shading(scene.normals, floored), dim=1).mean()
+                row[f"{label}_floor_share"] = float((after - before) / after)
+        rows[name] = row
+    return rows
+
+
+def photos_markdown(rows: dict[str, dict[str, float]]) -> str:
+    lines = ["On `skimage.data` photos (longer side 256, default estimators; no ground truth): "
+             "the fitted environment's residual against the observed shading (image over "
+             "estimated albedo), and the share of the view's shading the ambient floor then "
+             "adds as uniform light, without and with the smoothness prior:", "",
+             "| photo | residual, unsmoothed | floor share, unsmoothed | residual, default | "
+             "floor share, default |", "|---|---|---|---|---|"]
+    for name, r in rows.items():
+        lines.append(f"| {name} | {r['unsmoothed_residual']:.2f} | "
+                     f"{r['unsmoothed_floor_share']:.2f} | {r['default_residual']:.2f} | "
+                     f"{r['default_floor_share']:.2f} |")
+    return "\n".join(lines) + "\n"
 
 
 def summarise(values: list[float]) -> dict[str, float]:
@@ -244,6 +305,8 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     parser.add_argument("--size", type=int, default=128)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", default="benchmarks/results")
+    parser.add_argument("--no-photos", action="store_true",
+                        help="skip the fit check on skimage.data photos")
     args = parser.parse_args(argv)
     if args.rooms < 2 or args.size < 32:
         parser.error("--rooms must be >= 2 and --size >= 32")
@@ -251,14 +314,17 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     start = time.perf_counter()
     raw = measure(args.rooms, args.size)
     summary = tables(raw)
+    photos = {} if args.no_photos else photo_fits()
     report = {"setup": {"rooms": args.rooms, "size": args.size, "seed_offset": SEED_OFFSET,
                         "lighting": "overcast", "severities": list(SEVERITIES),
                         "seconds": round(time.perf_counter() - start, 1)},
-              "summary": summary, "per_image": raw}
+              "summary": summary, "photos": photos, "per_image": raw}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "relight_accuracy.json").write_text(json.dumps(report, indent=1) + "\n")
     text = markdown(summary, args.rooms, args.size)
+    if photos:
+        text += "\n" + photos_markdown(photos)
     (out / "relight_accuracy.md").write_text(text)
     print(text)
     return report

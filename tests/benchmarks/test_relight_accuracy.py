@@ -50,3 +50,8 @@ def test_relight_accuracy_report(tmp_path: Path) -> None:
     truth, unchanged = summary["ours, true scene"], summary["unchanged"]
     assert truth["all"]["psnr"]["mean"] > unchanged["all"]["psnr"]["mean"] + 2.0
     assert truth["severity 5"]["psnr"]["mean"] > unchanged["severity 5"]["psnr"]["mean"] + 4.0
+    # On photos the unsmoothed fit needs the ambient floor to invent much of the view's light.
+    assert set(report["photos"]) == set(ra.PHOTOS) and "| chelsea |" in text
+    for row in report["photos"].values():
+        assert row["default_floor_share"] <= row["unsmoothed_floor_share"]
+        assert row["unsmoothed_floor_share"] > 0.3  # measured 0.42-0.71
