@@ -86,6 +86,7 @@ from physlit_aug.physics.color import luminance, srgb_to_linear
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.sh import sh_fit
 from physlit_aug.physics.shading import EPS, diffuse_shading
+from physlit_aug.relighting import FIT_SMOOTHNESS
 from training import losses
 from training import train_directions as td
 from training.light_basis import light_basis, lighting_residual
@@ -186,10 +187,12 @@ class HeldOutTargets:
     same for every bank (and the oracle) of an evaluation."""
 
     def __init__(self, G: Generator, severity: int, embedded: bool, keep_exposure: bool,
-                 offset: int = 0, lpips: LPIPS | None = None) -> None:
+                 offset: int = 0, lpips: LPIPS | None = None,
+                 fit_smoothness: float = td.PhysicsConfig.fit_smoothness) -> None:
         self.G, self.embedded, self.offset, self.lpips = G, embedded, offset, lpips
         self.config = td.Config(physics=td.PhysicsConfig(severity=severity,
-                                                         keep_exposure=keep_exposure))
+                                                         keep_exposure=keep_exposure,
+                                                         fit_smoothness=fit_smoothness))
         self.estimators = td.make_estimators(self.config, seed=0)  # the trainer's (impl2) targets
         self._chunks: dict[tuple[int, int], dict[str, Any]] = {}
 
@@ -608,6 +611,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--vary-exposure", action="store_true",
                         help="targets change the exposure too (stops drawn at --severity)")
     parser.add_argument("--generator", default=None, help="default: the embedded generator")
+    parser.add_argument("--fit-smoothness", type=float, default=td.PhysicsConfig.fit_smoothness,
+                        help="smoothness prior of the fit of each image's own lighting in the "
+                             "targets (default: the trainer's, as the bundled bank was trained; "
+                             f"the product's physics mode uses {FIT_SMOOTHNESS})")
     parser.add_argument("--oracle-relightings", type=int, default=ORACLE_RELIGHTINGS,
                         help="true relightings per room for the oracle row (embedded generator "
                              "only; 0: no oracle)")
@@ -642,7 +649,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     results = {}
     lpips = LPIPS(args.vgg_weights, args.lpips_weights) if args.vgg_weights else None
     targets = HeldOutTargets(G, args.severity, embedded, keep_exposure=not args.vary_exposure,
-                             offset=args.first, lpips=lpips)
+                             offset=args.first, lpips=lpips, fit_smoothness=args.fit_smoothness)
     for bank_path in args.banks:
         path = Path(bank_path)
         results[_name(path)] = evaluate_bank(path, G, args.seeds, args.severity, args.alpha,
@@ -670,7 +677,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     command = ["python", "-m", "training.eval_directions",
                *(sys.argv[1:] if argv is None else argv)]
     setup = {"command": shlex.join(command), "latents": args.seeds, "first": args.first,
-             "severity": args.severity,
+             "severity": args.severity, "fit_smoothness": args.fit_smoothness,
              "exposure": "varied" if args.vary_exposure else "kept",
              "generator": args.generator or "embedded",
              "oracle_relightings": args.oracle_relightings if embedded else 0,

@@ -104,6 +104,13 @@ def test_a_bank_evaluates_end_to_end(tiny_bank: tuple[Path, Path]) -> None:
     assert torch.equal(later.latents(0, 2), shared.latents(2, 4))
     assert not torch.equal(later.chunk(0, 2)["ws"], shared.chunk(0, 2)["ws"])
     assert torch.equal(later.chunk(0, 2)["target"], shared.chunk(2, 4)["target"])
+    # The targets' fit of each image's own lighting: the trainer's by default, or as asked.
+    assert shared.estimators.relighter.fit_smoothness == td.PhysicsConfig.fit_smoothness == 0.0
+    smoothed = ed.HeldOutTargets(G, severity=3, embedded=True, keep_exposure=True,
+                                 fit_smoothness=0.03)
+    assert smoothed.estimators.relighter.fit_smoothness == 0.03
+    assert torch.equal(smoothed.chunk(0, 2)["image"], shared.chunk(0, 2)["image"])
+    assert not torch.equal(smoothed.chunk(0, 2)["target"], shared.chunk(0, 2)["target"])
 
 
 def test_photometric_reduction_is_zero_without_an_edit_and_one_on_the_target(

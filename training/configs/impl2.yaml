@@ -34,7 +34,9 @@ physics:
   roughness: 0.4
   f0: 0.04
   keep_exposure: true        # the embedded generator renders auto-exposed rooms: no stops
-  fit_smoothness: 0.03       # the product's fit of each image's own lighting (FIT_SMOOTHNESS)
+  fit_smoothness: 0.0        # the fit of each image's own lighting the bundled bank's targets
+                             # used; the product's default (0.03) gives stronger targets:
+                             # held-out 54%, val 51%, albedo MSE 9.2e-3 (README)
 train:
   iterations: 500
   batch_size: 16               # the encoder reads 75 numbers: twice the draws per step
