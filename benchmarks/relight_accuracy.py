@@ -45,13 +45,14 @@ import kornia
 import torch
 from torch import Tensor
 
-from physlit_aug.lighting import MeterGrid, auto_expose, relit_lighting, sample_relight_params
-from physlit_aug.physics.color import linear_to_srgb, srgb_to_linear
-from physlit_aug.physics.geometry import depth_to_points
+from physlit_aug.lighting import ambient_floor, mean_sh_basis, sample_relight_params
+from physlit_aug.physics.color import linear_to_srgb_clipped, srgb_to_linear
 from physlit_aug.physics.lights import Lighting
-from physlit_aug.relighting import fit_lighting
-from physlit_aug.scenes import lighting_preset, render_room, sample_rooms, scale_lighting
+from physlit_aug.physics.shading import diffuse_shading
+from physlit_aug.relighting import FIT_SMOOTHNESS, fit_lighting
+from physlit_aug.scenes import RoomRender, lighting_preset, render_relit, render_room, sample_rooms
 from physlit_aug.transforms import PhysicsRelight
+from training.eval_directions import psnr
 
 SEED_OFFSET = 3_000_000
 """First room seed (the estimators trained on seeds 0..255 and chose on 500000..500015)."""
@@ -85,19 +86,9 @@ def fit_gain_field(source: Tensor, target: Tensor, order: int) -> Tensor:
     return (design @ coef).reshape(source.shape).to(source.dtype)
 
 
-def psnr(a: Tensor, b: Tensor) -> Tensor:
-    """Per-image PSNR in dB of ``[0, 1]`` images."""
-    mse = (a - b).pow(2).mean(dim=(1, 2, 3)).clamp_min(1e-12)
-    return -10.0 * torch.log10(mse)
-
-
 def ssim(a: Tensor, b: Tensor) -> Tensor:
     """Per-image SSIM (11-px Gaussian window, kornia)."""
     return kornia.metrics.ssim(a, b, window_size=11).mean(dim=(1, 2, 3))
-
-
-def encode(linear: Tensor) -> Tensor:
-    return linear_to_srgb(linear.clamp(0.0, 1.0))
 
 
 def relit_by_method(image: Tensor, ours: dict[str, Tensor], exact: Tensor) -> dict[str, Tensor]:
@@ -107,10 +98,11 @@ def relit_by_method(image: Tensor, ours: dict[str, Tensor], exact: Tensor) -> di
     return {
         **ours,
         "unchanged": image,
-        "oracle: best global gain": encode(fit_gain_field(source, target, 0)),
-        "oracle: best quadratic gain field": encode(fit_gain_field(source, target, 2)),
+        "oracle: best global gain": linear_to_srgb_clipped(fit_gain_field(source, target, 0)),
+        "oracle: best quadratic gain field":
+            linear_to_srgb_clipped(fit_gain_field(source, target, 2)),
         "ours, estimated scene + oracle global gain":
-            encode(fit_gain_field(srgb_to_linear(estimated), target, 0)),
+            linear_to_srgb_clipped(fit_gain_field(srgb_to_linear(estimated), target, 0)),
     }
 
 
@@ -118,29 +110,23 @@ def measure(n: int, size: int, log: Callable[[str], None] = print,
             seed_offset: int = SEED_OFFSET) -> dict[str, object]:
     rooms = sample_rooms(list(range(seed_offset, seed_offset + n)), size=size)
     lighting, _ = lighting_preset(rooms, "overcast", torch.Generator().manual_seed(0))
+    # The overcast preset's lamps and sun are off: its environment alone lights the rooms, all
+    # that the transform's new lighting keeps of an image's own (see render_relit).
     original = render_room(rooms, lighting)
-    image, exposure = original.image_srgb, original.exposure
-    true_scene = original.image_scene
-    # The overcast preset's lamps and sun are off: its lighting is the SH environment, all that
-    # relit_lighting keeps of a base, so the draw changes the whole true lighting.
-    true_light = Lighting(sh=original.lighting.sh * exposure[:, None, None])
+    image, true_scene = original.image_srgb, original.image_scene
     transform = PhysicsRelight()
     with torch.no_grad():
         start = time.perf_counter()
         estimated_scene = transform.estimate_scene(image)
         log(f"estimated {n} scenes in {time.perf_counter() - start:.1f} s")
-        # One context per (scene, fit): the scene and the image's own lighting it starts from.
+        # One context per method: its scene and the image's own lighting it starts from.
         scenes = {"estimated scene": estimated_scene, "true scene": true_scene}
         contexts = {}
         for name, scene in scenes.items():
-            contexts[f"ours, {name}"] = (scene, transform.prepare(image, scene))
+            contexts[f"ours, {name}"] = (name, transform.prepare(image, scene))
             plain = fit_lighting(image, scene, smoothness=0.0)
-            contexts[f"ours, {name}, unsmoothed fit"] = (scene, transform.prepare(image, scene,
-                                                                                   base=plain))
-        true_context = contexts["ours, true scene"][1]
-    # The exact render's camera auto-exposes like ours, metering the true materials.
-    meter = MeterGrid(normals=true_scene.normals, albedo=true_scene.albedo,
-                      points=depth_to_points(true_scene.depth, true_scene.K))
+            contexts[f"ours, {name}, unsmoothed fit"] = (name, transform.prepare(image, scene,
+                                                                                  base=plain))
     per_image: dict[str, dict[str, list[float]]] = {m: {"psnr": [], "ssim": []} for m in METHODS}
     lamp_flags: list[bool] = []
     sun_flags: list[bool] = []
@@ -151,13 +137,9 @@ def measure(n: int, size: int, log: Callable[[str], None] = print,
                                                  torch.Generator().manual_seed(severity))
                      for name, scene in scenes.items()}
             params = draws["true scene"]
-            ours = {method: transform.transform(image, scene, draws[_scene_name(method)],
-                                                context=context)
-                    for method, (scene, context) in contexts.items()}
-            new_light = auto_expose(relit_lighting(true_light, params, true_context.mean_basis),
-                                    true_light, params, meter)
-            exact = render_room(rooms, scale_lighting(new_light, 1.0 / exposure),
-                                exposure=exposure, geometry=original.geometry).image_srgb
+            ours = {method: transform.transform(image, scenes[name], draws[name], context=context)
+                    for method, (name, context) in contexts.items()}
+            exact = render_relit(rooms, original, params).image_srgb
         for method, out in relit_by_method(image, ours, exact).items():
             per_image[method]["psnr"] += psnr(out, exact).tolist()
             per_image[method]["ssim"] += ssim(out, exact).tolist()
@@ -166,12 +148,28 @@ def measure(n: int, size: int, log: Callable[[str], None] = print,
         severity_of += [severity] * n
         log(f"severity {severity}: " + ", ".join(
             f"{m} {sum(per_image[m]['psnr'][-n:]) / n:.1f} dB" for m in METHODS[:5]))
-    return {"per_image": per_image, "lamp": lamp_flags, "sun": sun_flags, "severity": severity_of}
+    return {"per_image": per_image, "lamp": lamp_flags, "sun": sun_flags, "severity": severity_of,
+            "fit_error": fit_errors(original)}
 
 
-def _scene_name(method: str) -> str:
-    """``"ours, true scene, unsmoothed fit"`` -> ``"true scene"``."""
-    return method.split(", ")[1]
+def fit_errors(original: RoomRender) -> dict[str, float]:
+    """How far the floored fit of each room's own lighting (from its true scene, as the
+    transform's context holds it) is from the true environment's shading of the view: mean
+    absolute difference over the mean, averaged over rooms; for the fit without and with the
+    smoothness prior, and for the true environment floored alike (what the floor alone does)."""
+    scene = original.image_scene
+    mean_basis = mean_sh_basis(scene)
+    truth = Lighting(sh=original.exposed_lighting().sh)
+    true = diffuse_shading(scene.normals, truth)
+    lightings = {"unsmoothed": fit_lighting(original.image_srgb, scene, smoothness=0.0),
+                 "default": fit_lighting(original.image_srgb, scene, smoothness=FIT_SMOOTHNESS),
+                 "true environment": truth}
+    errors = {}
+    for name, lighting in lightings.items():
+        shading = diffuse_shading(scene.normals, ambient_floor(lighting, mean_basis))
+        error = (shading - true).abs().mean(dim=(1, 2, 3)) / true.mean(dim=(1, 2, 3))
+        errors[name] = float(error.mean())
+    return errors
 
 
 PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "camera")
@@ -264,7 +262,7 @@ def tables(raw: dict[str, object]) -> dict[str, dict[str, dict[str, dict[str, fl
 
 
 def markdown(summary: dict[str, dict[str, dict[str, dict[str, float]]]], n: int,
-             size: int) -> str:
+             size: int, fit_error: dict[str, float]) -> str:
     def cell(method: str, group: str, metric: str = "psnr") -> str:
         s = summary[method].get(group)
         if s is None:
@@ -296,6 +294,10 @@ def markdown(summary: dict[str, dict[str, dict[str, dict[str, float]]]], n: int,
         lines.append(f"| {name(method)} | " + " | ".join(
             f"{cell(method, group)} | {cell(method, group, 'ssim')}" for group in LIGHT_GROUPS)
             + " |")
+    lines += ["", "The image's own lighting as the relight starts from it (fitted from the true "
+              "scene, then floored): mean absolute difference to the true environment's shading "
+              "of the view, over its mean, averaged over rooms: "
+              + ", ".join(f"{name} {value:.2f}" for name, value in fit_error.items()) + "."]
     return "\n".join(lines) + "\n"
 
 
@@ -304,6 +306,8 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     parser.add_argument("--rooms", type=int, default=48)
     parser.add_argument("--size", type=int, default=128)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--seed-offset", type=int, default=SEED_OFFSET,
+                        help="first room seed (FIT_SMOOTHNESS was chosen on 4000000+)")
     parser.add_argument("--out", default="benchmarks/results")
     parser.add_argument("--no-photos", action="store_true",
                         help="skip the fit check on skimage.data photos")
@@ -312,17 +316,17 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         parser.error("--rooms must be >= 2 and --size >= 32")
     torch.set_num_threads(args.threads)
     start = time.perf_counter()
-    raw = measure(args.rooms, args.size)
+    raw = measure(args.rooms, args.size, seed_offset=args.seed_offset)
     summary = tables(raw)
     photos = {} if args.no_photos else photo_fits()
-    report = {"setup": {"rooms": args.rooms, "size": args.size, "seed_offset": SEED_OFFSET,
+    report = {"setup": {"rooms": args.rooms, "size": args.size, "seed_offset": args.seed_offset,
                         "lighting": "overcast", "severities": list(SEVERITIES),
                         "seconds": round(time.perf_counter() - start, 1)},
               "summary": summary, "photos": photos, "per_image": raw}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "relight_accuracy.json").write_text(json.dumps(report, indent=1) + "\n")
-    text = markdown(summary, args.rooms, args.size)
+    text = markdown(summary, args.rooms, args.size, raw["fit_error"])  # type: ignore[arg-type]
     if photos:
         text += "\n" + photos_markdown(photos)
     (out / "relight_accuracy.md").write_text(text)

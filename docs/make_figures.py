@@ -43,16 +43,12 @@ from torch import Tensor
 import physlit_aug as pa
 from physlit_aug.lighting import (
     SEVERITY_LEVELS,
-    MeterGrid,
     RelightParams,
-    auto_expose,
-    relit_lighting,
     sample_relight_params,
 )
 from physlit_aug.physics.color import luminance, srgb_to_linear
-from physlit_aug.physics.geometry import depth_to_points
 from physlit_aug.physics.lights import Lighting
-from physlit_aug.scenes import lighting_preset, render_room, sample_rooms, scale_lighting
+from physlit_aug.scenes import lighting_preset, render_relit, render_room, sample_rooms
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
@@ -250,34 +246,23 @@ def rooms_figure(path: Path) -> None:
     window)."""
     rooms = sample_rooms(list(ROOM_SEEDS), size=ROOM_SIZE)
     lighting, _ = lighting_preset(rooms, "overcast", torch.Generator().manual_seed(0))
-    original = render_room(rooms, lighting)
     transform = pa.PhysicsRelight()
     rows: list[list[Tensor]] = []
     labels: list[str] = []
     for b in range(rooms.batch_size):
         room = rooms.select(b)
-        image = original.image_srgb[b:b + 1]
-        true_scene = original.image_scene.select(slice(b, b + 1))
-        exposure = original.exposure[b:b + 1]
-        # The overcast preset is an SH environment only (its lamps and sun are off).
-        true_light = Lighting(sh=original.lighting.sh[b:b + 1] * exposure[:, None, None])
+        # The overcast preset's lamps and sun are off: its environment alone lights the room.
+        single = render_room(room, Lighting(sh=lighting.sh[b:b + 1]))
+        image, true_scene = single.image_srgb, single.image_scene
         # The same draws (one seed per severity) on both scenes: the same angles, stops,
         # mireds, lamp anchor pixel and light shares, placed in each scene's own geometry.
         estimated_row = [image[0], *relit_severities(transform, image, seed=b)]
         draws: list[RelightParams] = []
         true_row = [image[0], *relit_severities(transform, image, seed=b, scene=true_scene,
                                                 draws=draws)]
-        exact_row = [image[0]]
-        mean_basis = transform.prepare(image, true_scene).mean_basis
-        # The camera of the exact render auto-exposes like ours, metering the true materials.
-        meter = MeterGrid(normals=true_scene.normals, albedo=true_scene.albedo,
-                          points=depth_to_points(true_scene.depth, true_scene.K))
-        for params in draws:
-            with torch.no_grad():
-                new_light = auto_expose(relit_lighting(true_light, params, mean_basis),
-                                        true_light, params, meter)
-                exact_row.append(render_room(room, scale_lighting(new_light, 1.0 / exposure),
-                                             exposure=exposure).image_srgb[0])
+        with torch.no_grad():
+            exact_row = [image[0], *(render_relit(room, single, params).image_srgb[0]
+                                     for params in draws)]
         rows += [estimated_row, true_row, exact_row]
         labels += [f"held-out\nroom {b + 1}:\nours,\nestimated\nscene", "ours,\ntrue scene",
                    "exact render,\ntrue light,\nsame change"]

@@ -29,6 +29,8 @@ import math
 import torch
 from torch import Tensor
 
+from physlit_aug.physics.compiling import constant
+
 SH_COEFFICIENTS = 9
 
 # Normalisation constants of the real SH basis (the exact values behind Sloan's 6-digit ones).
@@ -315,9 +317,11 @@ def sh_fit_regulariser(ridge: float, smoothness: float, like: Tensor) -> Tensor:
     """
     if ridge < 0.0 or smoothness < 0.0:
         raise ValueError(f"ridge and smoothness must be >= 0, got {ridge} and {smoothness}")
-    dirichlet = torch.tensor([band * (band + 1) for band in SH_BAND], dtype=like.dtype,
-                             device=like.device) / (4.0 * math.pi)
+    dirichlet = constant(_DIRICHLET_MEAN, like.dtype, like.device)
     return torch.diag(ridge + smoothness * dirichlet)
+
+
+_DIRICHLET_MEAN = tuple(band * (band + 1) / (4.0 * math.pi) for band in SH_BAND)
 
 
 def sh_fit(normals: Tensor, shading: Tensor, mask: Tensor | None = None,

@@ -50,6 +50,9 @@ def test_relight_accuracy_report(tmp_path: Path) -> None:
     truth, unchanged = summary["ours, true scene"], summary["unchanged"]
     assert truth["all"]["psnr"]["mean"] > unchanged["all"]["psnr"]["mean"] + 2.0
     assert truth["severity 5"]["psnr"]["mean"] > unchanged["severity 5"]["psnr"]["mean"] + 4.0
+    # The floored fit of the rooms' own lighting: the prior brings it near the floored truth.
+    fit = report["per_image"]["fit_error"]
+    assert fit["default"] < 0.5 * fit["unsmoothed"] and "unsmoothed 0." in text
     # On photos the unsmoothed fit needs the ambient floor to invent much of the view's light.
     assert set(report["photos"]) == set(ra.PHOTOS) and "| chelsea |" in text
     for row in report["photos"].values():

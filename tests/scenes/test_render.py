@@ -196,3 +196,26 @@ def test_an_environment_without_discrete_lights_renders_like_lights_turned_off()
     assert alone.visibility.shape[1] == 0
     torch.testing.assert_close(alone.image_srgb, with_lights.image_srgb, atol=1e-6, rtol=0)
     torch.testing.assert_close(alone.shading, with_lights.shading, atol=1e-6, rtol=1e-6)
+
+
+def test_render_relit_is_linear_in_the_exposure_change_and_needs_an_environment_alone() -> None:
+    from dataclasses import replace
+
+    from physlit_aug.lighting import sample_relight_params
+    from physlit_aug.scenes.render import render_relit
+
+    rooms = sample_rooms([5, 6], size=(24, 32))
+    overcast, _ = lighting_preset(rooms, "overcast", torch.Generator().manual_seed(0))
+    original = render_room(rooms, overcast)
+    params = sample_relight_params(original.image_scene, 4, torch.Generator().manual_seed(1))
+    stops = torch.tensor([0.7, -1.2])
+    flat = render_relit(rooms, original, replace(params, stops=torch.zeros(2)))
+    exposed = render_relit(rooms, original, replace(params, stops=stops))
+    # Light transport is linear and the camera keeps its exposure: +s stops is 2^s the radiance.
+    gain = torch.exp2(stops).view(2, 1, 1, 1)
+    torch.testing.assert_close(exposed.radiance, flat.radiance * gain, rtol=1e-4, atol=1e-7)
+    assert torch.equal(exposed.exposure, original.exposure)
+    assert float((flat.radiance - original.radiance).abs().mean()) > 1e-3  # the draw changed it
+    lamp, _ = lighting_preset(rooms, "bedside lamp", torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match="environment alone"):
+        render_relit(rooms, render_room(rooms, lamp), params)
