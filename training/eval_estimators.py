@@ -14,7 +14,11 @@ from a generator of their own) have exact ground truth:
 * albedo and shading: scale-invariant MSE (per-image least-squares scale, Grosse et al. 2009)
   against the ground truth in image units (shading times exposure), baselines the Retinex
   decomposer and "albedo = image, shading = 1";
-* reconstruction: RMSE of ``albedo * shading`` against the linear image on unclipped pixels.
+* reconstruction: RMSE of ``albedo * shading`` against the linear image on unclipped pixels;
+* albedo across lightings: the scale-invariant MSE between the albedos estimated for each room
+  under two independent lightings (``image`` and ``image_other``, the second from
+  :data:`EVAL_OTHER_LIGHTING_SEED`): 0 for a decomposition the light does not change (baseline:
+  "albedo = image").
 
 Photos have no ground truth: the script reports reconstruction RMSE and plausibility statistics
 (fraction of normals within 75 degrees of facing the viewer, mean neighbour angle of the normals
@@ -48,6 +52,7 @@ from physlit_aug.physics.geometry import DEFAULT_FOV_DEG, intrinsics_from_fov, s
 EVAL_SEEDS = range(1_000_000, 1_000_064)
 """Held-out room seeds: never in a training pool or a validation set."""
 EVAL_LIGHTING_SEED = 4242
+EVAL_OTHER_LIGHTING_SEED = 4243
 PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "stereo_motorcycle")
 EPS = 1e-6
 CLIPPED = 0.999
@@ -191,7 +196,8 @@ def plausibility(normals: Tensor, albedo: Tensor, shading: Tensor,
 
 def render_eval_rooms(count: int, size: tuple[int, int], cache: Path | None,
                       log: Callable[[str], None] = print) -> dict[str, Tensor]:
-    """The first ``count`` held-out rooms under lightings from :data:`EVAL_LIGHTING_SEED`."""
+    """The first ``count`` held-out rooms under lightings from :data:`EVAL_LIGHTING_SEED`, and
+    (``image_other``) the same rooms under lightings from :data:`EVAL_OTHER_LIGHTING_SEED`."""
     from physlit_aug.scenes import render_room, sample_room_lighting, sample_rooms
 
     if count > len(EVAL_SEEDS):
@@ -201,15 +207,19 @@ def render_eval_rooms(count: int, size: tuple[int, int], cache: Path | None,
     start = time.time()
     seeds = list(EVAL_SEEDS[:count])
     generator = torch.Generator().manual_seed(EVAL_LIGHTING_SEED)
+    other_generator = torch.Generator().manual_seed(EVAL_OTHER_LIGHTING_SEED)
     parts: dict[str, list[Tensor]] = {k: [] for k in ("image", "depth", "normals", "albedo",
-                                                      "shading")}
+                                                      "shading", "image_other")}
     for first in range(0, count, RENDER_CHUNK):
         rooms = sample_rooms(seeds[first:first + RENDER_CHUNK], size=size)
         render = render_room(rooms, sample_room_lighting(rooms, generator))
+        other = render_room(rooms, sample_room_lighting(rooms, other_generator),
+                            geometry=render.geometry)
         exposure = render.exposure[:, None, None, None]
         for key, value in (("image", render.image_srgb), ("depth", render.depth),
                            ("normals", render.normals), ("albedo", render.albedo),
-                           ("shading", render.shading * exposure)):
+                           ("shading", render.shading * exposure),
+                           ("image_other", other.image_srgb)):
             parts[key].append(value.float())
     data = {key: torch.cat(values) for key, values in parts.items()}
     log(f"rendered {count} held-out rooms at {size} in {time.time() - start:.0f} s")
@@ -330,7 +340,7 @@ def evaluate(depth_name: str = "bundled", intrinsics_name: str = "bundled", room
     depth = get_depth_estimator(depth_name)
     decomposer = get_decomposer(intrinsics_name)
     cache = None if cache_dir is None else (
-        cache_dir / f"eval_rooms_{rooms}_{size[0]}x{size[1]}.pt")
+        cache_dir / f"eval_rooms_{rooms}_{size[0]}x{size[1]}_two_lightings.pt")
     data = render_eval_rooms(rooms, size, cache, log)
     image = data["image"]
 
@@ -346,6 +356,11 @@ def evaluate(depth_name: str = "bundled", intrinsics_name: str = "bundled", room
     log(f"estimated {rooms} rooms in {time.time() - start:.1f} s")
     results: dict[str, Any] = {"rooms": {}, "photos": {}}
     main = prediction_metrics(pred_depth, pred_normals, albedo, shading, data)
+    other = data["image_other"]
+    _, other_normals = _batched(run_depth, other)
+    other_albedo, _ = _batched(lambda x: decomposer(x[:, :3], x[:, 3:]),
+                               torch.cat([other, other_normals], dim=1))
+    main["albedo_pair_si_mse"] = float(si_mse(other_albedo, albedo).mean())
     results["rooms"][f"{depth_name} depth + {intrinsics_name} intrinsics"] = main
     sobel = sobel_normals(image)
     flat = flat_normals_like(image)
@@ -360,6 +375,8 @@ def evaluate(depth_name: str = "bundled", intrinsics_name: str = "bundled", room
             metrics["depth_absrel_aligned"] = float(constant_depth_absrel(data["depth"]).mean())
         results["rooms"][label] = metrics
     baseline = {"albedo_si_mse": float(si_mse(srgb_to_linear(image), data["albedo"]).mean()),
+                "albedo_pair_si_mse": float(si_mse(srgb_to_linear(other),
+                                                   srgb_to_linear(image)).mean()),
                 "shading_si_mse": float(si_mse(ones.expand_as(luminance(data["shading"])),
                                                luminance(data["shading"])).mean())}
     results["rooms"]["albedo = image, shading = 1"] = baseline
@@ -426,14 +443,16 @@ def markdown_report(results: dict[str, Any]) -> str:
     lines = [f"Held-out procedural rooms (seeds {setup['seeds'][0]}..{setup['seeds'][1] - 1}, "
              f"{setup['size'][0]}x{setup['size'][1]}, never seen in training):", "",
              "| method | normals median (deg) | normals mean (deg) | within 11.25 deg | "
-             "depth AbsRel (aligned) | albedo si-MSE | shading si-MSE | recon RMSE |",
-             "|---|---|---|---|---|---|---|---|"]
+             "depth AbsRel (aligned) | albedo si-MSE | albedo across lightings | "
+             "shading si-MSE | recon RMSE |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for label, m in results["rooms"].items():
         lines.append(f"| {label} | {_fmt(m.get('normals_median_deg'), '.1f')} | "
                      f"{_fmt(m.get('normals_mean_deg'), '.1f')} | "
                      f"{_fmt(m.get('normals_within_11_25'), '.3f')} | "
                      f"{_fmt(m.get('depth_absrel_aligned'), '.3f')} | "
                      f"{_fmt(m.get('albedo_si_mse'), '.4f')} | "
+                     f"{_fmt(m.get('albedo_pair_si_mse'), '.4f')} | "
                      f"{_fmt(m.get('shading_si_mse'), '.4f')} | "
                      f"{_fmt(m.get('reconstruction_rmse'), '.4f')} |")
     lines += ["", "skimage.data photos (no ground truth; plausibility):", "",

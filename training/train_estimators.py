@@ -2,7 +2,7 @@
 
     python -m training.train_estimators --config training/configs/estimators.yaml \\
         [--steps N] [--out DIR] [--device D] [--resume] [--assets-dir DIR] [--pool-dir DIR]
-        [--init-from RUN/checkpoint.pt] [--nets both|depth|intrinsics]
+        [--init-from RUN/checkpoint.pt|ASSETS_DIR] [--nets both|depth|intrinsics]
         [--time-budget-minutes M]
 
 Data: a pool of procedural rooms (:mod:`physlit_aug.scenes`, seeds ``data.train_seeds``, disjoint
@@ -18,10 +18,14 @@ and JPEG.
 
 Losses: log-depth scale-invariant loss (Eigen et al. 2014) + multi-scale gradient matching
 (Li & Snavely 2018); mean angular error of the normals; albedo scale-invariant MSE (Grosse et al.
-2009) + a small absolute term; log-shading scale-invariant loss + tint L1; log reconstruction
-``albedo * shading ~ diffuse image`` on unclipped pixels. Both nets train together with one AdamW
-(linear warm-up, cosine decay); the intrinsics net sees ground-truth, predicted (detached) or
-no normals.
+2009) + a small absolute term; when ``loss.albedo_pair_weight > 0`` the room crops come in pairs
+(the same crop, flip and recolouring under two of the room's lightings, each with its own
+exposure, white balance and camera tone) and the albedos predicted for the two are pulled together
+(scale-invariant MSE: the cross-illumination consistency of Li & Snavely 2018, "Learning
+intrinsic image decomposition from watching the world"); log-shading scale-invariant loss + tint
+L1; log reconstruction ``albedo * shading ~ diffuse image`` on unclipped pixels. Both nets train
+together with one AdamW (linear warm-up, cosine decay); the intrinsics net sees ground-truth,
+predicted (detached) or no normals.
 
 Outputs in ``--out`` (default ``runs/estimators``): ``checkpoint.pt`` every
 ``train.checkpoint_every`` steps (``--resume`` continues from it, step counter included),
@@ -29,15 +33,19 @@ Outputs in ``--out`` (default ``runs/estimators``): ``checkpoint.pt`` every
 At the end the weights and ``bundled_estimators.json`` (data, steps, seed, metrics, config) go to
 ``output.assets_dir`` (``--assets-dir``).
 
-Phases: ``--init-from`` starts a run from another run's weights with a fresh optimizer and
+Phases: ``--init-from`` starts a run from another run's weights (its ``checkpoint.pt``, or an
+assets folder such as ``physlit_aug/assets``: the released nets) with a fresh optimizer and
 schedule (a warm restart, Loshchilov & Hutter 2017), ``--nets`` trains one net with the other
-frozen; the manifest lists every phase (nets, steps, seconds) and the total steps per net. The
+frozen; the manifest lists every phase (nets, steps, seconds, and the data and loss settings it
+ran with) and the total steps per net. Each net's gradient is clipped on its own. The
 run stops at ``train.steps`` or after ``train.time_budget_minutes`` of training, whichever comes
 first, the cosine schedule following whichever is ahead (on a shared CPU the step rate varies).
 
 References:
     D. Eigen, C. Puhrsch, R. Fergus, NIPS 2014 (scale-invariant log loss).
     Z. Li, N. Snavely, "MegaDepth", CVPR 2018 (multi-scale gradient matching).
+    Z. Li, N. Snavely, "Learning Intrinsic Image Decomposition from Watching the World", CVPR
+    2018 (albedo consistency across illuminations).
     R. Grosse et al., "Ground truth dataset and baseline evaluations for intrinsic image
     algorithms", ICCV 2009 (scale-invariant MSE).
     J. Tobin et al., "Domain Randomization for Transferring Deep Neural Networks from Simulation
@@ -77,6 +85,7 @@ from physlit_aug.estimators.bundled import (
     depth_net_config,
     depth_net_input,
     intrinsic_net_config,
+    load_net,
     normalize_input,
     ray_channels,
     save_net,
@@ -96,7 +105,7 @@ from physlit_aug.scenes import (
     sample_rooms,
 )
 from training.config import ConfigError, parse_section, read_yaml
-from training.eval_estimators import EVAL_SEEDS, prediction_metrics
+from training.eval_estimators import EVAL_SEEDS, prediction_metrics, si_mse
 from training.scalars import ScalarLog
 
 EPS = 1e-6
@@ -169,6 +178,7 @@ class LossConfig:
     recon_weight: float = 0.25
     predicted_normals_prob: float = 0.5
     flat_normals_prob: float = 0.15
+    albedo_pair_weight: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -243,6 +253,12 @@ def validate_config(config: Config) -> None:
     require(0.0 < a.zoom_range[0] <= a.zoom_range[1], f"augment.zoom_range {a.zoom_range}")
     require(1 <= a.jpeg_quality[0] <= a.jpeg_quality[1] <= 100,
             f"augment.jpeg_quality {a.jpeg_quality}")
+    require(lo.albedo_pair_weight >= 0.0, "loss.albedo_pair_weight must be >= 0")
+    rooms_per_batch = t.batch_size - round(t.batch_size * d.shapes_fraction)
+    require(lo.albedo_pair_weight == 0.0 or (d.lightings_per_room >= 2 and rooms_per_batch >= 2),
+            "loss.albedo_pair_weight > 0 needs data.lightings_per_room >= 2 and at least 2 "
+            f"room crops per batch (got {d.lightings_per_room} lightings, {rooms_per_batch} "
+            "room crops)")
     require(lo.predicted_normals_prob + lo.flat_normals_prob <= 1.0,
             "loss.predicted_normals_prob + loss.flat_normals_prob must be <= 1")
     for name in ("flip_prob", "recolor_prob", "blur_prob", "jpeg_prob", "assumed_fov_prob"):
@@ -615,17 +631,21 @@ def _crop_resize(x: Tensor, top: int, left: int, side: int, size: int, mode: str
                          antialias=side > size)
 
 
-def pool_samples(pool: Pool, count: int, config: Config,
-                 generator: torch.Generator) -> dict[str, Tensor]:
-    """``count`` random crops (random room, lighting, zoom and position) of the pool."""
+def pool_samples(pool: Pool, count: int, config: Config, generator: torch.Generator,
+                 pairs: bool = False) -> dict[str, Tensor]:
+    """``count`` random crops (random room, lighting, zoom and position) of the pool.
+
+    With ``pairs`` the second half repeats the first half's crops under another of the room's
+    lightings; ``partner`` (``(count,)`` long) holds, for such a repeat, the index of the crop it
+    repeats, and -1 elsewhere (:func:`compose_batch` gives partners the same flip and
+    recolouring)."""
     size = config.train.crop_size
     height, width = pool.depth.shape[-2:]
     zoom_low, zoom_high = config.augment.zoom_range
-    fields: dict[str, list[Tensor]] = {k: [] for k in ("depth", "normals", "albedo", "object_id",
-                                                       "radiance", "shading", "exposure",
-                                                       "rays")}
     assumed = intrinsics_from_fov(DEFAULT_FOV_DEG, height, width)
-    for _ in range(count):
+    first = count // 2 if pairs else count  # the crops that get a partner (pairs) or all
+    crops = []
+    for _ in range(first + (count % 2 if pairs else 0)):
         room = int(torch.randint(pool.rooms, (1,), generator=generator))
         light = int(torch.randint(pool.lightings, (1,), generator=generator))
         zoom = float(_uniform(generator, zoom_low, zoom_high, 1))
@@ -633,6 +653,21 @@ def pool_samples(pool: Pool, count: int, config: Config,
         side = max(8, min(side, height, width))
         top = int(torch.randint(height - side + 1, (1,), generator=generator))
         left = int(torch.randint(width - side + 1, (1,), generator=generator))
+        # The rays the net is told: the true camera's, or (as at inference, where the camera is
+        # unknown) those of the default field of view.
+        use_true = float(torch.rand(1, generator=generator)) >= config.augment.assumed_fov_prob
+        crops.append((room, light, side, top, left, use_true))
+    partner = [-1] * len(crops)
+    if pairs:  # the partners, after the odd one out when count is odd
+        for index in range(first):
+            room, light, side, top, left, use_true = crops[index]
+            other = int(torch.randint(pool.lightings - 1, (1,), generator=generator))
+            crops.append((room, other + (other >= light), side, top, left, use_true))
+            partner.append(index)
+    fields: dict[str, list[Tensor]] = {k: [] for k in ("depth", "normals", "albedo", "object_id",
+                                                       "radiance", "shading", "exposure",
+                                                       "rays")}
+    for room, light, side, top, left, use_true in crops:
         maps = {"depth": pool.depth[room:room + 1], "normals": pool.normals[room:room + 1],
                 "albedo": pool.albedo[room:room + 1],
                 "radiance": pool.radiance[room:room + 1, light],
@@ -642,14 +677,12 @@ def pool_samples(pool: Pool, count: int, config: Config,
         fields["object_id"].append(_crop_resize(pool.object_id[room:room + 1].float(), top, left,
                                                 side, size, "nearest").to(torch.uint8))
         fields["exposure"].append(pool.exposure[room:room + 1, light])
-        # The rays the net is told: the true camera's, or (as at inference, where the camera is
-        # unknown) those of the default field of view.
-        use_true = float(torch.rand(1, generator=generator)) >= config.augment.assumed_fov_prob
         K = pool.K[room:room + 1] if use_true else assumed
         fields["rays"].append(_crop_resize(ray_channels(K.float(), height, width), top, left,
                                            side, size, "bilinear"))
     out = {key: torch.cat(values) for key, values in fields.items()}
     out["normals"] = out["normals"] / out["normals"].norm(dim=1, keepdim=True).clamp_min(EPS)
+    out["partner"] = torch.tensor(partner, dtype=torch.long)
     return out
 
 
@@ -683,16 +716,21 @@ def compose_batch(raw: dict[str, Tensor], config: Config, generator: torch.Gener
     """Domain randomisation of exact buffers -> network input and targets.
 
     Returns ``image`` (sRGB, what the nets see), ``normals``, ``log_depth``, ``albedo``,
-    ``shading`` (image units, 3 channels), ``diffuse`` (``albedo * shading``) and ``unclipped``.
+    ``shading`` (image units, 3 channels), ``diffuse`` (``albedo * shading``), ``unclipped`` and
+    ``partner`` (from ``raw`` when given, else all -1). A crop with a partner takes the
+    partner's flip and recolouring (the same surfaces); its exposure, white balance and camera
+    tone are its own.
     """
     aug = config.augment
     count = raw["depth"].shape[0]
+    partner = raw.get("partner", torch.full((count,), -1, dtype=torch.long))
+    source = torch.where(partner >= 0, partner, torch.arange(count))
     normals, depth = raw["normals"].float(), raw["depth"].float()
     albedo, shading = raw["albedo"].float(), raw["shading"].float()
     radiance, object_id = raw["radiance"].float(), raw["object_id"].long()
     rays = raw["rays"].float() if "rays" in raw else ray_channels(
         raw["K"].float(), *raw["depth"].shape[-2:])
-    flip = torch.rand(count, generator=generator) < aug.flip_prob
+    flip = (torch.rand(count, generator=generator) < aug.flip_prob)[source]
     if bool(flip.any()):
         def flipped(x: Tensor) -> Tensor:
             return torch.where(flip[:, None, None, None], x.flip(-1), x)
@@ -709,7 +747,7 @@ def compose_batch(raw: dict[str, Tensor], config: Config, generator: torch.Gener
     if recolor:
         gains = torch.exp(0.45 * torch.randn(count, MAX_OBJECTS, 3, generator=generator))
         apply = (torch.rand(count, generator=generator) < aug.recolor_prob).float()
-        gains = 1.0 + apply[:, None, None] * (gains - 1.0)
+        gains = (1.0 + apply[:, None, None] * (gains - 1.0))[source]
         batch_index = torch.arange(count)[:, None, None].expand_as(object_id[:, 0])
         per_pixel = gains[batch_index, object_id[:, 0]].permute(0, 3, 1, 2)
         albedo = (albedo * per_pixel).clamp(0.0, 0.95)
@@ -752,7 +790,7 @@ def compose_batch(raw: dict[str, Tensor], config: Config, generator: torch.Gener
     return {"image": torch.cat(rows), "normals": normals,
             "log_depth": depth.clamp(DEPTH_RANGE[0], DEPTH_RANGE[1]).log(),
             "albedo": albedo, "shading": shading_image, "diffuse": diffuse,
-            "unclipped": unclipped, "rays": rays}
+            "unclipped": unclipped, "rays": rays, "partner": partner}
 
 
 def sample_batch(rooms: Pool, shapes: Pool, config: Config,
@@ -760,9 +798,11 @@ def sample_batch(rooms: Pool, shapes: Pool, config: Config,
     """One training batch: room crops and shape crops, composed and randomised."""
     count = config.train.batch_size
     from_shapes = round(count * config.data.shapes_fraction)
-    raw = [pool_samples(pool, n, config, generator)
+    pairs = config.loss.albedo_pair_weight > 0.0
+    raw = [pool_samples(pool, n, config, generator, pairs=pairs and pool is rooms)
            for pool, n in ((rooms, count - from_shapes), (shapes, from_shapes)) if n > 0]
     merged = {key: torch.cat([r[key] for r in raw]) for key in raw[0]}
+    # Partners index the merged batch; the room crops come first.
     return compose_batch(merged, config, generator, recolor=True)
 
 
@@ -846,7 +886,7 @@ def compute_losses(nets: Nets, batch: dict[str, Tensor], config: Config,
               "normals_median_deg": degrees.median()}
     if "intrinsics" not in nets.trainable:
         return {"loss": depth_total, **losses, "albedo": zero, "shading": zero, "tint": zero,
-                "recon": zero}
+                "recon": zero, "albedo_pair": zero}
 
     count = image.shape[0]
     pick = torch.rand(count, generator=generator)
@@ -863,6 +903,9 @@ def compute_losses(nets: Nets, batch: dict[str, Tensor], config: Config,
     target_lum = luminance(batch["shading"]).clamp_min(0.0)
     loss_albedo = (scale_invariant_mse(albedo, batch["albedo"])
                    + lo.albedo_abs_weight * (albedo - batch["albedo"]).abs().mean())
+    paired = (batch["partner"] >= 0).nonzero()[:, 0] if "partner" in batch else None
+    loss_pair = (scale_invariant_mse(albedo[paired], albedo[batch["partner"][paired]])
+                 if paired is not None and len(paired) else zero)
     loss_shading = scale_invariant_log_loss(log_shading, (target_lum + LOG_FLOOR).log(), 1.0)
     lit = target_lum > 1e-3
     chroma = batch["shading"] / target_lum.clamp_min(1e-3)
@@ -872,11 +915,12 @@ def compute_losses(nets: Nets, batch: dict[str, Tensor], config: Config,
     keep = batch["unclipped"].float()
     loss_recon = (recon * keep).sum() / (3 * keep.sum()).clamp_min(1.0)
     total = (lo.albedo_weight * loss_albedo + lo.shading_weight * loss_shading
-             + lo.tint_weight * loss_tint + lo.recon_weight * loss_recon)
+             + lo.tint_weight * loss_tint + lo.recon_weight * loss_recon
+             + lo.albedo_pair_weight * loss_pair)
     if "depth" in nets.trainable:
         total = total + depth_total
     return {"loss": total, **losses, "albedo": loss_albedo, "shading": loss_shading,
-            "tint": loss_tint, "recon": loss_recon}
+            "tint": loss_tint, "recon": loss_recon, "albedo_pair": loss_pair}
 
 
 # --- validation ----------------------------------------------------------------------------------
@@ -884,31 +928,40 @@ def compute_losses(nets: Nets, batch: dict[str, Tensor], config: Config,
 
 def render_val_set(config: Config, cache_dir: Path, device: torch.device,
                    log: Callable[[str], None]) -> dict[str, Tensor]:
-    """Validation rooms (one lighting each) at the pool's size, cached."""
+    """Validation rooms at the pool's size, cached: ``image`` under one lighting (the metrics'
+    ground truth is for it) and ``image_other`` under a second (for the albedo's consistency
+    across lightings)."""
     seeds = list(range(*config.data.val_seeds))
-    pool = build_pool(seeds, 1, config.data.render_size, config.seed + 1,
+    pool = build_pool(seeds, 2, config.data.render_size, config.seed + 1,
                       config.data.render_batch, cache_dir, device, log)
-    exposure = pool.exposure[:, 0].float()
-    radiance = pool.radiance[:, 0].float()
-    linear = (exposure[:, None, None, None] * radiance).clamp(0.0, 1.0)
-    return {"image": linear_to_srgb(linear), "depth": pool.depth.float(),
+    exposure = pool.exposure.float()[:, :, None, None, None]
+    images = linear_to_srgb((exposure * pool.radiance.float()).clamp(0.0, 1.0))
+    return {"image": images[:, 0], "image_other": images[:, 1], "depth": pool.depth.float(),
             "normals": pool.normals.float(), "albedo": pool.albedo.float(),
-            "shading": pool.shading[:, 0].float() * exposure[:, None, None, None]}
+            "shading": pool.shading[:, 0].float() * exposure[:, 0]}
 
 
 @torch.no_grad()
 def validate(nets: Nets, val: dict[str, Tensor], device: torch.device) -> dict[str, float]:
-    """Metrics of the nets through the inference path on the validation rooms."""
+    """Metrics of the nets through the inference path on the validation rooms, and
+    ``albedo_pair_si_mse``: the scale-invariant MSE between the albedos of each room under its
+    two lightings (0 for a decomposition that lighting does not change)."""
     nets.train(False)
     try:
         depth_estimator = BundledDepth(net=nets.depth)
         decomposer = BundledIntrinsics(net=nets.intrinsics)
-        image = val["image"].to(device)
-        prediction = depth_estimator(image)
-        assert prediction.normals is not None
-        albedo, shading = decomposer(image, prediction.normals)
+        outputs = []
+        for key in ("image", "image_other"):
+            image = val[key].to(device)
+            prediction = depth_estimator(image)
+            assert prediction.normals is not None
+            outputs.append((prediction, *decomposer(image, prediction.normals)))
+        (prediction, albedo, shading), (_, albedo_other, _) = outputs
         target = {key: value.to(device) for key, value in val.items()}
-        return prediction_metrics(prediction.depth, prediction.normals, albedo, shading, target)
+        metrics = prediction_metrics(prediction.depth, prediction.normals, albedo, shading,
+                                     target)
+        metrics["albedo_pair_si_mse"] = float(si_mse(albedo_other, albedo).mean())
+        return metrics
     finally:
         nets.train(True)
 
@@ -945,6 +998,23 @@ def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)
     os.replace(tmp, path)
+
+
+def init_source(path: Path, device: torch.device) -> dict[str, Any]:
+    """What ``--init-from`` starts from: a run's ``checkpoint.pt``, or an assets folder written
+    by :func:`write_assets` (its weights, model config and phases; the last phase gets the
+    manifest's data and loss settings when it does not record its own)."""
+    if not path.is_dir():
+        return dict(torch.load(path, weights_only=True, map_location=device))
+    manifest_path = path / MANIFEST_FILE
+    if not manifest_path.is_file():
+        raise FileNotFoundError(f"--init-from: {path} is a folder without {MANIFEST_FILE}")
+    manifest = json.loads(manifest_path.read_text())
+    *earlier, last = manifest["phases"]
+    last = {"data": manifest["config"]["data"], "loss": manifest["config"]["loss"], **last}
+    return {"depth_net": load_net(path / DEPTH_WEIGHTS_FILE).state_dict(),
+            "intrinsic_net": load_net(path / INTRINSICS_WEIGHTS_FILE).state_dict(),
+            "model": manifest["config"]["model"], "phase": last, "lineage": earlier}
 
 
 def write_assets(nets: Nets, assets_dir: Path, manifest: dict[str, Any]) -> None:
@@ -993,8 +1063,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--pool-dir", default=None,
                         help="where the rendered pools are cached (default <out>/pool)")
     parser.add_argument("--init-from", default=None,
-                        help="start both nets from another run's checkpoint.pt (fresh optimizer "
-                             "and schedule; recorded in the manifest's phases)")
+                        help="start both nets from another run's checkpoint.pt or from an assets "
+                             "folder (e.g. physlit_aug/assets: the released nets) with a fresh "
+                             "optimizer and schedule; recorded in the manifest's phases")
     parser.add_argument("--nets", default=None, choices=sorted(TRAINABLE),
                         help="override train.nets (which nets to train)")
     parser.add_argument("--time-budget-minutes", type=float, default=None,
@@ -1058,7 +1129,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     lineage: list[dict[str, Any]] = []
     fresh_nets = ["depth", "intrinsics"]
     if args.init_from is not None and not args.resume:
-        source = torch.load(args.init_from, weights_only=True, map_location=device)
+        source = init_source(Path(args.init_from), device)
         model = config_dict(config)["model"]
         loaded = []
         for name, key, field_name in (("depth", "depth_net", "depth_channels"),
@@ -1112,7 +1183,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     def phase() -> dict[str, Any]:
         return {"nets": config.train.nets, "steps": step, "fresh_nets": fresh_nets,
                 "train_seconds": round(elapsed_before + time.time() - train_start, 1),
-                "batch_size": config.train.batch_size, "crop_size": config.train.crop_size}
+                "batch_size": config.train.batch_size, "crop_size": config.train.crop_size,
+                "lr": config.train.lr, "data": config_dict(config)["data"],
+                "loss": config_dict(config)["loss"]}
 
     def checkpoint() -> None:
         save_checkpoint(checkpoint_path, {
@@ -1139,8 +1212,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         losses = compute_losses(nets, batch, config, generator)
         optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()
-        gradient_norm = torch.nn.utils.clip_grad_norm_(nets.parameters(), 5.0)
-        if not (torch.isfinite(losses["loss"]) and torch.isfinite(gradient_norm)):
+        # Each net clipped on its own: one net's large gradient does not shrink the other's step.
+        gradient_norms = [torch.nn.utils.clip_grad_norm_(getattr(nets, name).parameters(), 5.0)
+                          for name in nets.trainable]
+        if not (torch.isfinite(losses["loss"]) and all(map(torch.isfinite, gradient_norms))):
             bad_steps += 1
             log(f"step {step + 1}: non-finite loss or gradient, skipped ({bad_steps} in a row)")
             if bad_steps >= MAX_BAD_STEPS:

@@ -47,10 +47,13 @@ def _gen(seed: int = 0) -> torch.Generator:
 # --- config --------------------------------------------------------------------------------------
 
 
-def test_shipped_config_is_valid() -> None:
-    config = te.load_config(Path(__file__).resolve().parents[2] / "training" / "configs"
-                            / "estimators.yaml")
+@pytest.mark.parametrize("name", ["estimators.yaml", "estimators_pairs.yaml"])
+def test_shipped_configs_are_valid(name: str) -> None:
+    config = te.load_config(Path(__file__).resolve().parents[2] / "training" / "configs" / name)
+    te.validate_config(config)
     assert config.train.steps >= 1 and config.data.lightings_per_room >= 2
+    # Phase 2 (from phase 1's nets) adds the cross-lighting albedo term.
+    assert (config.loss.albedo_pair_weight > 0) == (name == "estimators_pairs.yaml")
 
 
 def test_unknown_keys_are_errors(tmp_path: Path) -> None:
@@ -126,6 +129,59 @@ def test_compose_without_randomisation_is_the_exact_render() -> None:
     assert torch.allclose(flipped["rays"][:, 1], out["rays"][:, 1].flip(-1), atol=1e-6)
 
 
+def _tiny_pool(lightings: int) -> te.Pool:
+    chunk = te.render_chunk([0, 1], lightings, (32, 48), 0, torch.device("cpu"))
+    return te.Pool(**{f.name: chunk[f.name] for f in dataclasses.fields(te.Pool)})
+
+
+def test_paired_crops_show_the_same_surfaces_under_other_lightings() -> None:
+    config = te.Config(train=te.TrainConfig(crop_size=32))
+    pool = _tiny_pool(3)
+    raw = te.pool_samples(pool, 5, config, _gen(7), pairs=True)
+    # Crops 0, 1 get partners 3, 4; crop 2 is the odd one out.
+    assert raw["partner"].tolist() == [-1, -1, -1, 0, 1]
+    for second, first in ((3, 0), (4, 1)):
+        for key in ("depth", "normals", "albedo", "object_id", "rays"):
+            assert torch.equal(raw[key][second], raw[key][first]), key
+        assert not torch.equal(raw["radiance"][second], raw["radiance"][first])
+    plain = te.pool_samples(pool, 5, config, _gen(7))
+    assert plain["partner"].tolist() == [-1] * 5
+    # Partners keep their flip and recolouring (the same albedo), not their exposure or tone.
+    augment = dataclasses.replace(config.augment, flip_prob=0.5, recolor_prob=1.0)
+    config = dataclasses.replace(config, augment=augment)
+    for seed in range(4):
+        out = te.compose_batch(raw, config, _gen(seed), recolor=True)
+        assert torch.equal(out["albedo"][3], out["albedo"][0])
+        assert torch.equal(out["normals"][4], out["normals"][1])
+        assert not torch.equal(out["image"][3], out["image"][0])
+    assert out["partner"].tolist() == raw["partner"].tolist()
+
+
+def test_albedo_pair_term_adds_to_the_total(tmp_path: Path) -> None:
+    from physlit_aug.estimators.bundled import UNet, depth_net_config, intrinsic_net_config
+
+    torch.manual_seed(0)
+    model = te.ModelConfig(depth_channels=(4, 8, 8), intrinsic_channels=(4, 8, 8))
+    nets = te.Nets(UNet(depth_net_config(model.depth_channels)),
+                   UNet(intrinsic_net_config(model.intrinsic_channels)))
+    config = te.Config(data=te.DataConfig(lightings_per_room=3, shapes_fraction=0.5),
+                       model=model, train=te.TrainConfig(batch_size=8, crop_size=32),
+                       loss=te.LossConfig(albedo_pair_weight=2.0))
+    te.validate_config(config)
+    pool = _tiny_pool(3)
+    shapes = te.build_shapes_pool(2, 32, 0, 2, tmp_path, lambda _: None)
+    batch = te.sample_batch(pool, shapes, config, _gen(1))
+    assert batch["partner"].tolist() == [-1, -1, 0, 1, -1, -1, -1, -1]
+    losses = {k: v.detach() for k, v in te.compute_losses(nets, batch, config, _gen(2)).items()}
+    assert float(losses["albedo_pair"]) > 0.0
+    without = te.compute_losses(nets, batch, dataclasses.replace(
+        config, loss=te.LossConfig(albedo_pair_weight=0.0)), _gen(2))
+    assert float(losses["loss"] - without["loss"].detach()) == pytest.approx(
+        2.0 * float(losses["albedo_pair"]), rel=1e-4)
+    with pytest.raises(te.ConfigError, match="lightings_per_room >= 2"):
+        te.validate_config(dataclasses.replace(config, data=te.DataConfig(lightings_per_room=1)))
+
+
 def test_loss_functions_know_their_answers() -> None:
     n = torch.zeros(1, 3, 2, 2)
     n[:, 2] = -1.0
@@ -159,6 +215,8 @@ def test_tiny_run_writes_assets_and_resumes(tmp_path: Path) -> None:
     for key in ("data", "steps", "seed", "metrics", "config", "files"):
         assert key in written
     assert written["config"]["model"]["depth_channels"] == [4, 8, 8, 8, 8]
+    # The validation rooms' second lighting measures the albedo's consistency across lightings.
+    assert written["metrics"]["validation_rooms"]["albedo_pair_si_mse"] > 0.0
     # The weights load through the public classes.
     image = torch.rand(1, 3, 20, 24, generator=_gen(6))
     prediction = BundledDepth(assets)(image)
@@ -184,6 +242,17 @@ def test_tiny_run_writes_assets_and_resumes(tmp_path: Path) -> None:
     before = load_file(str(assets / DEPTH_WEIGHTS_FILE))
     after = load_file(str(tmp_path / "a2" / DEPTH_WEIGHTS_FILE))
     assert all(torch.equal(before[k], after[k]) for k in before)
+    # A third phase from the second's assets folder (as from the released nets): the same
+    # weights, the lineage continued, every phase with the settings it ran with.
+    phase_three = te.main(["--config", str(config), "--out", str(tmp_path / "phase3"),
+                           "--pool-dir", str(out / "pool"), "--assets-dir", str(tmp_path / "a3"),
+                           "--init-from", str(tmp_path / "a2"), "--steps", "1"])
+    assert [p["nets"] for p in phase_three["phases"]] == ["both", "intrinsics", "both"]
+    assert phase_three["total_steps"] == {"depth": 4, "intrinsics": 5}
+    assert all("loss" in p and "data" in p for p in phase_three["phases"][1:])
+    with pytest.raises(FileNotFoundError, match="without bundled_estimators.json"):
+        te.main(["--config", str(config), "--out", str(tmp_path / "bad"),
+                 "--init-from", str(tmp_path), "--assets-dir", str(tmp_path / "a4")])
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         te.main(["--config", str(config), "--out", str(tmp_path / "empty"), "--resume",
                  "--assets-dir", str(assets)])
