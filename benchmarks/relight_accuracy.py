@@ -15,6 +15,8 @@ enters through the window). Compared in one run, on the same rooms and draws:
 * **ours, true scene**: the same relight from the room's true depth, normals and albedo;
 * the same two with the image's own lighting fitted without the smoothness prior
   (``fit_lighting(..., smoothness=0)``, passed as ``base``: the fit of earlier releases);
+* diagnostics (:data:`HYBRIDS`): the estimated scene with the true normals, or with the true
+  albedo, put in (where the gap to the true scene comes from);
 * **unchanged**: the input image;
 * oracles that *see the reference* (no augmentation can): the best global gain per channel (all
   an exposure / white-balance jitter can do), the best smooth gain field per channel (a quadratic
@@ -32,6 +34,7 @@ standard error, per severity; and, pooled over severities, split by the lights t
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -59,9 +62,16 @@ SEED_OFFSET = 3_000_000
 SEVERITIES = (1, 2, 3, 4, 5)
 METHODS = ("ours, estimated scene", "ours, true scene",
            "ours, estimated scene, unsmoothed fit", "ours, true scene, unsmoothed fit",
+           "ours, estimated scene with the true normals",
+           "ours, estimated scene with the true albedo",
            "unchanged", "oracle: best global gain", "oracle: best quadratic gain field",
            "ours, estimated scene + oracle global gain")
-ORACLES = frozenset(METHODS[5:])
+ORACLES = frozenset(("oracle: best global gain", "oracle: best quadratic gain field",
+                     "ours, estimated scene + oracle global gain"))
+HYBRIDS = {"estimated scene with the true normals": ("normals",),
+           "estimated scene with the true albedo": ("albedo",)}
+"""Diagnostic scenes: the estimated scene with these fields of the true one (which estimate
+the gap to the true scene comes from)."""
 LIGHT_GROUPS = ("lamp, no sun", "sun", "neither")
 
 
@@ -127,6 +137,10 @@ def measure(n: int, size: int, log: Callable[[str], None] = print,
             plain = fit_lighting(image, scene, smoothness=0.0)
             contexts[f"ours, {name}, unsmoothed fit"] = (name, transform.prepare(image, scene,
                                                                                   base=plain))
+        for name, fields in HYBRIDS.items():
+            scenes[name] = dataclasses.replace(
+                estimated_scene, **{field: getattr(true_scene, field) for field in fields})
+            contexts[f"ours, {name}"] = (name, transform.prepare(image, scenes[name]))
     per_image: dict[str, dict[str, list[float]]] = {m: {"psnr": [], "ssim": []} for m in METHODS}
     lamp_flags: list[bool] = []
     sun_flags: list[bool] = []

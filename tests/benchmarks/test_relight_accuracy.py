@@ -57,4 +57,4 @@ def test_relight_accuracy_report(tmp_path: Path) -> None:
     assert set(report["photos"]) == set(ra.PHOTOS) and "| chelsea |" in text
     for row in report["photos"].values():
         assert row["default_floor_share"] <= row["unsmoothed_floor_share"]
-        assert row["unsmoothed_floor_share"] > 0.3  # measured 0.42-0.71
+        assert row["unsmoothed_floor_share"] > 0.3  # measured 0.40-0.73
