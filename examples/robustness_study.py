@@ -156,12 +156,14 @@ class StudyConfig:
                              f"{self.severities}")
 
     def data_key(self) -> str:
-        """Hash of everything the cached data depends on."""
+        """Hash of everything the cached data depends on (the estimators' identity included:
+        the physics arm's variants are relit from their scenes)."""
+        estimators = pa.PhysicsRelight(severity=PHYSICS_SEVERITY, seed=0).estimator_identity()
         text = json.dumps([CACHE_FORMAT, self.size, self.train_per_class, self.test_per_class,
                            self.physics_variants, list(self.shift_lightings),
                            list(self.severities), DARK_DUVET_MAX, LIGHT_DUVET_MIN,
                            MIN_DUVET_FRACTION, TRAIN_LIGHTING,
-                           PHYSICS_SEVERITY, pa.__version__])
+                           PHYSICS_SEVERITY, pa.__version__, estimators])
         return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 

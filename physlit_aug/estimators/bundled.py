@@ -74,7 +74,9 @@ ASSETS_DIR = Path(__file__).resolve().parent.parent / "assets"
 DEPTH_WEIGHTS_FILE = "bundled_depth.safetensors"
 INTRINSICS_WEIGHTS_FILE = "bundled_intrinsics.safetensors"
 MANIFEST_FILE = "bundled_estimators.json"
-TRAIN_COMMAND = "python -m training.train_estimators --config training/configs/estimators.yaml"
+TRAIN_COMMAND = ("python -m training.train_estimators --config training/configs/estimators.yaml, "
+                 "then --config training/configs/estimators_pairs.yaml --init-from "
+                 "physlit_aug/assets")
 WEIGHTS_FORMAT = "physlit_aug.bundled/1"
 """``format`` entry of the safetensors metadata of a bundled weight file."""
 

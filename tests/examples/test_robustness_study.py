@@ -36,6 +36,15 @@ def test_duvet_labels_follow_the_thresholds_and_drop_small_duvets() -> None:
     assert study.duvet_labels(lightness, fraction).tolist() == [0, 0, -1, 1, 1, -1]
 
 
+def test_cached_data_is_keyed_by_the_estimators(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The physics arm's variants are relit from estimated scenes: other estimators, other data.
+    key = study.QUICK.data_key()
+    assert study.QUICK.data_key() == key
+    monkeypatch.setattr(study.pa.PhysicsRelight, "estimator_identity",
+                        lambda self: "other-estimators")
+    assert study.QUICK.data_key() != key
+
+
 def test_selected_rooms_are_balanced_and_their_labels_match_a_fresh_render() -> None:
     selection = study.select_rooms(5000, per_class=3, size=24)
     assert selection.labels.tolist() == [0, 1] * 3
