@@ -903,9 +903,9 @@ def compute_losses(nets: Nets, batch: dict[str, Tensor], config: Config,
     target_lum = luminance(batch["shading"]).clamp_min(0.0)
     loss_albedo = (scale_invariant_mse(albedo, batch["albedo"])
                    + lo.albedo_abs_weight * (albedo - batch["albedo"]).abs().mean())
-    paired = (batch["partner"] >= 0).nonzero()[:, 0] if "partner" in batch else None
+    paired = (batch["partner"] >= 0).nonzero()[:, 0]  # compose_batch always gives partners
     loss_pair = (scale_invariant_mse(albedo[paired], albedo[batch["partner"][paired]])
-                 if paired is not None and len(paired) else zero)
+                 if len(paired) else zero)
     loss_shading = scale_invariant_log_loss(log_shading, (target_lum + LOG_FLOOR).log(), 1.0)
     lit = target_lum > 1e-3
     chroma = batch["shading"] / target_lum.clamp_min(1e-3)

@@ -36,7 +36,7 @@ physics:
   keep_exposure: true        # the embedded generator renders auto-exposed rooms: no stops
   fit_smoothness: 0.0        # the fit of each image's own lighting the bundled bank's targets
                              # used; the product's default (0.03) gives stronger targets:
-                             # held-out 54%, val 51%, albedo MSE 9.2e-3 (README)
+                             # held-out 56%, val 52%, albedo MSE 8.2e-3 (README)
 train:
   iterations: 500
   batch_size: 16               # the encoder reads 75 numbers: twice the draws per step
