@@ -613,8 +613,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--generator", default=None, help="default: the embedded generator")
     parser.add_argument("--fit-smoothness", type=float, default=td.PhysicsConfig.fit_smoothness,
                         help="smoothness prior of the fit of each image's own lighting in the "
-                             "targets (default: the trainer's, as the bundled bank was trained; "
-                             f"the product's physics mode uses {FIT_SMOOTHNESS})")
+                             "targets (default: the trainer's and the product's physics mode's, "
+                             f"{FIT_SMOOTHNESS}, as the bundled bank was trained; 0: the fit "
+                             "of the banks before it)")
     parser.add_argument("--oracle-relightings", type=int, default=ORACLE_RELIGHTINGS,
                         help="true relightings per room for the oracle row (embedded generator "
                              "only; 0: no oracle)")

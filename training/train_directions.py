@@ -92,6 +92,7 @@ from physlit_aug.lighting import RelightParams, scale_change
 from physlit_aug.physics.color import linear_to_srgb, srgb_to_linear
 from physlit_aug.physics.geometry import sobel_normals
 from physlit_aug.physics.scene import SceneEstimate
+from physlit_aug.relighting import FIT_SMOOTHNESS
 from physlit_aug.transforms import PhysicsRelight
 from training import losses
 from training.config import ConfigError, as_dict, parse_section, read_yaml
@@ -158,9 +159,9 @@ class PhysicsConfig:
     phong_exponent: float = 16.0
     elevation_deg: tuple[float, float] = (15.0, 60.0)
     keep_exposure: bool = False       # targets without exposure change (stops 0)
-    fit_smoothness: float = 0.0       # smoothness prior of the fit of each image's own lighting:
-                                      # 0 as the bundled bank was trained (the product's physics
-                                      # mode uses FIT_SMOOTHNESS, see impl2.yaml)
+    fit_smoothness: float = FIT_SMOOTHNESS  # smoothness prior of the fit of each image's own
+                                      # lighting: the product's physics mode's (0: the fit the
+                                      # banks before this release were trained with)
 
 
 @dataclass(frozen=True)

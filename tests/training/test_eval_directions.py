@@ -18,6 +18,7 @@ from physlit_aug.physics.color import linear_to_srgb
 from physlit_aug.physics.geometry import depth_to_normals, intrinsics_from_fov
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.shading import diffuse_shading
+from physlit_aug.relighting import FIT_SMOOTHNESS
 from training import eval_directions as ed
 from training import train_directions as td
 
@@ -105,12 +106,13 @@ def test_a_bank_evaluates_end_to_end(tiny_bank: tuple[Path, Path]) -> None:
     assert not torch.equal(later.chunk(0, 2)["ws"], shared.chunk(0, 2)["ws"])
     assert torch.equal(later.chunk(0, 2)["target"], shared.chunk(2, 4)["target"])
     # The targets' fit of each image's own lighting: the trainer's by default, or as asked.
-    assert shared.estimators.relighter.fit_smoothness == td.PhysicsConfig.fit_smoothness == 0.0
-    smoothed = ed.HeldOutTargets(G, severity=3, embedded=True, keep_exposure=True,
-                                 fit_smoothness=0.03)
-    assert smoothed.estimators.relighter.fit_smoothness == 0.03
-    assert torch.equal(smoothed.chunk(0, 2)["image"], shared.chunk(0, 2)["image"])
-    assert not torch.equal(smoothed.chunk(0, 2)["target"], shared.chunk(0, 2)["target"])
+    assert shared.estimators.relighter.fit_smoothness == td.PhysicsConfig.fit_smoothness
+    assert td.PhysicsConfig.fit_smoothness == FIT_SMOOTHNESS == 0.03  # the product's
+    unsmoothed = ed.HeldOutTargets(G, severity=3, embedded=True, keep_exposure=True,
+                                   fit_smoothness=0.0)
+    assert unsmoothed.estimators.relighter.fit_smoothness == 0.0
+    assert torch.equal(unsmoothed.chunk(0, 2)["image"], shared.chunk(0, 2)["image"])
+    assert not torch.equal(unsmoothed.chunk(0, 2)["target"], shared.chunk(0, 2)["target"])
 
 
 def test_photometric_reduction_is_zero_without_an_edit_and_one_on_the_target(

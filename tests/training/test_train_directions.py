@@ -405,3 +405,8 @@ def test_the_bundled_bank_is_the_impl2_config_run() -> None:
     for section in ("method", "estimators", "physics", "train", "loss"):
         assert recorded[section] == shipped[section], section
     assert (bank.weighting, bank.condition) == ("linear", "shading")
+    # Its latent mode relights with the physics mode's fit of each image's own lighting.
+    from physlit_aug.latent.relight import trained_physics
+    from physlit_aug.relighting import FIT_SMOOTHNESS
+
+    assert trained_physics(bank)["fit_smoothness"] == FIT_SMOOTHNESS

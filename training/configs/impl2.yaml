@@ -34,9 +34,9 @@ physics:
   roughness: 0.4
   f0: 0.04
   keep_exposure: true        # the embedded generator renders auto-exposed rooms: no stops
-  fit_smoothness: 0.0        # the fit of each image's own lighting the bundled bank's targets
-                             # used; the product's default (0.03) gives stronger targets:
-                             # held-out 56%, val 52%, albedo MSE 8.2e-3 (README)
+  fit_smoothness: 0.03       # the product's fit of each image's own lighting (FIT_SMOOTHNESS);
+                             # 0 (the previous release's bank): val 49% vs 52%, residual
+                             # 0.043 vs 0.028, 6.1x vs 9.1x (README)
 train:
   iterations: 500
   batch_size: 16               # the encoder reads 75 numbers: twice the draws per step
