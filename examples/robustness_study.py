@@ -115,6 +115,11 @@ RENDER_CHUNK = 128
 CACHE_FORMAT = 2
 
 
+def physics_transform() -> pa.PhysicsRelight:
+    """The physics arm's transform (its data and the data's cache key both come from it)."""
+    return pa.PhysicsRelight(severity=PHYSICS_SEVERITY, seed=0)
+
+
 @dataclass(frozen=True)
 class StudyConfig:
     """Sizes and training settings of one study (``--quick`` shrinks them)."""
@@ -158,7 +163,7 @@ class StudyConfig:
     def data_key(self) -> str:
         """Hash of everything the cached data depends on (the estimators' identity included:
         the physics arm's variants are relit from their scenes)."""
-        estimators = pa.PhysicsRelight(severity=PHYSICS_SEVERITY, seed=0).estimator_identity()
+        estimators = physics_transform().estimator_identity()
         text = json.dumps([CACHE_FORMAT, self.size, self.train_per_class, self.test_per_class,
                            self.physics_variants, list(self.shift_lightings),
                            list(self.severities), DARK_DUVET_MAX, LIGHT_DUVET_MIN,
@@ -344,7 +349,7 @@ def build_data(config: StudyConfig, log: Callable[[str], None] = print) -> Study
         f"{test.rooms.batch_size} (of {test.seeds_drawn}); {timings['select_s']:.1f} s")
 
     start = time.perf_counter()
-    transform = pa.PhysicsRelight(severity=PHYSICS_SEVERITY, seed=0)
+    transform = physics_transform()
     true_generators = severity_generators(30, [PHYSICS_SEVERITY])
     true_parts: list[Tensor] = []
 
