@@ -125,3 +125,53 @@ def check_spatial(name: str, value: Tensor, height: int, width: int) -> None:
         raise ValueError(
             f"{name} has spatial size {tuple(value.shape[-2:])}, expected {(height, width)}"
         )
+
+
+IMAGE_RANGE_TOLERANCE = 1e-2
+"""How far outside [0, 1] a float image may stray and still be accepted (clipped to [0, 1]):
+what a bicubic or Lanczos resize, a JPEG round trip or float16 rounding leave behind."""
+
+
+def _items(mask: Tensor) -> list[int]:
+    """Indices along dim 0 of a batch where ``mask`` (same shape) holds anywhere."""
+    return [int(i) for i in mask.flatten(1).any(dim=1).nonzero().flatten()]
+
+
+def _item_label(name: str, items: Sequence[int], batched: bool) -> str:
+    if not batched:
+        return name
+    shown = ", ".join(map(str, items[:8])) + (", ..." if len(items) > 8 else "")
+    return f"{name} item{'s' if len(items) > 1 else ''} {shown}"
+
+
+def check_unit_image(name: str, batch: Tensor, batched: bool = True,
+                     tolerance: float = IMAGE_RANGE_TOLERANCE) -> Tensor:
+    """A float image batch ``(B,...)`` checked to be finite and in ``[0, 1]`` up to
+    ``tolerance``; values inside the tolerance band are clipped (a copy only when needed).
+
+    Errors name the bad items of the batch (``batched``) and print the real extremes with nine
+    significant digits.
+
+    Example:
+        >>> check_unit_image("image", torch.tensor([[-0.004, 0.5, 1.003]])).tolist()
+        [[0.0, 0.5, 1.0]]
+    """
+    if batch.numel() == 0:
+        return batch
+    smallest, largest = torch.stack(torch.aminmax(batch)).tolist()
+    if 0.0 <= smallest and largest <= 1.0:
+        return batch
+    low, high = -tolerance, 1.0 + tolerance
+    if math.isfinite(smallest) and math.isfinite(largest) and low <= smallest and largest <= high:
+        return batch.clamp(0.0, 1.0)
+    finite = torch.isfinite(batch)
+    if not bool(finite.all()):
+        items = _items(~finite)
+        raise ValueError(f"{_item_label(name, items, batched)} contain"
+                         f"{'s' if not batched or len(items) == 1 else ''} "
+                         f"{int((~finite).sum())} NaN/Inf values")
+    items = _items((batch < low) | (batch > high))
+    raise ValueError(
+        f"{_item_label(name, items, batched)}: values must lie in [0, 1] (within "
+        f"{tolerance:g}, which is clipped), got min {smallest:.9g}, max {largest:.9g}; "
+        "scale the image to [0, 1] (a uint8 image may be given as it is)")
