@@ -164,7 +164,7 @@ class RelitDataset(Dataset):
             identity = self.transform.estimator_identity(given_depth=depth is not None)
             source = image if depth is None else torch.cat([image.flatten(), depth.flatten()])
             key = cache_key(source, identity, __version__)
-            hit = self.cache.load(key)
+            hit = self.cache.load(key, image)
             if hit is not None:
                 return hit
         scene = self.transform.estimate_scene(image, None if depth is None else depth[None]
@@ -173,7 +173,7 @@ class RelitDataset(Dataset):
         if self.cache is not None and key is not None:
             self.cache.save(key, scene, lighting, {"version": __version__})
             # Use what the cache holds, so the first epoch equals every later one exactly.
-            hit = self.cache.load(key)
+            hit = self.cache.load(key, image)
             if hit is not None:
                 return hit
         return scene, lighting

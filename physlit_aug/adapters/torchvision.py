@@ -49,6 +49,7 @@ from torchvision.transforms import InterpolationMode, v2
 from torchvision.transforms.v2 import functional as F
 
 from physlit_aug import transforms as core
+from physlit_aug.adapters.scene_maps import SceneMaps, maps_to_scene
 from physlit_aug.estimators.depth import HOLE_POLICIES, GivenDepth
 from physlit_aug.image_types import to_batch
 from physlit_aug.lighting import RelightParams
@@ -280,7 +281,7 @@ class PhysicsRelight(v2.Transform):
         ('Image', torch.uint8, 1)
     """
 
-    _transformed_types = (tv_tensors.Image, PIL.Image.Image, is_pure_tensor, Depth)
+    _transformed_types = (tv_tensors.Image, PIL.Image.Image, is_pure_tensor, Depth, SceneMaps)
 
     def __init__(self, severity: int = 3, p: float = 1.0, seed: int | None = None,
                  depth: Any = None, intrinsics: Any = None, fov_deg: float | None = None,
@@ -339,16 +340,25 @@ class PhysicsRelight(v2.Transform):
         return GivenDepth(depth_batch(depths[0]), holes=self.depth_holes)
 
     def make_params(self, flat_inputs: list[Any]) -> dict[str, Any]:
-        """Estimate each image's scene and draw the parameters (from the first image's scene)."""
+        """Estimate each image's scene (or build it from the sample's :class:`~physlit_aug.
+        adapters.scene_maps.SceneMaps`) and draw the parameters (from the first image's scene)."""
         depth = self._depth_source([x for x in flat_inputs if isinstance(x, Depth)])
+        maps = [x for x in flat_inputs if isinstance(x, SceneMaps)]
+        if len(maps) > 1:
+            raise ValueError(f"the sample holds {len(maps)} SceneMaps; PhysicsRelight takes at "
+                             "most one (the images' scene)")
         scenes: dict[int, SceneEstimate] = {}
         params = self._replay_params
         for inpt in flat_inputs:
-            if isinstance(inpt, Depth):
+            if isinstance(inpt, (Depth, SceneMaps)):
                 continue
             rgb, _, _ = to_batch("image", _plain(inpt))
-            # estimate_scene passes the depth source on to estimate(), which takes estimators.
-            scene = self.relight.estimate_scene(rgb, depth)  # type: ignore[arg-type]
+            if maps:  # the scene travelled with the sample: no estimation
+                scene = maps_to_scene(rgb, maps[0], self.relight.fov_deg)
+            else:
+                # estimate_scene passes the depth source on to estimate(), which takes
+                # estimators.
+                scene = self.relight.estimate_scene(rgb, depth)  # type: ignore[arg-type]
             scenes[id(inpt)] = scene
             if params is None:
                 params = self.relight.make_params(scene)
@@ -357,7 +367,7 @@ class PhysicsRelight(v2.Transform):
 
     def transform(self, inpt: Any, params: dict[str, Any]) -> Any:
         """Relight one image with the sample's parameters; a :class:`Depth` comes back as is."""
-        if isinstance(inpt, Depth):
+        if isinstance(inpt, (Depth, SceneMaps)):
             return inpt
         out = self.relight(_plain(inpt), params=params["relight"],
                            scene=params["scenes"][id(inpt)])
