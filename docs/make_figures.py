@@ -41,6 +41,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 import physlit_aug as pa
+from physlit_aug.ground_truth import render_relit
 from physlit_aug.lighting import (
     SEVERITY_LEVELS,
     RelightParams,
@@ -48,7 +49,7 @@ from physlit_aug.lighting import (
 )
 from physlit_aug.physics.color import luminance, srgb_to_linear
 from physlit_aug.physics.lights import Lighting
-from physlit_aug.scenes import lighting_preset, render_relit, render_room, sample_rooms
+from physlit_aug.scenes import lighting_preset, render_room, sample_rooms
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"

@@ -149,10 +149,11 @@ def _photo_inputs(images: list[Path] | None, size: int) -> list[tuple[str, Tenso
     """The user's images, or a few scikit-image photos when it is installed (dev extra)."""
     loaded: list[tuple[str, Tensor]] = []
     if images:
-        for path in images:
-            with Image.open(path) as handle:
-                array = np.array(handle.convert("RGB"))
-            loaded.append((Path(path).name, torch.from_numpy(array).permute(2, 0, 1)))
+        from physlit_aug.image_types import read_image
+
+        for path in images:  # EXIF orientation applied, 16-bit scaled (read_image)
+            rgb = read_image(path)[0][0]
+            loaded.append((Path(path).name, rgb.mul(255.0).round().to(torch.uint8)))
     else:
         try:
             from skimage import data

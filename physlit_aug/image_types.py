@@ -49,7 +49,13 @@ _PIL_CONVERSIONS = {"1": "L", "P": "RGB", "PA": "RGBA", "CMYK": "RGB", "YCbCr": 
 
 
 class UnreadableImageError(ValueError):
-    """An image file that cannot be decoded (empty, truncated, not an image, unsupported mode)."""
+    """An image file that cannot be decoded (empty, truncated, not an image, unsupported mode);
+    ``path`` and ``reason`` say which and why."""
+
+    def __init__(self, path: Path, reason: str) -> None:
+        super().__init__(f"cannot read image {path}: {reason}")
+        self.path = path
+        self.reason = reason
 
 
 @dataclass(frozen=True)
@@ -283,7 +289,7 @@ def read_image(path: str | Path) -> tuple[Tensor, Tensor | None, ImageFormat]:
         reason = (str(error) or type(error).__name__).removeprefix(f"{path}: ")
         if path.is_file() and path.stat().st_size == 0:
             reason = "the file is empty (0 bytes)"
-        raise UnreadableImageError(f"cannot read image {path}: {reason}") from error
+        raise UnreadableImageError(path, reason) from error
 
 
 def _is_pil(image: object) -> bool:

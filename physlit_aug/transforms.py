@@ -39,7 +39,7 @@ from physlit_aug.estimators.base import (
     get_decomposer,
     get_depth_estimator,
 )
-from physlit_aug.image_types import from_batch, to_batch
+from physlit_aug.image_types import from_batch, image_to_batch, to_batch
 from physlit_aug.lighting import (
     MeterGrid,
     RelightParams,
@@ -67,19 +67,16 @@ from physlit_aug.physics.cached import (
 )
 from physlit_aug.physics.color import linear_to_srgb_clipped, srgb_to_linear
 from physlit_aug.physics.compiling import is_compiling
-from physlit_aug.physics.lights import Lighting
-from physlit_aug.physics.scene import SceneEstimate
-from physlit_aug.physics.shadows import screen_space_visibility
-from physlit_aug.relighting import (
+from physlit_aug.physics.fitting import (
     FIT_SMOOTHNESS,
     fit_linear_lighting,
-    image_to_batch,
-    match_lighting,
-    match_scene,
     row_strips,
     scene_rows,
     sh_basis_maps,
 )
+from physlit_aug.physics.lights import Lighting, match_lighting
+from physlit_aug.physics.scene import SceneEstimate, match_scene
+from physlit_aug.physics.shadows import screen_space_visibility
 
 CONTEXT_CACHE_MAX_PIXELS = 1 << 21
 """Largest batch (``B*H*W`` pixels) whose shading buffers a :class:`RelightContext` holds (about
@@ -291,10 +288,10 @@ class PhysicsRelight(nn.Module):
         self.lighting_prior: dict[str, Any] | None = None
         self.latent: nn.Module | None = None
         if mode == "latent":
-            from physlit_aug.latent.relight import DEFAULT_ALPHA_RANGE, LatentRelight
+            from physlit_aug.latent.editing import DEFAULT_ALPHA_RANGE, LatentEditor
 
-            self.latent = LatentRelight(directions, generator, alpha_range or DEFAULT_ALPHA_RANGE,
-                                        seed=self.seed)
+            self.latent = LatentEditor(directions, generator, alpha_range or DEFAULT_ALPHA_RANGE,
+                                       seed=self.seed, relighter_factory=PhysicsRelight)
         elif directions is not None:
             self.lighting_prior = _bank_prior(directions)
 
@@ -367,7 +364,7 @@ class PhysicsRelight(nn.Module):
             points=None if context is None else context.points,
             reference=None if context is None else context.reference)
         if self.lighting_prior is not None:  # environments from the direction bank's prior
-            from physlit_aug.latent.relight import sample_prior_sh
+            from physlit_aug.latent.editing import sample_prior_sh
 
             environment = sample_prior_sh(self.lighting_prior, params.batch_size, generator,
                                           dtype=scene.normals.dtype)
@@ -527,7 +524,7 @@ class PhysicsRelight(nn.Module):
         In ``mode="latent"`` the input is ``ws=`` (W+ latents of the bank's generator) or a float
         ``(B,3,H,W)`` in-domain image (inverted to W+ first), and the output a float
         ``(B,3,R,R)`` image at the generator's resolution; ``params`` replays
-        :class:`~physlit_aug.latent.relight.LatentParams`.
+        :class:`~physlit_aug.latent.editing.LatentParams`.
 
         Args:
             image: ``(3,H,W)``/``(B,3,H,W)`` tensor (float in [0, 1] or uint8; 1 or 4 channels

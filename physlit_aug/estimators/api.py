@@ -44,10 +44,10 @@ from physlit_aug.estimators.base import (
 )
 from physlit_aug.estimators.depth import GivenDepth
 from physlit_aug.estimators.retinex import least_squares_shading
+from physlit_aug.image_types import image_to_batch
 from physlit_aug.physics.color import srgb_to_linear
 from physlit_aug.physics.geometry import DEFAULT_FOV_DEG, depth_to_normals, intrinsics_from_fov
 from physlit_aug.physics.scene import SceneEstimate
-from physlit_aug.relighting import image_to_batch
 
 DEFAULT_DEPTH_ESTIMATOR = "bundled"
 """Depth estimator used when ``depth`` is not given (a registered name)."""

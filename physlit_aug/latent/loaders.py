@@ -35,7 +35,6 @@ import json
 import os
 import pickle
 import re
-import tempfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -478,17 +477,11 @@ def write_json_atomic(path: Path, payload: Mapping[str, Any]) -> None:
 
 
 def write_bytes_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` through a temporary file in the same folder and an atomic rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a written checkpoint is an ordinary file
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write ``data`` through a temporary file in the same folder and an atomic rename, with the
+    mode the umask gives (:func:`physlit_aug.files.atomic_write_bytes`)."""
+    from physlit_aug.files import atomic_write_bytes
+
+    atomic_write_bytes(path, data)
 
 
 def save_tensors_atomic(path: Path, tensors: Mapping[str, Tensor]) -> None:

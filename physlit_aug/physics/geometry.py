@@ -23,7 +23,6 @@ from __future__ import annotations
 import math
 
 import torch
-from kornia.filters import spatial_gradient
 from torch import Tensor
 
 from physlit_aug.physics.color import luminance
@@ -388,6 +387,8 @@ def sobel_normals(image: Tensor, strength: float = 1.0) -> Tensor:
         >>> normals.shape, float(normals[0, 2, 2, 2])
         (torch.Size([1, 3, 4, 4]), -1.0)
     """
+    from kornia.filters import spatial_gradient  # optional dependency (the "kornia" extra)
+
     if image.shape[1] == 3:
         luma = luminance(image, dim=1)
     else:

@@ -224,3 +224,26 @@ def lighting_as_sh(lighting: Lighting, point: Tensor) -> Tensor:
     if suns is not None and suns.count:
         sh = sh + sh_project_directional(suns.direction, suns.irradiance).sum(1)
     return sh
+
+
+def match_lighting(lighting: object, batch: int, device: torch.device,
+                   dtype: torch.dtype) -> Lighting:
+    """Check ``lighting`` and expand a batch-1 lighting to ``batch`` (explicitly, not silently)."""
+    if not isinstance(lighting, Lighting):
+        raise TypeError(f"lighting must be a physlit_aug.Lighting, got {type(lighting).__name__}")
+    lighting = lighting.to(device=device, dtype=dtype)
+    if lighting.batch_size == batch:
+        return lighting
+    if lighting.batch_size != 1:
+        raise ValueError(
+            f"lighting has batch size {lighting.batch_size}; expected {batch} or 1 (shared)"
+        )
+    points = lighting.point_lights
+    suns = lighting.directional_lights
+    return Lighting(
+        sh=lighting.sh.expand(batch, -1, -1),
+        point_lights=None if points is None else PointLights(
+            points.position.expand(batch, -1, -1), points.intensity.expand(batch, -1, -1)),
+        directional_lights=None if suns is None else DirectionalLights(
+            suns.direction.expand(batch, -1, -1), suns.irradiance.expand(batch, -1, -1)),
+    )

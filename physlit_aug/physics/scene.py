@@ -151,3 +151,18 @@ class SceneEstimate:
         """The non-empty fields as a name -> tensor dict (for saving with safetensors)."""
         return {f.name: getattr(self, f.name) for f in fields(self)
                 if getattr(self, f.name) is not None}
+
+
+def match_scene(scene: object, batch: int, height: int, width: int, device: torch.device,
+                dtype: torch.dtype) -> SceneEstimate:
+    """Check ``scene`` against an image batch ``(batch, 3, height, width)`` and move it to the
+    image's device and dtype (a copy only where needed)."""
+    if not isinstance(scene, SceneEstimate):
+        raise TypeError(f"scene must be a physlit_aug.SceneEstimate, got {type(scene).__name__}")
+    if scene.batch_size != batch:
+        raise ValueError(f"scene has batch size {scene.batch_size}, image has {batch}")
+    if scene.size != (height, width):
+        raise ValueError(f"scene has size {scene.size}, image has {(height, width)}")
+    if scene.device != device or scene.depth.dtype != dtype:
+        scene = scene.to(device=device, dtype=dtype)
+    return scene

@@ -7,6 +7,9 @@ albedo, shading, specular, roughness, F0, visibility, ...). Rendering the same r
 lighting gives the exact relit ground truth.
 """
 
+import warnings
+from typing import Any
+
 from physlit_aug.scenes.dataset import SyntheticRooms
 from physlit_aug.scenes.layout import RoomBatch, box_room, cat_rooms, sample_rooms
 from physlit_aug.scenes.lighting import (
@@ -22,7 +25,6 @@ from physlit_aug.scenes.render import (
     RoomGeometry,
     RoomRender,
     auto_exposure,
-    render_relit,
     render_room,
     room_visibility,
     trace_rooms,
@@ -39,7 +41,6 @@ __all__ = [
     "cat_lightings",
     "cat_rooms",
     "lighting_preset",
-    "render_relit",
     "render_room",
     "room_lighting",
     "room_visibility",
@@ -49,3 +50,14 @@ __all__ = [
     "scale_lighting",
     "trace_rooms",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    """``render_relit`` lives in :mod:`physlit_aug.ground_truth`; the old name warns."""
+    if name != "render_relit":
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    warnings.warn("physlit_aug.scenes.render_relit is deprecated; import it from "
+                  "physlit_aug.ground_truth", DeprecationWarning, stacklevel=2)
+    from physlit_aug.ground_truth import render_relit
+
+    return render_relit

@@ -26,18 +26,13 @@ exposure.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
 
-from physlit_aug.lighting import (
-    MeterGrid,
-    RelightParams,
-    auto_expose,
-    mean_sh_basis,
-    relit_lighting,
-)
 from physlit_aug.physics.color import linear_to_srgb, luminance
 from physlit_aug.physics.geometry import depth_to_points
 from physlit_aug.physics.lights import DirectionalLights, Lighting, PointLights
@@ -480,28 +475,13 @@ def render_room(rooms: RoomBatch, lighting: Lighting, shadows: bool = True,
                       object_id=geometry.object_id, mask=geometry.mask, exposure=exposure)
 
 
-def render_relit(rooms: RoomBatch, original: RoomRender, params: RelightParams) -> RoomRender:
-    """The exact render of ``rooms`` under their rendered lighting changed by ``params``: the
-    ground truth of a :class:`~physlit_aug.PhysicsRelight` draw applied to ``original``.
+def __getattr__(name: str) -> Any:
+    """``render_relit``, which composes this renderer with the augmentation's prior, lives in
+    :mod:`physlit_aug.ground_truth`; the old name warns."""
+    if name != "render_relit":
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    warnings.warn("physlit_aug.scenes.render.render_relit is deprecated; import it from "
+                  "physlit_aug.ground_truth", DeprecationWarning, stacklevel=2)
+    from physlit_aug.ground_truth import render_relit
 
-    The draw's rotation, exposure, colour temperature and ambient act on the rendered SH
-    environment and its lamp and sun are added (:func:`~physlit_aug.lighting.relit_lighting`,
-    re-metered over the true normals); the camera re-exposes as the transform's does, metering
-    the true materials (:func:`~physlit_aug.lighting.auto_expose`); shadows are the renderer's
-    ray-traced ones (a sun only enters through the window).
-
-    Raises:
-        ValueError: ``original`` has a lamp or the sun on. The transform's new lighting keeps only
-            the environment of an image's own lighting, so the draw is defined for renders lit
-            by their environment alone (the ``overcast`` preset).
-    """
-    if bool(lights_on(original.lighting).any()):
-        raise ValueError("render_relit needs a render lit by its environment alone (lamps and "
-                         "sun off, e.g. the 'overcast' preset)")
-    scene, exposure = original.image_scene, original.exposure
-    light = Lighting(sh=original.lighting.sh * exposure[:, None, None])  # in image units
-    meter = MeterGrid(normals=scene.normals, albedo=scene.albedo,
-                      points=depth_to_points(scene.depth, scene.K))
-    new = auto_expose(relit_lighting(light, params, mean_sh_basis(scene)), light, params, meter)
-    return render_room(rooms, scale_lighting(new, 1.0 / exposure), exposure=exposure,
-                       geometry=original.geometry)
+    return render_relit

@@ -137,7 +137,7 @@ def test_p_zero_applies_nothing_and_bad_p_is_refused() -> None:
 
 def test_ambient_floor_lights_every_orientation_and_is_rotation_proof() -> None:
     from physlit_aug.lighting import ambient_floor, mean_sh_basis
-    from physlit_aug.lighting.priors import _mean_shading, _min_shading
+    from physlit_aug.lighting.application import _mean_shading, _min_shading
 
     scene, _, _ = _scene_and_image()
     # a strongly one-sided environment: a directional lobe rings negative on the far side
@@ -170,13 +170,13 @@ def test_params_dict_round_trip() -> None:
 
 def test_fast_fit_and_metering_equal_the_reference_and_strips_equal_the_whole() -> None:
     from physlit_aug.lighting import mean_sh_basis
-    from physlit_aug.physics.sh import sh_basis, sh_fit
-    from physlit_aug.relighting import (
+    from physlit_aug.physics.fitting import (
         ALBEDO_FIT_FLOOR,
         FIT_SMOOTHNESS,
         fit_linear_lighting,
         sh_basis_maps,
     )
+    from physlit_aug.physics.sh import sh_basis, sh_fit
 
     seen, image = _observed(_sphere_scene(size=24, dtype=torch.float64),
                             _lighting(dtype=torch.float64))
@@ -203,8 +203,8 @@ def test_fast_fit_and_metering_equal_the_reference_and_strips_equal_the_whole() 
 
 
 def test_ratio_scene_from_the_basis_equals_the_render() -> None:
+    from physlit_aug.physics.fitting import sh_basis_maps
     from physlit_aug.physics.shading import diffuse_shading
-    from physlit_aug.relighting import sh_basis_maps
 
     scene = _sphere_scene(size=16, dtype=torch.float64)
     base = pa.Lighting(sh=_lighting(dtype=torch.float64).sh)
@@ -367,7 +367,8 @@ def test_clear_lamp_keeps_a_clear_lamp_and_pulls_one_at_a_wall() -> None:
     # A wall z = 4 (a 21 x 21 patch of points): a lamp at z = 2 is clear; one at z = 3.99 is
     # pulled toward the camera to the first factor of LAMP_PULL that clears it. Both alone
     # (the first-candidate shortcut) and in one batch (every candidate measured).
-    from physlit_aug.lighting.priors import LAMP_PULL, _clear_lamp
+    from physlit_aug.lighting.parameters import LAMP_PULL
+    from physlit_aug.lighting.sampling import _clear_lamp
 
     u, v = torch.meshgrid(torch.linspace(-2, 2, 21), torch.linspace(-2, 2, 21), indexing="ij")
     wall = torch.stack([u, v, torch.full_like(u, 4.0)]).flatten(1)[None]  # (1,3,P)
@@ -427,7 +428,7 @@ def test_auto_exposure_with_the_base_luminance_given_equals_it_computed() -> Non
 def test_a_draw_takes_a_fixed_count_of_numbers_from_the_generator() -> None:
     # Replays and the variants of RelitDataset rely on the generator advancing by exactly
     # _DRAWS numbers per sample, whatever the scene.
-    from physlit_aug.lighting.priors import _DRAWS
+    from physlit_aug.lighting.sampling import _DRAWS
 
     scene, _ = _rooms(size=32)
     generator = torch.Generator().manual_seed(5)
@@ -440,10 +441,10 @@ def test_a_draw_takes_a_fixed_count_of_numbers_from_the_generator() -> None:
 def test_cached_constants_first_built_under_inference_mode_still_allow_autograd() -> None:
     # The trainer differentiates through ambient_floor and the white balance; a constant cached
     # as an inference tensor (first use inside torch.inference_mode) would break its backward.
-    from physlit_aug.lighting import priors
-    from physlit_aug.lighting.priors import white_balanced_rgb
+    from physlit_aug.lighting import parameters
+    from physlit_aug.lighting.parameters import white_balanced_rgb
 
-    priors._constant.cache_clear()
+    parameters._constant.cache_clear()
     sh = torch.randn(2, 9, 3, generator=torch.Generator().manual_seed(0))
     basis = torch.rand(2, 9)
     with torch.inference_mode():

@@ -201,8 +201,8 @@ def test_an_environment_without_discrete_lights_renders_like_lights_turned_off()
 def test_render_relit_is_linear_in_the_exposure_change_and_needs_an_environment_alone() -> None:
     from dataclasses import replace
 
+    from physlit_aug.ground_truth import render_relit
     from physlit_aug.lighting import sample_relight_params
-    from physlit_aug.scenes.render import render_relit
 
     rooms = sample_rooms([5, 6], size=(24, 32))
     overcast, _ = lighting_preset(rooms, "overcast", torch.Generator().manual_seed(0))
