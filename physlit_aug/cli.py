@@ -2,21 +2,141 @@
 
 Each sub-command parses its arguments and calls one library function; the work lives in the
 library so it can be tested and scripted.
+
+Exit codes: 0 when everything was done, :data:`EXIT_FAILED` when some files failed (each named
+with its reason on stderr, the others done), :data:`EXIT_USAGE` for a user error (one
+``error:`` line on stderr, no traceback), :data:`EXIT_INTERRUPTED` after Ctrl-C.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
+
+EXIT_FAILED = 1
+"""Exit code when some files failed (the others were done)."""
+
+EXIT_USAGE = 2
+"""Exit code of a user error (bad path, unknown estimator, bad option), as argparse uses."""
+
+EXIT_INTERRUPTED = 130
+"""Exit code after Ctrl-C (128 + SIGINT)."""
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Help that shows each option's default (unless it is None/False or already in the text)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        default = action.default
+        if ("default" in text or default in (None, False, argparse.SUPPRESS)
+                or action.option_strings == [] or isinstance(default, bool)):
+            return text
+        shown = ",".join(map(str, default)) if isinstance(default, (list, tuple)) else default
+        return f"{text} (default: {shown})".replace("%", "%%") if text else f"default: {shown}"
+
+
+def argument_type(parse: Callable[[str], Any], name: str | None = None) -> Callable[[str], Any]:
+    """Turn a parser's ValueError into argparse's usage error."""
+    def convert(text: str) -> Any:
+        try:
+            return parse(text)
+        except ValueError as error:
+            raise argparse.ArgumentTypeError(str(error)) from None
+
+    convert.__name__ = name or parse.__name__
+    return convert
 
 
 def _positive_int(text: str) -> int:
-    value = int(text)
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
     if value <= 0:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
     return value
+
+
+def _fov(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected degrees, got {text!r}") from None
+    if not 1.0 <= value <= 179.0:
+        raise argparse.ArgumentTypeError(f"the field of view must be in [1, 179] degrees, got "
+                                         f"{text}")
+    return value
+
+
+def _severity(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if not 1 <= value <= 5:
+        raise argparse.ArgumentTypeError(f"severity must be in 1..5, got {text}")
+    return value
+
+
+def user_errors() -> tuple[type[BaseException], ...]:
+    """Exceptions that mean a user error (reported as one ``error:`` line, exit 2)."""
+    from physlit_aug.estimators.base import EstimatorNotAvailableError
+
+    return (OSError, ValueError, TypeError, ImportError, EstimatorNotAvailableError)
+
+
+def report_error(command: str, error: BaseException | str) -> None:
+    """``physlit-aug <command>: error: <message>`` on stderr (continuation lines kept)."""
+    from physlit_aug.files import describe_error
+
+    text = error if isinstance(error, str) else str(error)
+    first, _, rest = text.partition("\n")
+    first = " ".join(first.split()) or (describe_error(error) if not isinstance(error, str)
+                                        else "failed")
+    print(f"physlit-aug {command}: error: {first}" + (f"\n{rest}" if rest else ""),
+          file=sys.stderr)
+
+
+def report_failure(command: str, source: Path, reason: str) -> None:
+    """One failed file, as it happens (above the progress bar)."""
+    from tqdm import tqdm
+
+    tqdm.write(f"physlit-aug {command}: failed: {source}: {reason}", file=sys.stderr)
+
+
+def add_estimator_arguments(parser: argparse.ArgumentParser, max_side: int = 512) -> None:
+    """``--depth``, ``--intrinsics`` (with its choices), ``--fov``, ``--max-side``,
+    ``--no-shadows``: the scene-estimation options of every command that relights files."""
+    from physlit_aug.estimators.base import available_decomposers, available_depth_estimators
+
+    parser.add_argument("--depth", default=None,
+                        help="depth estimator: 'bundled' (default), 'midas:DIR', 'hf:DIR' or a "
+                             f"registered name ({', '.join(available_depth_estimators())})")
+    parser.add_argument("--intrinsics", default=None, choices=available_decomposers(),
+                        help="intrinsic decomposer (default: bundled)")
+    parser.add_argument("--fov", type=_fov, default=None,
+                        help="horizontal field of view in degrees, 1..179 (default: the "
+                             "estimator's, 60)")
+    parser.add_argument("--max-side", type=_positive_int, default=max_side,
+                        help="working resolution of the estimators (longest side, pixels)")
+    parser.add_argument("--no-shadows", action="store_true", help="no cast shadows")
+
+
+def add_file_job_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--shard``, ``--strict``, ``--quiet``: the options of every command that works through
+    files."""
+    from physlit_aug.files import parse_shard
+
+    parser.add_argument("--shard", type=argument_type(parse_shard, "shard"), default=None,
+                        help="i/n: handle shard i of n (default: torchrun's RANK/WORLD_SIZE, "
+                             "else 0/1)")
+    parser.add_argument("--strict", action="store_true",
+                        help="stop at the first file that fails (default: report it, go on)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -42,78 +162,85 @@ def _cmd_scenes_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def _severity(text: str) -> int:
-    value = int(text)
-    if not 1 <= value <= 5:
-        raise argparse.ArgumentTypeError(f"severity must be in 1..5, got {text}")
-    return value
-
-
 def _cmd_relight(args: argparse.Namespace) -> int:
-    from physlit_aug.files import relight_files
+    from physlit_aug.files import RunSummary, iter_relight, shard_from_env
     from physlit_aug.transforms import PhysicsRelight
 
+    shard = args.shard if args.shard is not None else shard_from_env()
     transform = PhysicsRelight(severity=args.severity, seed=args.seed, depth=args.depth,
                                intrinsics=args.intrinsics, fov_deg=args.fov,
-                               shadows=not args.no_shadows)
-    written = 0
+                               shadows=not args.no_shadows, max_side=args.max_side)
+    summary = RunSummary()
     try:
-        for _ in relight_files(args.inputs, args.out, variants=args.variants,
-                               severity=args.severity, seed=args.seed, transform=transform,
-                               progress=not args.quiet):
-            written += 1
+        for step in iter_relight(args.inputs, args.out, variants=args.variants,
+                                 seed=args.seed, transform=transform, shard=shard,
+                                 strict=args.strict, progress=not args.quiet):
+            summary.written += len(step.written)
+            if step.error is not None:
+                summary.failed.append((step.source, step.error))
+                report_failure("relight", step.source, step.error)
+            elif step.skipped:
+                summary.skipped += 1
+            else:
+                summary.done += 1
     except KeyboardInterrupt:
-        print(f"interrupted after {written} new images; finished files are complete, rerun the "
-              "same command to continue", file=sys.stderr)
-        return 130
-    print(f"{written} relit images written to {args.out}")
-    return 0
+        print(f"interrupted after {summary.written} new images; finished files are complete, "
+              "rerun the same command to continue", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    where = f" in {args.out}" + (f", shard {shard[0]}/{shard[1]}" if shard[1] > 1 else "")
+    print(summary.line("relight") + where)
+    return EXIT_FAILED if summary.failed else 0
 
 
 def build_parser() -> argparse.ArgumentParser:
     from physlit_aug import __version__
 
     parser = argparse.ArgumentParser(
-        prog="physlit-aug",
+        prog="physlit-aug", formatter_class=HelpFormatter,
         description="Physically based relighting augmentation: same scene, new light.",
     )
     parser.add_argument("--version", action="version", version=f"physlit-aug {__version__}")
     commands = parser.add_subparsers(dest="command", required=True)
 
-    demo = commands.add_parser("demo", help="render procedural rooms and relight them (PNG grid)")
-    demo.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
+    demo = commands.add_parser("demo", formatter_class=HelpFormatter,
+                               help="render procedural rooms and relight them (PNG grid)")
+    demo.add_argument("--out", default="demo_out", help="output folder")
     demo.add_argument("--rooms", type=_positive_int, default=4, help="rows of the grid")
     demo.add_argument("--lightings", type=_positive_int, default=4, help="relit columns")
     demo.add_argument("--size", type=_positive_int, default=192, help="image side in pixels")
-    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--seed", type=int, default=0, help="seed of the rooms and draws")
     demo.add_argument("--images", nargs="*", type=Path, default=None,
                       help="your own images for the estimated-geometry grid")
     demo.add_argument("--no-estimated", action="store_true",
                       help="only the ground-truth grid (no scene estimation)")
     demo.set_defaults(run=_cmd_demo)
 
-    relight = commands.add_parser("relight", help="relight image files (PNG out, resumable)")
+    relight = commands.add_parser(
+        "relight", formatter_class=HelpFormatter,
+        help="relight image files (PNG out, resumable; bad files reported, the rest done)",
+        description="Relight image files and folders: <out>/<relative path>_v<k>.png (a non-PNG "
+                    "source keeps its suffix: img.jpg -> img.jpg_v0.png). Files that cannot be "
+                    "read or relit are reported and skipped; the exit code is 1 when any "
+                    "failed.")
     relight.add_argument("inputs", nargs="+", help="image files and/or folders")
-    relight.add_argument("--out", required=True, help="output folder")
+    relight.add_argument("--out", required=True, help="output folder (not inside an input)")
     relight.add_argument("--variants", type=_positive_int, default=4, help="copies per image")
     relight.add_argument("--severity", type=_severity, default=3, help="1..5")
-    relight.add_argument("--seed", type=int, default=0)
-    relight.add_argument("--depth", default=None,
-                         help="depth estimator: 'bundled' (default), 'midas:DIR', 'hf:DIR'")
-    relight.add_argument("--intrinsics", default=None, help="decomposer name (default: bundled)")
-    relight.add_argument("--fov", type=float, default=None, help="horizontal field of view, deg")
-    relight.add_argument("--no-shadows", action="store_true")
-    relight.add_argument("--quiet", action="store_true", help="no progress bar")
+    relight.add_argument("--seed", type=int, default=0, help="base seed of the draws")
+    add_estimator_arguments(relight)
+    add_file_job_arguments(relight)
     relight.set_defaults(run=_cmd_relight)
 
-    scenes = commands.add_parser("scenes", help="procedural scenes with exact ground truth")
+    scenes = commands.add_parser("scenes", formatter_class=HelpFormatter,
+                                 help="procedural scenes with exact ground truth")
     scene_commands = scenes.add_subparsers(dest="scenes_command", required=True)
-    export = scene_commands.add_parser("export", help="write PNG previews + npz shards")
+    export = scene_commands.add_parser("export", formatter_class=HelpFormatter,
+                                       help="write PNG previews + npz shards")
     export.add_argument("--n", type=_positive_int, required=True, help="number of scenes")
     export.add_argument("--size", type=_positive_int, default=128, help="image side in pixels")
     export.add_argument("--out", required=True, help="output folder")
     export.add_argument("--seed", type=int, default=0, help="seed of scene 0")
-    export.add_argument("--shard-size", type=_positive_int, default=64)
+    export.add_argument("--shard-size", type=_positive_int, default=64, help="scenes per shard")
     export.add_argument("--no-shadows", action="store_true", help="skip shadow rays")
     export.add_argument("--quiet", action="store_true", help="no progress bar")
     export.set_defaults(run=_cmd_scenes_export)
@@ -124,10 +251,30 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _command_name(args: argparse.Namespace) -> str:
+    parts = [args.command] + [getattr(args, name) for name in ("scenes_command",
+                                                              "bench_command")
+                              if getattr(args, name, None)]
+    return " ".join(parts)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
+    from physlit_aug.files import FileFailedError
+
     args = build_parser().parse_args(argv)
-    return int(args.run(args))
+    command = _command_name(args)
+    try:
+        return int(args.run(args))
+    except FileFailedError as error:  # --strict
+        report_error(command, error)
+        return EXIT_FAILED
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except user_errors() as error:
+        report_error(command, error)
+        return EXIT_USAGE
 
 
 if __name__ == "__main__":

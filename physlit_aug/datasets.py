@@ -20,26 +20,32 @@ With ``cache_dir`` the scene estimate of every image (and its fitted lighting) i
 from __future__ import annotations
 
 import hashlib
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
-from PIL import Image
+import torch.nn.functional as F
 from torch import Tensor
 from torch.utils.data import Dataset
 
 from physlit_aug._version import __version__
 from physlit_aug.cache import SceneCache, cache_key
-from physlit_aug.image_types import to_batch
+from physlit_aug.image_types import (
+    IMAGE_SUFFIXES,
+    UnreadableImageError,
+    keep_grayscale,
+    read_image,
+    to_batch,
+)
 from physlit_aug.lighting import RelightParams
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.relighting import fit_lighting
 from physlit_aug.transforms import PhysicsRelight
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+__all__ = ["IMAGE_SUFFIXES", "ImageFiles", "RelitDataset", "item_seed", "resize_and_crop"]
 
 
 def item_seed(seed: int, index: int, epoch: int) -> int:
@@ -55,16 +61,66 @@ def _stack_params(params: Sequence[RelightParams]) -> RelightParams:
                             if getattr(first, name) is not None})
 
 
+def resize_and_crop(image: Tensor, size: tuple[int, int]) -> Tensor:
+    """A float ``(B,C,H,W)`` image scaled (bilinear, antialiased) to cover ``size = (height,
+    width)`` with its aspect kept, then centre-cropped to exactly ``size``."""
+    height, width = image.shape[-2:]
+    scale = max(size[0] / height, size[1] / width)
+    scaled = (max(size[0], round(height * scale)), max(size[1], round(width * scale)))
+    if scaled != (height, width):
+        image = F.interpolate(image, size=scaled, mode="bilinear", align_corners=False,
+                              antialias=True).clamp(0.0, 1.0)
+    top, left = (scaled[0] - size[0]) // 2, (scaled[1] - size[1]) // 2
+    return image[..., top:top + size[0], left:left + size[1]]
+
+
+def _check_size(size: int | Sequence[int] | None) -> tuple[int, int] | None:
+    if size is None:
+        return None
+    pair = (size, size) if isinstance(size, int) else tuple(size)
+    if (len(pair) != 2 or any(isinstance(v, bool) or not isinstance(v, int) or v < 1
+                              for v in pair)):
+        raise ValueError(f"size must be a positive int or (height, width), got {size!r}")
+    return int(pair[0]), int(pair[1])
+
+
 class ImageFiles(Dataset):
     """Image files under a folder, sorted; the target is the parent folder's name relative to
-    ``root`` (ImageFolder style) or None for files directly in it. Images load with PIL as RGB
-    uint8 ``(3,H,W)`` tensors."""
+    ``root`` (ImageFolder style) or None for files directly in it.
 
-    def __init__(self, root: str | Path) -> None:
+    Images load as RGB uint8 ``(3,H,W)`` tensors through
+    :func:`~physlit_aug.image_types.read_image`: EXIF orientation applied, 16-bit images scaled
+    to 8 bits (not clipped), grey images as three equal channels, alpha dropped. A file that
+    cannot be read raises :class:`~physlit_aug.image_types.UnreadableImageError` naming it.
+
+    Args:
+        root: the folder.
+        size: ``S`` or ``(height, width)``: every image is scaled to cover that size (aspect
+            kept, bilinear with antialiasing) and centre-cropped to it, so a folder of photos
+            of different sizes stacks into batches. None: each image keeps its own size.
+        skip_unreadable: decode every file once at construction and leave out (with one
+            warning listing them and why) those that cannot be read.
+    """
+
+    def __init__(self, root: str | Path, size: int | Sequence[int] | None = None,
+                 skip_unreadable: bool = False) -> None:
         self.root = Path(root)
         if not self.root.is_dir():
             raise FileNotFoundError(f"image folder {self.root} does not exist")
-        self.files = sorted(p for p in self.root.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
+        self.size = _check_size(size)
+        self.files = sorted(p for p in self.root.rglob("*")
+                            if p.suffix.lower() in IMAGE_SUFFIXES and not p.is_dir())
+        if skip_unreadable:
+            bad: dict[Path, str] = {}
+            for path in self.files:
+                try:
+                    read_image(path)
+                except UnreadableImageError as error:
+                    bad[path] = str(error)
+            if bad:
+                warnings.warn(f"{len(bad)} unreadable image(s) left out:\n  "
+                              + "\n  ".join(bad.values()), stacklevel=2)
+                self.files = [p for p in self.files if p not in bad]
         if not self.files:
             raise FileNotFoundError(f"no images ({', '.join(IMAGE_SUFFIXES)}) under {self.root}")
 
@@ -73,8 +129,10 @@ class ImageFiles(Dataset):
 
     def __getitem__(self, index: int) -> tuple[Tensor, str | None]:
         path = self.files[index]
-        with Image.open(path) as handle:
-            image = torch.from_numpy(np.array(handle.convert("RGB"))).permute(2, 0, 1)
+        rgb, _, _ = read_image(path)
+        if self.size is not None:
+            rgb = resize_and_crop(rgb, self.size)
+        image = rgb[0].mul(255.0).round().to(torch.uint8)
         parent = path.parent.relative_to(self.root)
         return image, (None if str(parent) == "." else str(parent))
 
@@ -111,9 +169,18 @@ class RelitDataset(Dataset):
         self.epoch = 0
 
     @classmethod
-    def from_folder(cls, path: str | Path, **kwargs: Any) -> RelitDataset:
-        """A :class:`RelitDataset` over the image files under ``path`` (see :class:`ImageFiles`)."""
-        return cls(ImageFiles(path), **kwargs)
+    def from_folder(cls, path: str | Path, size: int | Sequence[int] | None = None,
+                    skip_unreadable: bool = False, **kwargs: Any) -> RelitDataset:
+        """A :class:`RelitDataset` over the image files under ``path`` (see :class:`ImageFiles`).
+
+        Args:
+            path: the folder (ImageFolder tree or flat).
+            size: ``S`` or ``(height, width)``: scale each image to cover it and centre-crop
+                (needed to batch photos of different sizes; see :class:`ImageFiles`).
+            skip_unreadable: leave out, with one warning naming them, files that cannot be read.
+            **kwargs: :class:`RelitDataset` arguments.
+        """
+        return cls(ImageFiles(path, size=size, skip_unreadable=skip_unreadable), **kwargs)
 
     @staticmethod
     def from_generator(generator: Any = None, directions: Any = None, n: int = 1000,
@@ -182,7 +249,19 @@ class RelitDataset(Dataset):
     def collate(items: Sequence[dict[str, Any]]) -> dict[str, Any]:
         """``DataLoader(collate_fn=RelitDataset.collate)``: stacks images ``(B,3,H,W)`` and
         variants ``(B,K,3,H,W)``, concatenates params (batch ``B*K``, item-major) and keeps
-        targets as a list (they may be None)."""
+        targets as a list (they may be None).
+
+        Raises:
+            ValueError: when the items' images differ in size, naming them (give
+                ``RelitDataset.from_folder(..., size=...)`` or resize in the base dataset).
+        """
+        sizes = [tuple(item["image"].shape[-2:]) for item in items]
+        if len(set(sizes)) > 1:
+            shown = ", ".join(f"item {item['index']}: {h}x{w}"
+                              for item, (h, w) in list(zip(items, sizes, strict=True))[:6])
+            raise ValueError(f"cannot batch images of different sizes ({shown}); pass size= to "
+                             "RelitDataset.from_folder / ImageFiles, or resize in the base "
+                             "dataset")
         batch: dict[str, Any] = {
             "image": torch.stack([item["image"] for item in items]),
             "variants": torch.stack([item["variants"] for item in items]),
@@ -195,7 +274,7 @@ class RelitDataset(Dataset):
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         image, target, depth = self._split(self.base[index])
-        rgb, _, _ = to_batch("image", image)
+        rgb, _, fmt = to_batch("image", image)
         rgb = rgb.float()
         scene, lighting = self.scene_for(rgb, depth)
         generator = torch.Generator().manual_seed(item_seed(self.transform.seed, index,
@@ -204,7 +283,8 @@ class RelitDataset(Dataset):
         context = self.transform.prepare(rgb, scene, lighting)
         for _ in range(self.num_variants):
             params = self.transform.make_params(scene, context=context, generator=generator)
-            variants.append(self.transform.transform(rgb, scene, params, context=context))
+            variants.append(keep_grayscale(
+                self.transform.transform(rgb, scene, params, context=context), fmt.grayscale))
             drawn.append(params)
         item: dict[str, Any] = {"image": rgb[0], "variants": torch.cat(variants),
                                 "target": target, "index": index}

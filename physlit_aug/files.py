@@ -1,10 +1,19 @@
-"""Relighting image files on disk: what ``physlit-aug relight`` runs.
+"""Relighting image files on disk (what ``physlit-aug relight`` runs), and the file helpers every
+path that writes shares: atomic writes with the umask's mode, sharding, finding images.
 
-Outputs are PNG files ``<out>/<relative path>/<stem>_v<k>.png`` (inputs given as folders keep their
-tree). Each output is written to a temporary file and renamed into place, so an interrupted run
-leaves only complete files, and a rerun skips every output that already exists. Variant ``k`` of
-an image is drawn from a generator seeded with ``(seed, path relative to its input, k)``, so the
-result does not depend on the order, on which files were already done, or on other inputs.
+Outputs are PNG files ``<out>/<relative path>_v<k>.png``, where the relative path is the
+input's path relative to its folder (inputs given as folders keep their tree; with several
+inputs, each folder's files sit under the folder's name) and a non-PNG source keeps its suffix
+(``img.png -> img_v0.png``, ``img.jpg -> img.jpg_v0.png``), so two inputs never share an output;
+names that would still collide are refused, all listed, before any work starts. ``--out`` must
+not lie inside an input folder (its outputs would become inputs on the next run).
+
+Each output is written to a temporary file in its folder and renamed into place
+(:func:`atomic_write`), so an interrupted run leaves only complete files, and a rerun skips every
+output that already exists. A file that cannot be read or relit is reported with the reason and
+the run goes on (``strict=True`` stops at it). Variant ``k`` of an image is drawn from a
+generator seeded with ``(seed, relative path, k)``, so the result does not depend on the order,
+on sharding, on which files were already done, or on other inputs.
 """
 
 from __future__ import annotations
@@ -12,19 +21,141 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+import warnings
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import IO, TYPE_CHECKING
 
 import numpy as np
 import torch
 from PIL import Image
+from torch import Tensor
 
-from physlit_aug.datasets import IMAGE_SUFFIXES
-from physlit_aug.lighting import sample_relight_params
-from physlit_aug.relighting import fit_lighting
-from physlit_aug.transforms import PhysicsRelight
+from physlit_aug.image_types import (
+    IMAGE_SUFFIXES,
+    UnreadableImageError,
+    keep_grayscale,
+    read_image,
+)
 
+if TYPE_CHECKING:
+    from physlit_aug.transforms import PhysicsRelight
+
+
+# --- atomic writes --------------------------------------------------------------------------------
+
+def current_umask() -> int:
+    """This process's umask (read from ``/proc`` where it can be, so no other thread ever sees a
+    changed umask; otherwise set and restored)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def atomic_write(path: str | Path, write: Callable[[IO[bytes]], object]) -> Path:
+    """Write a file through ``write(handle)`` atomically, with the mode a plain ``open`` gives.
+
+    The bytes go to a temporary file in the same folder (created if missing), are flushed and
+    fsynced, the file gets mode ``0o666 & ~umask`` (``mkstemp`` creates it 0600, which other
+    users of a shared folder cannot read) and is renamed onto ``path`` with ``os.replace``: a
+    reader sees the old file or the complete new one, never a part. On any error the temporary
+    file is removed and ``path`` is untouched.
+
+    Returns:
+        ``path``.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(handle, "wb") as stream:
+            write(stream)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.chmod(temporary, 0o666 & ~current_umask())
+        os.replace(temporary, path)
+    finally:
+        if os.path.exists(temporary):
+            os.unlink(temporary)
+    return path
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    """:func:`atomic_write` of ``data``."""
+    return atomic_write(path, lambda stream: stream.write(data))
+
+
+def save_png_atomic(image: np.ndarray, path: str | Path) -> Path:
+    """Write an ``(H,W)``, ``(H,W,2)``, ``(H,W,3)`` or ``(H,W,4)`` uint8 array as PNG (L, LA,
+    RGB, RGBA) with :func:`atomic_write`."""
+    picture = Image.fromarray(image[:, :, 0] if image.ndim == 3 and image.shape[2] == 1
+                              else image)
+    return atomic_write(path, lambda stream: picture.save(stream, format="PNG"))
+
+
+# --- sharding -------------------------------------------------------------------------------------
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"i/n"`` -> ``(i, n)`` with ``0 <= i < n``.
+
+    Example:
+        >>> parse_shard("1/4")
+        (1, 4)
+    """
+    try:
+        index, count = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise ValueError(f"shard must look like 'i/n' (e.g. 0/4), got {text!r}") from None
+    return check_shard((index, count))
+
+
+def check_shard(shard: Sequence[int]) -> tuple[int, int]:
+    """Validate ``(index, count)`` with ``count >= 1`` and ``0 <= index < count``."""
+    if len(shard) != 2:
+        raise ValueError(f"shard must be (index, count), got {shard!r}")
+    index, count = int(shard[0]), int(shard[1])
+    if count < 1 or not 0 <= index < count:
+        raise ValueError(f"shard must satisfy 0 <= index < count, got {index}/{count}")
+    return index, count
+
+
+def shard_from_env(environ: Mapping[str, str] | None = None) -> tuple[int, int]:
+    """``(RANK, WORLD_SIZE)`` as set by ``torchrun``, or ``(0, 1)`` when they are not set.
+
+    Example:
+        >>> shard_from_env({"RANK": "2", "WORLD_SIZE": "3"}), shard_from_env({})
+        ((2, 3), (0, 1))
+    """
+    environ = os.environ if environ is None else environ
+    if "WORLD_SIZE" not in environ:
+        return 0, 1
+    try:
+        return check_shard((int(environ.get("RANK", "0")), int(environ["WORLD_SIZE"])))
+    except ValueError as error:
+        raise ValueError(f"RANK/WORLD_SIZE from the environment: {error}") from None
+
+
+def shard_of(relative: Path, count: int) -> int:
+    """The shard (of ``count``) that owns a source file, from the hash of its relative path (an
+    assignment that does not change when files are added).
+
+    Example:
+        >>> shard_of(Path("cat/1.png"), 1)
+        0
+    """
+    digest = hashlib.sha256(relative.as_posix().encode()).digest()
+    return int.from_bytes(digest[:8], "little") % count
+
+
+# --- finding inputs -------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
 class Job:
@@ -34,77 +165,228 @@ class Job:
     relative: Path
 
 
-def find_images(inputs: Sequence[str | Path]) -> list[Job]:
-    """Image files named directly or found (recursively, sorted) under folders."""
+def find_images(inputs: Sequence[str | Path], prefix_folders: bool = False) -> list[Job]:
+    """Image files named directly or found (recursively, sorted) under folders.
+
+    Every entry with an image suffix that is not a folder is listed, readable or not (a broken
+    link or an empty file is reported when it is read, not dropped here).
+
+    Args:
+        inputs: files and folders.
+        prefix_folders: the relative path of a file found under a folder starts with the
+            folder's name (what :func:`relight_files` does with several inputs).
+    """
     jobs: list[Job] = []
     for entry in map(Path, inputs):
         if entry.is_dir():
-            jobs += [Job(p, p.relative_to(entry)) for p in sorted(entry.rglob("*"))
-                     if p.suffix.lower() in IMAGE_SUFFIXES]
-        elif entry.is_file():
+            prefix = Path(entry.resolve().name) if prefix_folders else Path()
+            jobs += [Job(p, prefix / p.relative_to(entry)) for p in sorted(entry.rglob("*"))
+                     if p.suffix.lower() in IMAGE_SUFFIXES and not p.is_dir()]
+        elif entry.is_file() or entry.is_symlink():
             jobs.append(Job(entry, Path(entry.name)))
         else:
             raise FileNotFoundError(f"input {entry} does not exist")
     if not jobs:
-        raise FileNotFoundError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {list(inputs)}")
+        raise FileNotFoundError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in "
+                                f"{', '.join(map(str, inputs))}")
     return jobs
 
 
+def check_output_folder(out: Path, inputs: Sequence[str | Path]) -> None:
+    """Refuse an output folder inside (or equal to) an input folder: its outputs would become
+    inputs on the next run."""
+    target = Path(out).resolve()
+    for entry in map(Path, inputs):
+        if entry.is_dir():
+            source = entry.resolve()
+            if target == source or source in target.parents:
+                raise ValueError(f"output folder {out} must not be inside the input folder "
+                                 f"{entry} (its outputs would become inputs); choose another")
+
+
+def check_collisions(jobs: Sequence[Job], name: Callable[[Job], Path]) -> None:
+    """Refuse, before any work, inputs whose outputs ``name(job)`` would be the same file; the
+    message lists every collision."""
+    seen: dict[Path, list[Path]] = {}
+    for job in jobs:
+        seen.setdefault(name(job), []).append(job.source)
+    clashes = {target: sources for target, sources in seen.items() if len(sources) > 1}
+    if clashes:
+        lines = [f"  {target}: {', '.join(map(str, sources))}"
+                 for target, sources in sorted(clashes.items())]
+        raise ValueError(f"{len(clashes)} output name(s) would be shared by several inputs "
+                         "(rename them or relight them separately):\n" + "\n".join(lines))
+
+
+def output_stem(relative: Path) -> Path:
+    """The relative output name without its variant: a PNG source loses its suffix, any other
+    keeps it, so ``img.png`` and ``img.jpg`` stay apart.
+
+    Example:
+        >>> output_stem(Path("a/img.png")).as_posix(), output_stem(Path("a/img.jpg")).as_posix()
+        ('a/img', 'a/img.jpg')
+    """
+    return relative.with_suffix("") if relative.suffix == ".png" else relative
+
+
 def output_path(out: Path, job: Job, variant: int) -> Path:
-    return out / job.relative.parent / f"{job.relative.stem}_v{variant}.png"
+    """``<out>/<output_stem>_v<variant>.png``."""
+    stem = output_stem(job.relative)
+    return out / stem.parent / f"{stem.name}_v{variant}.png"
 
 
 def variant_seed(seed: int, relative: Path, variant: int) -> int:
+    """A 63-bit seed for the draw of ``(seed, relative path, variant)``."""
     digest = hashlib.sha256(f"{seed}:{relative.as_posix()}:{variant}".encode()).digest()
     return int.from_bytes(digest[:8], "little") % (1 << 63)
 
 
-def save_png_atomic(image: np.ndarray, path: Path) -> None:
-    """Write an ``(H,W,3)`` uint8 array as PNG via a temporary file and ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, suffix=".tmp.png")
-    os.close(handle)
-    try:
-        Image.fromarray(image).save(temporary, format="PNG")
-        os.replace(temporary, path)
-    finally:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
+def describe_error(error: BaseException) -> str:
+    """One line saying why a file failed (the exception's message, or its type)."""
+    if isinstance(error, UnreadableImageError):
+        return f"unreadable: {' '.join(error.reason.split())}"
+    text = " ".join(str(error).split())
+    return text if text else type(error).__name__
 
 
-def relight_files(inputs: Sequence[str | Path], out: str | Path, variants: int = 4,
-                  severity: int = 3, seed: int = 0, transform: PhysicsRelight | None = None,
-                  progress: bool = True) -> Iterator[Path]:
-    """Relight every input image ``variants`` times; yields each output path as it is written.
+def to_pixels(image: Tensor) -> np.ndarray:
+    """A float ``(1,C,H,W)`` batch in [0, 1] as an ``(H,W,C)`` uint8 array (rounded)."""
+    return (image[0].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().cpu().numpy()
 
-    Args:
-        inputs: image files and/or folders.
-        out: output folder.
-        variants: relit copies per image.
-        severity: 1..5 (ignored when ``transform`` is given).
-        seed: base seed of the draws.
-        transform: a configured :class:`PhysicsRelight` (estimators, fov, shadows).
-        progress: show a tqdm progress bar.
+
+# --- relighting files -----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RelightStep:
+    """What :func:`iter_relight` did with one input.
+
+    Attributes:
+        source: the input file.
+        written: outputs written by this call.
+        error: why the input failed (None when it did not).
     """
-    from tqdm import tqdm
 
-    out = Path(out)
-    transform = transform or PhysicsRelight(severity=severity, seed=seed)
-    jobs = find_images(inputs)
-    for job in tqdm(jobs, desc="relight", unit="image", disable=not progress):
-        todo = [k for k in range(variants) if not output_path(out, job, k).exists()]
-        if not todo:
-            continue
-        with Image.open(job.source) as handle:
-            array = np.array(handle.convert("RGB"))
-        image = torch.from_numpy(array).permute(2, 0, 1)[None].float() / 255.0
+    source: Path
+    written: tuple[Path, ...] = ()
+    error: str | None = None
+
+    @property
+    def skipped(self) -> bool:
+        """Every output already existed."""
+        return not self.written and self.error is None
+
+
+@dataclass
+class RunSummary:
+    """Counts of a file job: ``done`` inputs handled by this call, ``skipped`` inputs that were
+    already complete, ``failed`` ``(file, reason)`` pairs, ``written`` output files."""
+
+    done: int = 0
+    skipped: int = 0
+    written: int = 0
+    failed: list[tuple[Path, str]] = field(default_factory=list)
+
+    def line(self, what: str) -> str:
+        """``"<what>: 3 done, 1 skipped as already done, 2 failed (12 files written)"``."""
+        return (f"{what}: {self.done} done, {self.skipped} skipped as already done, "
+                f"{len(self.failed)} failed ({self.written} files written)")
+
+
+class FileFailedError(RuntimeError):
+    """A file failed with ``strict=True``."""
+
+
+def relight_jobs(inputs: Sequence[str | Path], out: str | Path,
+                 shard: Sequence[int] = (0, 1)) -> list[Job]:
+    """The inputs of :func:`iter_relight`, checked (``out`` outside the inputs, no shared output
+    names), of shard ``shard``."""
+    index, count = check_shard(shard)
+    check_output_folder(Path(out), inputs)
+    jobs = find_images(inputs, prefix_folders=len(inputs) > 1)
+    check_collisions(jobs, lambda job: output_path(Path(), job, 0))
+    return [job for job in jobs if shard_of(job.relative, count) == index]
+
+
+def _relight_one(job: Job, out: Path, todo: Sequence[int], seed: int,
+                 transform: PhysicsRelight) -> Iterator[Path]:
+    from physlit_aug.lighting import sample_relight_params
+    from physlit_aug.relighting import fit_lighting
+
+    image, alpha, fmt = read_image(job.source)
+    with torch.no_grad():
         scene = transform.estimate_scene(image)
         context = transform.prepare(image, scene, fit_lighting(image, scene))
         for k in todo:
             generator = torch.Generator().manual_seed(variant_seed(seed, job.relative, k))
             params = sample_relight_params(scene, transform.severity, generator, p=1.0)
-            relit = transform.transform(image, scene, params, context=context)
-            pixels = (relit[0].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().numpy()
-            path = output_path(out, job, k)
-            save_png_atomic(pixels, path)
-            yield path
+            relit = keep_grayscale(transform.transform(image, scene, params, context=context),
+                                   fmt.grayscale)
+            if fmt.channels in (1, 2):
+                relit = relit[:, :1]
+            if alpha is not None:
+                relit = torch.cat([relit, alpha], dim=1)
+            yield save_png_atomic(to_pixels(relit), output_path(out, job, k))
+
+
+def iter_relight(inputs: Sequence[str | Path], out: str | Path, variants: int = 4,
+                 severity: int = 3, seed: int = 0, transform: PhysicsRelight | None = None,
+                 shard: Sequence[int] = (0, 1), strict: bool = False,
+                 progress: bool = True) -> Iterator[RelightStep]:
+    """The work of :func:`relight_files`, one :class:`RelightStep` per input of this shard.
+
+    A file that cannot be read or relit gives a step with its ``error`` and the work goes on;
+    with ``strict`` it raises :class:`FileFailedError` instead. Problems of the whole job (a
+    missing input, ``out`` inside an input folder, shared output names, an estimator that is not
+    available) raise before any file is touched.
+    """
+    from tqdm import tqdm
+
+    from physlit_aug.transforms import PhysicsRelight
+
+    out = Path(out)
+    transform = transform or PhysicsRelight(severity=severity, seed=seed)
+    jobs = relight_jobs(inputs, out, shard)
+    transform.estimator_identity()  # resolves the estimators: fails before the first file
+    for job in tqdm(jobs, desc="relight", unit="image", disable=not progress):
+        todo = [k for k in range(variants) if not output_path(out, job, k).exists()]
+        if not todo:
+            yield RelightStep(job.source)
+            continue
+        written: list[Path] = []
+        try:
+            for path in _relight_one(job, out, todo, seed, transform):
+                written.append(path)
+        except Exception as error:  # one bad file never stops the batch
+            if strict:
+                raise FileFailedError(f"{job.source}: {describe_error(error)}") from error
+            yield RelightStep(job.source, tuple(written), describe_error(error))
+            continue
+        yield RelightStep(job.source, tuple(written))
+
+
+def relight_files(inputs: Sequence[str | Path], out: str | Path, variants: int = 4,
+                  severity: int = 3, seed: int = 0, transform: PhysicsRelight | None = None,
+                  progress: bool = True, shard: Sequence[int] = (0, 1),
+                  strict: bool = False) -> Iterator[Path]:
+    """Relight every input image ``variants`` times; yields each output path as it is written.
+
+    A file that fails is reported with a ``UserWarning`` naming it and why, and the others go
+    on (``strict=True``: :class:`FileFailedError` at the first one). :func:`iter_relight` gives
+    the failures as values.
+
+    Args:
+        inputs: image files and/or folders.
+        out: output folder (not inside an input folder).
+        variants: relit copies per image.
+        severity: 1..5 (ignored when ``transform`` is given).
+        seed: base seed of the draws.
+        transform: a configured :class:`PhysicsRelight` (estimators, fov, shadows, max_side).
+        progress: show a tqdm progress bar.
+        shard: ``(index, count)``: handle the inputs with :func:`shard_of` ``== index``.
+        strict: stop at the first file that fails.
+    """
+    for step in iter_relight(inputs, out, variants, severity, seed, transform, shard, strict,
+                             progress):
+        if step.error is not None:
+            warnings.warn(f"{step.source}: {step.error}", stacklevel=2)
+        yield from step.written

@@ -71,7 +71,8 @@ def test_cli_relight(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
     source, out = _inputs(tmp_path), tmp_path / "cli"
     code = main(["relight", str(source), "--out", str(out), "--variants", "1", "--severity",
                  "2", "--depth", "wall_test", "--intrinsics", "retinex", "--quiet"])
-    assert code == 0 and "2 relit images" in capsys.readouterr().out
+    assert code == 0 and "relight: 2 done, 0 skipped as already done, 0 failed" in (
+        capsys.readouterr().out)
     assert (out / "a_v0.png").exists() and (out / "sub" / "b_v0.png").exists()
     with pytest.raises(SystemExit):
         main(["relight", str(source), "--out", str(out), "--severity", "9"])

@@ -32,7 +32,6 @@ The scene of each source image is estimated once and shared by all its severitie
 from __future__ import annotations
 
 import functools
-import hashlib
 import json
 import os
 from collections.abc import Iterator, Mapping, Sequence
@@ -42,13 +41,26 @@ from typing import IO, Any
 
 import numpy as np
 import torch
-from PIL import Image
 from torch import Tensor
 
 from physlit_aug._version import __version__
 from physlit_aug.estimators.base import sha256_file
-from physlit_aug.files import Job, find_images, save_png_atomic, variant_seed
-from physlit_aug.image_types import from_batch, to_batch
+from physlit_aug.files import (
+    FileFailedError,
+    Job,
+    check_collisions,
+    check_output_folder,
+    check_shard,
+    describe_error,
+    find_images,
+    parse_shard,
+    save_png_atomic,
+    shard_from_env,
+    shard_of,
+    to_pixels,
+    variant_seed,
+)
+from physlit_aug.image_types import ImageFormat, from_batch, keep_grayscale, read_image, to_batch
 from physlit_aug.lighting import RelightParams, sample_relight_params, severity_level
 from physlit_aug.relighting import fit_lighting
 from physlit_aug.transforms import PhysicsRelight
@@ -67,6 +79,10 @@ MANIFEST_GLOB = "manifest*.jsonl"
 
 _TRANSFORM_CACHE_SIZE = 8
 
+__all__ = ["SEVERITIES", "BuildStep", "BuildSummary", "build_relit_set", "check_severities",
+           "check_shard", "iter_relit_set", "parse_severities", "parse_shard", "read_manifests",
+           "relight_corrupt", "replay_record", "shard_from_env", "shard_of"]
+
 
 @dataclass(frozen=True)
 class BuildSummary:
@@ -77,12 +93,14 @@ class BuildSummary:
         recorded: manifest lines added by this call.
         skipped: outputs of this shard that were already complete.
         manifest: the manifest this shard appends to.
+        failed: ``(source, reason)`` of each source file that could not be read or relit.
     """
 
     written: int
     recorded: int
     skipped: int
     manifest: Path
+    failed: tuple[tuple[Path, str], ...] = ()
 
 
 def parse_severities(text: str) -> tuple[int, ...]:
@@ -116,57 +134,6 @@ def check_severities(severities: Sequence[int]) -> tuple[int, ...]:
     for severity in severities:
         severity_level(severity)
     return tuple(sorted(set(severities)))
-
-
-def parse_shard(text: str) -> tuple[int, int]:
-    """``"i/n"`` -> ``(i, n)`` with ``0 <= i < n``.
-
-    Example:
-        >>> parse_shard("1/4")
-        (1, 4)
-    """
-    try:
-        index, count = (int(x) for x in text.split("/"))
-    except ValueError:
-        raise ValueError(f"shard must look like 'i/n' (e.g. 0/4), got {text!r}") from None
-    return check_shard((index, count))
-
-
-def check_shard(shard: Sequence[int]) -> tuple[int, int]:
-    """Validate ``(index, count)`` with ``count >= 1`` and ``0 <= index < count``."""
-    if len(shard) != 2:
-        raise ValueError(f"shard must be (index, count), got {shard!r}")
-    index, count = int(shard[0]), int(shard[1])
-    if count < 1 or not 0 <= index < count:
-        raise ValueError(f"shard must satisfy 0 <= index < count, got {index}/{count}")
-    return index, count
-
-
-def shard_from_env(environ: Mapping[str, str] | None = None) -> tuple[int, int]:
-    """``(RANK, WORLD_SIZE)`` as set by ``torchrun``, or ``(0, 1)`` when they are not set.
-
-    Example:
-        >>> shard_from_env({"RANK": "2", "WORLD_SIZE": "3"}), shard_from_env({})
-        ((2, 3), (0, 1))
-    """
-    environ = os.environ if environ is None else environ
-    if "WORLD_SIZE" not in environ:
-        return 0, 1
-    try:
-        return check_shard((int(environ.get("RANK", "0")), int(environ["WORLD_SIZE"])))
-    except ValueError as error:
-        raise ValueError(f"RANK/WORLD_SIZE from the environment: {error}") from None
-
-
-def shard_of(relative: Path, count: int) -> int:
-    """The shard (of ``count``) that owns a source file, from the hash of its relative path.
-
-    Example:
-        >>> shard_of(Path("cat/1.png"), 1)
-        0
-    """
-    digest = hashlib.sha256(relative.as_posix().encode()).digest()
-    return int.from_bytes(digest[:8], "little") % count
 
 
 def manifest_name(shard: tuple[int, int]) -> str:
@@ -223,15 +190,18 @@ def read_manifests(out: str | Path) -> list[dict[str, Any]]:
 
 
 def load_rgb(path: Path) -> Tensor:
-    """An image file as a float sRGB ``(1,3,H,W)`` batch in [0, 1] (any mode, converted to RGB)."""
-    with Image.open(path) as handle:
-        array = np.array(handle.convert("RGB"))
-    return torch.from_numpy(array).permute(2, 0, 1)[None].float() / 255.0
+    """An image file as a float sRGB ``(1,3,H,W)`` batch in [0, 1]
+    (:func:`~physlit_aug.image_types.read_image`: EXIF orientation applied, 16-bit scaled, alpha
+    dropped)."""
+    return read_image(path)[0]
 
 
-def to_pixels(image: Tensor) -> np.ndarray:
-    """A float ``(1,3,H,W)`` batch in [0, 1] as an ``(H,W,3)`` uint8 array (rounded)."""
-    return (image[0].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().cpu().numpy()
+def _relit_pixels(transform: PhysicsRelight, image: Tensor, fmt: ImageFormat,
+                  scene: Any, params: RelightParams, context: Any = None) -> np.ndarray:
+    """The ``(H,W,3)`` uint8 output of one draw (a grey source stays grey)."""
+    with torch.no_grad():
+        relit = transform.transform(image, scene, params, context=context)
+    return to_pixels(keep_grayscale(relit, fmt.grayscale))
 
 
 def _check_records(records: Sequence[dict[str, Any]], seed: int, identity: str,
@@ -247,17 +217,9 @@ def _check_records(records: Sequence[dict[str, Any]], seed: int, identity: str,
 
 
 def _check_layout(source: Path, out: Path, jobs: Sequence[Job]) -> None:
-    source, out = source.resolve(), out.resolve()
-    if out == source or source in out.parents:
-        raise ValueError(f"output folder {out} must not be inside the source folder {source} "
-                         "(its outputs would become inputs)")
-    seen: dict[Path, Path] = {}
-    for job in jobs:
-        target = job.relative.with_suffix(".png")
-        if target in seen:
-            raise ValueError(f"sources {seen[target]} and {job.relative} would both be written "
-                             f"as {target}; rename one of them")
-        seen[target] = job.relative
+    """``out`` outside ``source``; no two sources written as one output (all listed)."""
+    check_output_folder(out, [source])
+    check_collisions(jobs, lambda job: job.relative.with_suffix(".png"))
 
 
 def _append(handle: IO[str], record: Mapping[str, Any]) -> None:
@@ -274,24 +236,33 @@ class BuildStep:
         output: the image path.
         written: whether the image was written by this call.
         record: the manifest record added by this call (None when it was already recorded).
+        source: the source file.
+        error: why the source failed (its remaining outputs were not written; None when it
+            did not fail).
     """
 
     output: Path
     written: bool
     record: dict[str, Any] | None
+    source: Path | None = None
+    error: str | None = None
 
     @property
     def skipped(self) -> bool:
         """Whether the output was already complete (file and manifest line)."""
-        return not self.written and self.record is None
+        return not self.written and self.record is None and self.error is None
 
 
 def iter_relit_set(src: str | Path, out: str | Path, severities: Sequence[int] = SEVERITIES,
                    seed: int = 0, transform: PhysicsRelight | None = None,
-                   shard: Sequence[int] = (0, 1), progress: bool = True) -> Iterator[BuildStep]:
+                   shard: Sequence[int] = (0, 1), progress: bool = True,
+                   strict: bool = False) -> Iterator[BuildStep]:
     """The work of :func:`build_relit_set`, one :class:`BuildStep` per output of this shard.
 
-    Stopping the iteration (or an interrupt) at any point leaves a consistent, resumable build.
+    A source that cannot be read or relit gives one step with its ``error`` (and no manifest
+    line) and the build goes on; with ``strict`` it raises :class:`~physlit_aug.files.
+    FileFailedError`. Stopping the iteration (or an interrupt) at any point leaves a consistent,
+    resumable build.
     """
     from tqdm import tqdm
 
@@ -325,47 +296,62 @@ def iter_relit_set(src: str | Path, out: str | Path, severities: Sequence[int] =
                     or paths[s].relative_to(out).as_posix() not in recorded]
             for severity in severities:
                 if severity not in todo:
-                    yield BuildStep(paths[severity], written=False, record=None)
+                    yield BuildStep(paths[severity], written=False, record=None,
+                                    source=job.source)
             if not todo:
                 continue
-            image = load_rgb(job.source)
-            source_hash = sha256_file(job.source)
-            scene = transform.estimate_scene(image)
-            context = transform.prepare(image, scene, fit_lighting(image, scene))
-            for severity in todo:
-                path = paths[severity]
-                draw_seed = variant_seed(seed, job.relative, severity)
-                generator = torch.Generator().manual_seed(draw_seed)
-                params = sample_relight_params(scene, severity, generator, p=1.0)
-                written = not path.exists()
-                if written:
-                    with torch.no_grad():
-                        relit = transform.transform(image, scene, params, context=context)
-                    save_png_atomic(to_pixels(relit), path)
-                relative_out = path.relative_to(out).as_posix()
-                record: dict[str, Any] | None = None
-                if relative_out not in recorded:
-                    record = {
-                        "format": MANIFEST_FORMAT,
-                        "source": job.relative.as_posix(),
-                        "source_sha256": source_hash,
-                        "severity": severity,
-                        "seed": seed,
-                        "draw_seed": draw_seed,
-                        "params": params.as_dict(),
-                        "estimator": identity,
-                        "shadows": transform.shadows,
-                        "version": __version__,
-                        "output": relative_out,
-                    }
-                    _append(handle, record)
-                    recorded.add(relative_out)
-                yield BuildStep(path, written=written, record=record)
+            try:
+                yield from _build_source(job, out, paths, todo, seed, transform, identity,
+                                         recorded, handle)
+            except Exception as error:  # one bad file never stops the build
+                if strict:
+                    raise FileFailedError(f"{job.source}: {describe_error(error)}") from error
+                yield BuildStep(paths[todo[0]], written=False, record=None, source=job.source,
+                                error=describe_error(error))
+
+
+def _build_source(job: Job, out: Path, paths: Mapping[int, Path], todo: Sequence[int], seed: int,
+                  transform: PhysicsRelight, identity: str, recorded: set[str],
+                  handle: IO[str]) -> Iterator[BuildStep]:
+    """The missing outputs (and manifest lines) of one source file."""
+    image, _, fmt = read_image(job.source)
+    source_hash = sha256_file(job.source)
+    with torch.no_grad():
+        scene = transform.estimate_scene(image)
+        context = transform.prepare(image, scene, fit_lighting(image, scene))
+    for severity in todo:
+        path = paths[severity]
+        draw_seed = variant_seed(seed, job.relative, severity)
+        generator = torch.Generator().manual_seed(draw_seed)
+        params = sample_relight_params(scene, severity, generator, p=1.0)
+        written = not path.exists()
+        if written:
+            save_png_atomic(_relit_pixels(transform, image, fmt, scene, params, context), path)
+        relative_out = path.relative_to(out).as_posix()
+        record: dict[str, Any] | None = None
+        if relative_out not in recorded:
+            record = {
+                "format": MANIFEST_FORMAT,
+                "source": job.relative.as_posix(),
+                "source_sha256": source_hash,
+                "severity": severity,
+                "seed": seed,
+                "draw_seed": draw_seed,
+                "params": params.as_dict(),
+                "estimator": identity,
+                "shadows": transform.shadows,
+                "version": __version__,
+                "output": relative_out,
+            }
+            _append(handle, record)
+            recorded.add(relative_out)
+        yield BuildStep(path, written=written, record=record, source=job.source)
 
 
 def build_relit_set(src: str | Path, out: str | Path, severities: Sequence[int] = SEVERITIES,
                     seed: int = 0, transform: PhysicsRelight | None = None,
-                    shard: Sequence[int] = (0, 1), progress: bool = True) -> BuildSummary:
+                    shard: Sequence[int] = (0, 1), progress: bool = True,
+                    strict: bool = False) -> BuildSummary:
     """Write relit copies of the images under ``src`` at each severity, with a manifest.
 
     See the module docstring for the layout and the guarantees (deterministic, resumable, atomic,
@@ -382,18 +368,23 @@ def build_relit_set(src: str | Path, out: str | Path, severities: Sequence[int] 
         shard: ``(index, count)``: this process handles the sources with
             :func:`shard_of` ``== index`` (``torchrun``: :func:`shard_from_env`).
         progress: show a tqdm progress bar.
+        strict: stop at the first source file that fails (default: list it in ``failed`` and
+            go on).
 
     Returns:
         A :class:`BuildSummary` of what this call did.
     """
     shard = check_shard(shard)
     written = recorded = skipped = 0
-    for step in iter_relit_set(src, out, severities, seed, transform, shard, progress):
+    failed: list[tuple[Path, str]] = []
+    for step in iter_relit_set(src, out, severities, seed, transform, shard, progress, strict):
         written += step.written
         recorded += step.record is not None
         skipped += step.skipped
+        if step.error is not None and step.source is not None:
+            failed.append((step.source, step.error))
     return BuildSummary(written=written, recorded=recorded, skipped=skipped,
-                        manifest=Path(out) / manifest_name(shard))
+                        manifest=Path(out) / manifest_name(shard), failed=tuple(failed))
 
 
 @functools.lru_cache(maxsize=_TRANSFORM_CACHE_SIZE)
@@ -464,8 +455,9 @@ def replay_record(record: Mapping[str, Any], src: str | Path,
 
     ``transform`` must have the estimators the record names (``record["estimator"]``).
     """
-    image = load_rgb(Path(src) / record["source"])
-    scene = transform.estimate_scene(image)
-    params = RelightParams.from_dict(record["params"])
+    image, _, fmt = read_image(Path(src) / record["source"])
     with torch.no_grad():
-        return to_pixels(transform.transform(image, scene, params))
+        scene = transform.estimate_scene(image)
+        context = transform.prepare(image, scene, fit_lighting(image, scene))
+    params = RelightParams.from_dict(record["params"])
+    return _relit_pixels(transform, image, fmt, scene, params, context)

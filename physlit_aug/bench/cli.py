@@ -5,30 +5,27 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from physlit_aug.bench.build import SEVERITIES, parse_severities, parse_shard
+from physlit_aug.bench.build import SEVERITIES, parse_severities
 from physlit_aug.bench.evaluate import IMAGENET_MEAN, IMAGENET_STD
+from physlit_aug.cli import (
+    EXIT_FAILED,
+    EXIT_INTERRUPTED,
+    EXIT_USAGE,
+    HelpFormatter,
+    add_estimator_arguments,
+    add_file_job_arguments,
+    argument_type,
+    report_error,
+    report_failure,
+    user_errors,
+)
 
-EXIT_USAGE = 2
-"""Exit code of a user error (bad path, unknown model), as argparse uses."""
+__all__ = ["EXIT_INTERRUPTED", "EXIT_USAGE", "add_bench_parser"]
 
-EXIT_INTERRUPTED = 130
-"""Exit code after Ctrl-C (128 + SIGINT)."""
-
-
-def _argument_type(parse: Callable[[str], Any]) -> Callable[[str], Any]:
-    """Turn a parser's ValueError into argparse's usage error."""
-    def convert(text: str) -> Any:
-        try:
-            return parse(text)
-        except ValueError as error:
-            raise argparse.ArgumentTypeError(str(error)) from None
-
-    convert.__name__ = parse.__name__
-    return convert
+_argument_type = argument_type
 
 
 def _positive_int(text: str) -> int:
@@ -39,16 +36,16 @@ def _positive_int(text: str) -> int:
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
-    from physlit_aug.estimators.base import EstimatorNotAvailableError
-
-    return (FileNotFoundError, ValueError, TypeError, ImportError, EstimatorNotAvailableError)
+    return user_errors()
 
 
 def _cmd_bench_build(args: argparse.Namespace) -> int:
-    from physlit_aug.bench.build import iter_relit_set, shard_from_env
+    from physlit_aug.bench.build import iter_relit_set
+    from physlit_aug.files import RunSummary, shard_from_env
     from physlit_aug.transforms import PhysicsRelight
 
-    written = skipped = 0
+    summary = RunSummary()
+    sources: dict[Path, bool] = {}  # source -> fully skipped so far
     try:
         shard = args.shard if args.shard is not None else shard_from_env()
         transform = PhysicsRelight(seed=args.seed, depth=args.depth, intrinsics=args.intrinsics,
@@ -56,19 +53,26 @@ def _cmd_bench_build(args: argparse.Namespace) -> int:
                                    max_side=args.max_side)
         for step in iter_relit_set(args.src, args.out, severities=args.severities,
                                    seed=args.seed, transform=transform, shard=shard,
-                                   progress=not args.quiet):
-            written += step.written
-            skipped += step.skipped
+                                   progress=not args.quiet, strict=args.strict):
+            summary.written += step.written
+            source = step.source if step.source is not None else step.output
+            if step.error is not None:
+                summary.failed.append((source, step.error))
+                report_failure("bench build", source, step.error)
+                sources.pop(source, None)
+                continue
+            sources[source] = sources.get(source, True) and step.skipped
     except KeyboardInterrupt:
-        print(f"interrupted after {written} new images; finished files and manifest lines are "
-              "complete, rerun the same command to continue", file=sys.stderr)
+        print(f"interrupted after {summary.written} new images; finished files and manifest "
+              "lines are complete, rerun the same command to continue", file=sys.stderr)
         return EXIT_INTERRUPTED
-    except _user_errors() as error:
-        print(f"physlit-aug bench build: error: {error}", file=sys.stderr)
+    except user_errors() as error:
+        report_error("bench build", error)
         return EXIT_USAGE
-    print(f"{written} relit images written to {args.out} ({skipped} already done), shard "
-          f"{shard[0]}/{shard[1]}")
-    return 0
+    summary.skipped = sum(sources.values())
+    summary.done = len(sources) - summary.skipped
+    print(summary.line("bench build") + f" in {args.out}, shard {shard[0]}/{shard[1]}")
+    return EXIT_FAILED if summary.failed else 0
 
 
 def _cmd_bench_eval(args: argparse.Namespace) -> int:
@@ -98,7 +102,7 @@ def _cmd_bench_eval(args: argparse.Namespace) -> int:
             plot_report(report, plot_path)
             print(f"plot written to {plot_path}")
     except _user_errors() as error:
-        print(f"physlit-aug bench eval: error: {error}", file=sys.stderr)
+        report_error("bench eval", error)
         return EXIT_USAGE
     if report.clean is not None:
         print(f"clean: accuracy {report.clean.accuracy:.4f} ({report.clean.total} images)")
@@ -118,32 +122,29 @@ def add_bench_parser(commands: Any) -> argparse.ArgumentParser:
     (``parser.add_subparsers(...)``); each sets ``run`` to its handler. Returns the ``bench``
     parser."""
     severities = _argument_type(parse_severities)
-    bench = commands.add_parser("bench", help="relit robustness benchmarks (build, eval)")
+    bench = commands.add_parser("bench", formatter_class=HelpFormatter,
+                                help="relit robustness benchmarks (build, eval)")
     bench_commands = bench.add_subparsers(dest="bench_command", required=True)
 
     build = bench_commands.add_parser(
-        "build", help="relit copies of an image folder at severities 1..5, with a manifest")
+        "build", formatter_class=HelpFormatter,
+        help="relit copies of an image folder at severities 1..5, with a manifest",
+        description="Relit copies of an image folder at each severity: OUT/severity_<s>/<relative "
+                    "path>.png and manifest*.jsonl. Files that cannot be read or relit are "
+                    "reported and skipped; the exit code is 1 when any failed.")
     build.add_argument("src", help="source image folder (ImageFolder tree)")
-    build.add_argument("out", help="output folder (severity_<s>/... and manifest*.jsonl)")
+    build.add_argument("out", help="output folder (severity_<s>/... and manifest*.jsonl; not "
+                                   "inside src)")
     build.add_argument("--severities", type=severities, default=SEVERITIES,
-                       help="e.g. 1-5 (default) or 1,3,5")
+                       help="e.g. 1-5 or 1,3,5")
     build.add_argument("--seed", type=int, default=0, help="base seed of the draws")
-    build.add_argument("--shard", type=_argument_type(parse_shard), default=None,
-                       help="i/n: handle shard i of n (default: torchrun's RANK/WORLD_SIZE, "
-                            "else 0/1)")
-    build.add_argument("--depth", default=None,
-                       help="depth estimator: 'bundled' (default), 'midas:DIR', 'hf:DIR'")
-    build.add_argument("--intrinsics", default=None,
-                       help="intrinsic decomposer name (default: the library's default)")
-    build.add_argument("--fov", type=float, default=None, help="horizontal field of view, deg")
-    build.add_argument("--max-side", type=_argument_type(_positive_int), default=512,
-                       help="working resolution of the estimators (default 512)")
-    build.add_argument("--no-shadows", action="store_true")
-    build.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_estimator_arguments(build)
+    add_file_job_arguments(build)
     build.set_defaults(run=_cmd_bench_build)
 
     evaluate = bench_commands.add_parser(
-        "eval", help="accuracy of a classifier per severity of a built benchmark")
+        "eval", formatter_class=HelpFormatter,
+        help="accuracy of a classifier per severity of a built benchmark")
     evaluate.add_argument("--model", required=True,
                           help="torchvision:NAME or python:module:function (a model factory)")
     evaluate.add_argument("--weights", default=None,

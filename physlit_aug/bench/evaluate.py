@@ -24,9 +24,7 @@ import importlib
 import inspect
 import json
 import math
-import os
 import re
-import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -328,18 +326,10 @@ def evaluate(model: nn.Module | Callable[[Tensor], Tensor], data_root: str | Pat
 
 def save_report_json(report: BenchReport, path: str | Path) -> Path:
     """Write ``report.as_dict()`` as indented JSON (atomically: temporary file, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, suffix=".tmp.json")
-    try:
-        with os.fdopen(handle, "w", encoding="utf-8") as stream:
-            json.dump(report.as_dict(), stream, indent=2)
-            stream.write("\n")
-        os.replace(temporary, path)
-    finally:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
-    return path
+    from physlit_aug.files import atomic_write_bytes
+
+    text = json.dumps(report.as_dict(), indent=2) + "\n"
+    return atomic_write_bytes(path, text.encode())
 
 
 def plot_report(report: BenchReport, path: str | Path, title: str | None = None) -> Path:

@@ -8,16 +8,17 @@ Layout of ``out``::
 
 Scene ``i`` is ``SyntheticRooms(n, size, seed_offset=seed)[i]`` (room seed ``seed + i``, its
 lighting from :func:`~physlit_aug.scenes.dataset.lighting_seed`). Every file is written to a
-temporary name in the same folder and moved into place with ``os.replace`` (atomic on POSIX), so
-a file that exists is complete: an interrupted export resumes by skipping the shards already
-there (their previews are written before them). The manifest is rewritten after every shard with
-``"complete": false`` until the last one.
+temporary name in the same folder and moved into place with ``os.replace`` (atomic on POSIX;
+:func:`physlit_aug.files.atomic_write`, with the mode the umask gives), so a file that exists is
+complete: an interrupted export resumes by skipping the shards already there (their previews are
+written before them); a shard that cannot be read is reported and rendered again. The manifest
+is rewritten after every shard with ``"complete": false`` until the last one.
 """
 
 from __future__ import annotations
 
 import json
-import os
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -27,6 +28,7 @@ import torch
 from PIL import Image
 from tqdm import tqdm
 
+from physlit_aug.files import atomic_write, describe_error
 from physlit_aug.scenes.dataset import SyntheticRooms
 
 MANIFEST_VERSION = 1
@@ -45,18 +47,17 @@ FLOAT32_FIELDS = ("K", "exposure", "lighting_sh", "point_position", "point_inten
 OTHER_FIELDS = {"mask": np.bool_, "object_id": np.uint8, "seed": np.int64}
 
 
-def _atomic_write(path: Path, write: Callable[[Any], None]) -> None:
-    """Write through ``write(file)`` to a temporary sibling, then ``os.replace`` it to ``path``."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+def _shard_fields(path: Path) -> dict[str, dict[str, Any]] | None:
+    """Field shapes and dtypes of a written shard; None (with a warning naming the file and why)
+    when it cannot be read, so it is rendered again."""
     try:
-        with open(tmp, "wb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+        with np.load(path) as stored:
+            return {k: {"shape": list(stored[k].shape[1:]), "dtype": str(stored[k].dtype)}
+                    for k in stored.files}
+    except Exception as error:  # a damaged shard is rendered again, not trusted
+        warnings.warn(f"{path} cannot be read ({describe_error(error)}); rendering it again",
+                      stacklevel=3)
+        return None
 
 
 def _to_numpy(batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
@@ -129,19 +130,17 @@ def export_scenes(n: int, size: int, out: Path, seed: int = 0, shard_size: int =
         shard_path = out / SHARD_DIR / name
         entry = {"file": f"{SHARD_DIR}/{name}", "start": start, "count": count,
                  "seeds": [seed + start, seed + start + count - 1]}
-        if shard_path.exists():
+        stored_fields = _shard_fields(shard_path) if shard_path.exists() else None
+        if stored_fields is not None:
             shards.append(entry)
-            if not fields:
-                with np.load(shard_path) as stored:
-                    fields = {k: {"shape": list(stored[k].shape[1:]),
-                                  "dtype": str(stored[k].dtype)} for k in stored.files}
+            fields = fields or stored_fields
             continue
         parts: list[dict[str, np.ndarray]] = []
         for first in range(start, start + count, chunk):
             indices = list(range(first, min(first + chunk, start + count)))
             arrays = _to_numpy(dataset.render_batch(indices))
             for offset, i in enumerate(indices):
-                _atomic_write(out / PREVIEW_DIR / f"{i:06d}.png",
+                atomic_write(out / PREVIEW_DIR / f"{i:06d}.png",
                               _png_bytes(arrays["image"][offset]))
             parts.append(arrays)
             bar.update(len(indices))
@@ -150,7 +149,7 @@ def export_scenes(n: int, size: int, out: Path, seed: int = 0, shard_size: int =
         def write_shard(handle: Any, shard: dict[str, np.ndarray] = shard) -> None:
             np.savez_compressed(handle, **shard)  # type: ignore[arg-type]
 
-        _atomic_write(shard_path, write_shard)
+        atomic_write(shard_path, write_shard)
         fields = {k: {"shape": list(v.shape[1:]), "dtype": str(v.dtype)} for k, v in shard.items()}
         shards.append(entry)
         _write_manifest(manifest_path, settings, shards, fields, complete=False)
@@ -177,4 +176,4 @@ def _write_manifest(path: Path, settings: dict[str, Any], shards: list[dict[str,
         "fields": fields,
     }
     text = json.dumps(manifest, indent=2) + "\n"
-    _atomic_write(path, lambda handle: handle.write(text.encode()))
+    atomic_write(path, lambda handle: handle.write(text.encode()))

@@ -198,10 +198,11 @@ def test_settings_and_layout_errors_are_named(source: Path, tmp_path: Path) -> N
     with pytest.raises(ValueError, match="shadows"):
         build_relit_set(source, out, severities=[1], transform=_transform(shadows=False),
                         progress=False)
-    with pytest.raises(ValueError, match="inside the source"):
+    with pytest.raises(ValueError, match="inside the input folder"):
         build_relit_set(source, source / "relit", transform=_transform(), progress=False)
     Image.new("RGB", (8, 8)).save(source / "cat" / "a.jpg")
-    with pytest.raises(ValueError, match="both be written"):
+    collision = r"(?s)shared by several inputs.*cat/a.png: .*a.jpg, .*a.png"
+    with pytest.raises(ValueError, match=collision):
         build_relit_set(source, tmp_path / "new", transform=_transform(), progress=False)
     with pytest.raises(ValueError, match="severity"):
         build_relit_set(source, tmp_path / "new", severities=[0], transform=_transform())

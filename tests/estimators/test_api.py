@@ -233,7 +233,7 @@ def test_the_default_depth_names_the_alternatives(monkeypatch: pytest.MonkeyPatc
     [
         (torch.rand(3, 8, 40), {}, ValueError, "at least 16"),
         (torch.rand(1, 4, 32, 32), {}, ValueError, "3 channels"),
-        (torch.rand(3, 32, 32) * 2, {}, ValueError, "<= 1.0"),
+        (torch.rand(3, 32, 32) * 2, {}, ValueError, r"must lie in \[0, 1\]"),
         (torch.rand(3, 32, 32), {"dtype": torch.float16}, TypeError, "storage_dtype"),
         (torch.rand(3, 32, 32), {"storage_dtype": torch.int8}, TypeError, "storage_dtype"),
         (torch.rand(3, 32, 32), {"K": torch.eye(3), "fov_deg": 50.0}, ValueError, "not both"),

@@ -216,7 +216,7 @@ def test_relight_rejects_bad_input_with_named_errors() -> None:
     image = torch.rand(1, 3, *scene.size)
     with pytest.raises(ValueError, match="3 channels"):
         pa.relight(torch.rand(1, 4, *scene.size), light, scene=scene)
-    with pytest.raises(ValueError, match=r"image must be <= 1.0"):
+    with pytest.raises(ValueError, match=r"image item 0: values must lie in \[0, 1\]"):
         pa.relight(image * 3, light, scene=scene)
     with pytest.raises(ValueError, match="NaN"):
         pa.relight(torch.full_like(image, float("nan")), light, scene=scene)
@@ -224,7 +224,7 @@ def test_relight_rejects_bad_input_with_named_errors() -> None:
         pa.relight(torch.rand(2, 3, *scene.size), light, scene=scene)
     with pytest.raises(ValueError, match="scene has size"):
         pa.relight(torch.rand(1, 3, 8, 8), light, scene=scene)
-    with pytest.raises(TypeError, match="uint8 or floating point"):
+    with pytest.raises(TypeError, match="uint8, uint16 or floating point"):
         pa.relight(image.to(torch.int32), light, scene=scene)
     with pytest.raises(TypeError, match="lighting must be"):
         pa.relight(image, light.sh, scene=scene)  # type: ignore[arg-type]
