@@ -28,14 +28,18 @@ The result equals the reference path (tested in float64 to 1e-9).
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
 
 from physlit_aug.physics.brdf import MIN_ROUGHNESS
-from physlit_aug.physics.compiling import constant
+from physlit_aug.physics.color import linear_to_srgb_clipped
+from physlit_aug.physics.compiling import constant, mark_dynamic_dims, with_light_slots
 from physlit_aug.physics.geometry import depth_to_points
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
@@ -263,7 +267,16 @@ def relight_prepared(prepared: PreparedRelight, lighting: Lighting,
 
 def relight_prepared_pixelwise(prepared: PreparedRelight, lighting: Lighting,
                                visibility: Tensor | None = None) -> Tensor:
-    """:func:`relight_prepared` arranged for ``torch.compile``: one loop over pixels.
+    """:func:`relight_prepared` arranged for ``torch.compile``: one loop over pixels
+    (:func:`relight_pixels`, viewed as ``(B,3,H,W)``)."""
+    flat = None if visibility is None else visibility.flatten(2)
+    return relight_pixels(prepared, lighting, flat).view(prepared.batch_size, 3,
+                                                          prepared.height, prepared.width)
+
+
+def relight_pixels(prepared: PreparedRelight, lighting: Lighting,
+                   visibility: Tensor | None = None) -> Tensor:
+    """:func:`relight_prepared` arranged for ``torch.compile``: one loop over pixels, flat.
 
     The same value (tested against it), written with per-pixel scalar maps only: the SH basis
     from the normals, one light at a time, one colour channel at a time. Inductor then emits a
@@ -271,9 +284,10 @@ def relight_prepared_pixelwise(prepared: PreparedRelight, lighting: Lighting,
     matrix products of :func:`relight_prepared` (external calls, their outputs round-tripping
     through memory) split it into several passes. Eager, it is slower than
     :func:`relight_prepared` (many small kernels); compiled, faster
-    (``benchmarks/bench_shading.py``). Arguments and result as :func:`relight_prepared`.
+    (``benchmarks/bench_shading.py``). Arguments as :func:`relight_prepared`, but
+    ``visibility`` flat ``(B,N+M,H*W)`` and the result ``(B,3,H*W)``: nothing here reads the
+    image's height and width, so a compiled graph serves every size.
     """
-    batch, height, width = prepared.batch_size, prepared.height, prepared.width
     dtype = prepared.basis.dtype
     normals = prepared.normals.split(1, dim=1)  # (B,1,HW) each
     points = prepared.points.split(1, dim=1)
@@ -311,7 +325,7 @@ def relight_prepared_pixelwise(prepared: PreparedRelight, lighting: Lighting,
             n_dot_l = d[0] * normals[0] + d[1] * normals[1] + d[2] * normals[2]
             l_dot_v = -(d[0] * points[0] + d[1] * points[1] + d[2] * points[2]) * inv_x_norm
             lights.append((n_dot_l, l_dot_v, torch.ones_like(n_dot_l), irradiance))
-    seen = None if visibility is None else visibility.to(dtype).flatten(2).split(1, dim=1)
+    seen = None if visibility is None else visibility.to(dtype).split(1, dim=1)
     for index, (n_dot_l, l_dot_v, scale, colour) in enumerate(lights):
         if seen is not None:
             scale = scale * seen[index]
@@ -335,4 +349,56 @@ def relight_prepared_pixelwise(prepared: PreparedRelight, lighting: Lighting,
         f0 = prepared.f0.split(1, dim=1)
         out = [out[c] + f0[c] * (specular[c] - at_grazing[c]) + at_grazing[c] for c in range(3)]
     # stack, not cat: inductor lowers a cat to one loop per piece, a stack to one loop.
-    return torch.stack(out, dim=1).view(batch, 3, height, width)
+    return torch.stack(out, dim=1).flatten(2)  # (B,3,1,HW) -> (B,3,HW)
+
+
+def shade_pixels_srgb(prepared: PreparedRelight, lighting: Lighting,
+                      visibility: Tensor | None) -> Tensor:
+    """:func:`relight_pixels` encoded to sRGB and clipped, flat ``(B,3,H*W)``: the function
+    :func:`compiled_shade_srgb` compiles (one loop over pixels under inductor)."""
+    return linear_to_srgb_clipped(relight_pixels(prepared, lighting, visibility))
+
+
+@functools.cache
+def _compiled_shade(backend: str) -> Any:
+    """:func:`shade_pixels_srgb` under ``torch.compile``, one per process and backend."""
+    return torch.compile(shade_pixels_srgb, backend=backend)
+
+
+def compiled_shade_srgb(prepared: PreparedRelight, lighting: Lighting,
+                        visibility: Tensor | None = None, channels: Sequence[int] = (),
+                        backend: str = "inductor") -> Tensor:
+    """The relit sRGB image ``(B,3,H,W)`` from the compiled per-pixel stage, built so that one
+    graph serves every call of a process for a given dtype and device.
+
+    What would make ``torch.compile`` build another graph is kept out of it: the lights are
+    padded to :data:`~physlit_aug.physics.compiling.LAMP_SLOTS` lamps and
+    :data:`~physlit_aug.physics.compiling.SUN_SLOTS` suns (a light that is off has zero power:
+    the same image), visibility is always given (1 for lights not traced), the pixels are one
+    flat dimension marked dynamic (the image's height and width never enter the graph), and the
+    batch dimension is marked dynamic too (batch 1 keeps its own graph: torch specialises sizes
+    0 and 1).
+
+    Args:
+        prepared: :func:`prepare_relight` of the batch.
+        lighting: its new lighting.
+        visibility: ``(B, len(channels), H, W)`` visibility of the lights ``channels``, or None.
+        channels: which of ``lighting``'s lights (point lights first) ``visibility`` holds.
+        backend: ``torch.compile`` backend (``"eager"`` traces without generating code, for
+            tests of the graph count).
+
+    Returns:
+        sRGB in ``[0, 1]``, ``(B,3,H,W)``; equals :func:`relight_prepared` encoded and clipped.
+    """
+    pixels = prepared.height * prepared.width
+    padded, flat = with_light_slots(lighting, visibility, channels, pixels)
+    for name in ("basis", "normals", "points", "n_dot_x", "x_norm2", "inv_x_norm",
+                 "effective_albedo", "kept", "n_dot_v", "alpha2", "view_term", "f0"):
+        mark_dynamic_dims(getattr(prepared, name), (0, 2))
+    mark_dynamic_dims(flat, (0, 2))
+    mark_dynamic_dims(padded.sh, (0,))
+    for lights in (padded.point_lights, padded.directional_lights):
+        for value in vars(lights).values():
+            mark_dynamic_dims(value, (0,))
+    out = _compiled_shade(backend)(prepared, padded, flat)
+    return out.view(prepared.batch_size, 3, prepared.height, prepared.width)

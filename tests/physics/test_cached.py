@@ -15,8 +15,8 @@ from physlit_aug.physics.cached import (
     relight_prepared_pixelwise,
 )
 from physlit_aug.physics.color import linear_to_srgb_clipped, srgb_to_linear
+from physlit_aug.physics.fitting import sh_basis_maps
 from physlit_aug.physics.geometry import depth_to_points
-from physlit_aug.relighting import sh_basis_maps
 
 from .test_shading import _lighting, _observed, _sphere_scene
 
