@@ -47,13 +47,14 @@ def _gen(seed: int = 0) -> torch.Generator:
 # --- config --------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", ["estimators.yaml", "estimators_pairs.yaml"])
+@pytest.mark.parametrize("name", ["estimators.yaml", "estimators_pairs.yaml",
+                                  "estimators_v2.yaml"])
 def test_shipped_configs_are_valid(name: str) -> None:
     config = te.load_config(Path(__file__).resolve().parents[2] / "training" / "configs" / name)
     te.validate_config(config)
     assert config.train.steps >= 1 and config.data.lightings_per_room >= 2
-    # Phase 2 (from phase 1's nets) adds the cross-lighting albedo term.
-    assert (config.loss.albedo_pair_weight > 0) == (name == "estimators_pairs.yaml")
+    # Phases 2 and 3 (from the previous phase's nets) add the cross-lighting albedo term.
+    assert (config.loss.albedo_pair_weight > 0) == (name != "estimators.yaml")
 
 
 def test_unknown_keys_are_errors(tmp_path: Path) -> None:
@@ -131,7 +132,8 @@ def test_compose_without_randomisation_is_the_exact_render() -> None:
 
 def _tiny_pool(lightings: int) -> te.Pool:
     chunk = te.render_chunk([0, 1], lightings, (32, 48), 0, torch.device("cpu"))
-    return te.Pool(**{f.name: chunk[f.name] for f in dataclasses.fields(te.Pool)})
+    return te.Pool(**{f.name: chunk[f.name] for f in dataclasses.fields(te.Pool)
+                      if f.name in chunk})
 
 
 def test_paired_crops_show_the_same_surfaces_under_other_lightings() -> None:
