@@ -1,0 +1,370 @@
+"""The value study: does PhysicsRelight help against lighting it was not built from?
+
+    python -m benchmarks.value_study.render --out runs/value_study   # once (resumable)
+    python -m benchmarks.value_study.run --out runs/value_study      # <= 30 min on 2 cores
+
+Images come from Mitsuba 3, an independent path tracer (not the library's renderer, whose image
+formation is the transform's own model). The same scenes and labels are rendered under one
+training lighting family (warm-white lamps) and four unseen test families (sun and sky,
+coloured lamps, a single dim lamp at night, a grazing side lamp). Two tasks on the same images:
+
+* global: the colour class of the central object (4 classes; albedo hue, lightness varies);
+* dense: per-pixel shape classes (floor/wall, sphere, cube, cylinder), mean IoU.
+
+Every arm trains the same small CNN (classifier) or tiny U-Net (segmenter) with several seeds;
+see :data:`benchmarks.value_study.arms.ARMS`. The models after a short and after the full
+training are evaluated on the true shift and on synthetic test-time shifts of the clean test set
+(the library's relit benchmark, ImageNet-C brightness, albumentations lighting): over all
+models, the Spearman rank correlation between each synthetic set and the true shift says which
+benchmark predicts real lighting robustness. Results: ``benchmarks/results/value_study.{md,json}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import shlex
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from benchmarks.value_study.arms import ARMS, TinyUNet, make_augment, small_classifier
+from benchmarks.value_study.data import (
+    BENCH_SEVERITIES,
+    BRIGHTNESS_LEVELS,
+    PHYSICS_SEVERITY,
+    StudyData,
+    load_data,
+)
+from benchmarks.value_study.scenes import ALBEDO_CLASSES, SHAPES, TEST_FAMILIES, TRAIN_FAMILY
+
+ROOT = Path(__file__).resolve().parents[2]
+RESULTS_DIR = ROOT / "benchmarks" / "results"
+RESULTS_NAME = "value_study"
+TASKS = ("colour", "segmentation")
+SEG_CLASSES = 1 + len(SHAPES)
+
+
+@dataclass(frozen=True)
+class Config:
+    epochs: int = 20
+    short_epochs: int = 5
+    """The models after this many epochs are the 'short training' models of the correlation."""
+    batch_size: int = 32
+    learning_rate: float = 3e-3
+    weight_decay: float = 1e-4
+    seeds: tuple[int, ...] = (0, 1, 2)
+    arms: tuple[str, ...] = ARMS
+    tasks: tuple[str, ...] = TASKS
+    train_limit: int | None = None
+    test_limit: int | None = None
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.short_epochs <= self.epochs:
+            raise ValueError(f"short_epochs must be in 1..epochs, got {self.short_epochs}")
+        bad = [a for a in self.arms if a not in ARMS]
+        if bad or not self.arms:
+            raise ValueError(f"arms must be a non-empty subset of {ARMS}, got {self.arms}")
+        if [t for t in self.tasks if t not in TASKS] or not self.tasks:
+            raise ValueError(f"tasks must be a non-empty subset of {TASKS}, got {self.tasks}")
+        if not self.seeds:
+            raise ValueError("seeds must hold at least one seed")
+
+
+def make_model(task: str) -> nn.Module:
+    return small_classifier(len(ALBEDO_CLASSES)) if task == "colour" else TinyUNet(SEG_CLASSES)
+
+
+def task_labels(task: str, split: Any) -> Tensor:
+    return split.albedo_class if task == "colour" else split.segmentation
+
+
+@torch.no_grad()
+def score(model: nn.Module, task: str, images: Tensor, labels: Tensor,
+          batch_size: int = 128) -> float:
+    """Accuracy (colour) or mean IoU over the classes (segmentation) of a whole set."""
+    model.eval()
+    if task == "colour":
+        correct = 0
+        for start in range(0, len(labels), batch_size):
+            logits = model(images[start:start + batch_size].float() / 255.0)
+            correct += int((logits.argmax(1) == labels[start:start + batch_size]).sum())
+        return correct / len(labels)
+    confusion = torch.zeros(SEG_CLASSES, SEG_CLASSES, dtype=torch.long)
+    for start in range(0, len(labels), batch_size):
+        predicted = model(images[start:start + batch_size].float() / 255.0).argmax(1)
+        truth = labels[start:start + batch_size]
+        confusion += torch.bincount((truth * SEG_CLASSES + predicted).flatten(),
+                                    minlength=SEG_CLASSES ** 2).reshape(SEG_CLASSES, SEG_CLASSES)
+    intersection = confusion.diag().double()
+    union = confusion.sum(0).double() + confusion.sum(1).double() - intersection
+    return float((intersection / union.clamp_min(1)).mean())
+
+
+def evaluate_sets(model: nn.Module, task: str, data: StudyData) -> dict[str, float]:
+    """The score on every test set, with the group means."""
+    labels = task_labels(task, data.test)
+    sets = {"clean": data.test.images[TRAIN_FAMILY],
+            **{f: data.test.images[f] for f in TEST_FAMILIES}, **data.test_sets}
+    run = {name: score(model, task, images, labels) for name, images in sets.items()}
+    run["shift mean"] = float(np.mean([run[f] for f in TEST_FAMILIES]))
+    for group in ("relit", "brightness"):
+        values = [v for k, v in run.items() if k.startswith(f"{group} s")]
+        if values:
+            run[f"{group} mean"] = float(np.mean(values))
+    return run
+
+
+def train(task: str, arm: str, data: StudyData, config: Config, seed: int,
+          on_epoch: Callable[[int, nn.Module], None]) -> None:
+    """Train the task's model in one arm (AdamW, one-cycle, flips); ``on_epoch(epoch, model)``
+    after every epoch."""
+    torch.manual_seed(seed)
+    generator = torch.Generator().manual_seed(seed)
+    augment = make_augment(arm, data.train.images, data.variants, seed)
+    labels = task_labels(task, data.train)
+    model = make_model(task)
+    optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate,
+                                  weight_decay=config.weight_decay)
+    weight = None
+    if task == "segmentation":  # the floor and wall cover ~80% of the pixels
+        frequency = torch.bincount(labels.flatten(), minlength=SEG_CLASSES).double()
+        weight = (frequency.sum() / frequency.clamp_min(1)).sqrt().float()
+        weight = weight / weight.mean()
+    steps = math.ceil(len(labels) / config.batch_size)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=config.learning_rate,
+                                                   total_steps=config.epochs * steps)
+    for epoch in range(1, config.epochs + 1):
+        model.train()
+        order = torch.randperm(len(labels), generator=generator)
+        for start in range(0, len(labels), config.batch_size):
+            indices = order[start:start + config.batch_size]
+            batch, target = augment(indices, generator), labels[indices]
+            flip = torch.rand(len(indices), generator=generator) < 0.5
+            batch = torch.where(flip[:, None, None, None], batch.flip(-1), batch)
+            if task == "segmentation":
+                target = torch.where(flip[:, None, None], target.flip(-1), target)
+            loss = nn.functional.cross_entropy(model(batch), target, weight=weight)
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            schedule.step()
+        on_epoch(epoch, model)
+
+
+def summarise(runs: list[dict[str, float]]) -> dict[str, dict[str, float]]:
+    out = {}
+    for name in runs[0]:
+        values = np.array([run[name] for run in runs])
+        out[name] = {"mean": float(values.mean()),
+                     "std": float(values.std(ddof=1)) if len(values) > 1 else 0.0}
+    return out
+
+
+def spearman(x: Sequence[float], y: Sequence[float]) -> float:
+    """Spearman's rank correlation (NaN when either side is constant: no ranking to compare)."""
+    from scipy.stats import spearmanr
+
+    if np.ptp(np.asarray(x)) == 0 or np.ptp(np.asarray(y)) == 0:
+        return float("nan")
+    return float(spearmanr(x, y).statistic)
+
+
+BENCHMARKS = {"relit mean": "physlit-aug bench build copies (severities 1-5, mean)",
+              "brightness mean": "ImageNet-C brightness (severities 1-5, mean)",
+              "albumentations": "albumentations lighting transforms on the test set",
+              "clean": "the clean test set itself (no shift)"}
+
+
+def correlations(models: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Spearman rank correlation, over models, of each benchmark's score with the true shift's
+    (all models, and without the upper bound, which trained on the shift)."""
+    out: dict[str, dict[str, Any]] = {}
+    for subset, keep in (("all models", lambda m: True),
+                         ("without upper_bound", lambda m: m["arm"] != "upper_bound")):
+        chosen = [m for m in models if keep(m)]
+        truth = [m["scores"]["shift mean"] for m in chosen]
+        out[subset] = {"models": len(chosen), **{
+            name: spearman([m["scores"][name] for m in chosen], truth)
+            for name in BENCHMARKS if name in chosen[0]["scores"]}}
+    return out
+
+
+def run_study(config: Config, root: Path | None, log: Callable[[str], None] = print,
+              data: StudyData | None = None, command: str = "") -> dict[str, Any]:
+    start_all = time.perf_counter()
+    if data is None:
+        if root is None:
+            raise ValueError("run_study needs the render folder (root) or the data")
+        data = load_data(root, config.train_limit, config.test_limit, log=log)
+    per_seed: dict[str, dict[str, list[dict[str, float]]]] = {t: {a: [] for a in config.arms}
+                                                              for t in config.tasks}
+    models: dict[str, list[dict[str, Any]]] = {t: [] for t in config.tasks}
+    train_time: dict[str, dict[str, list[float]]] = {t: {a: [] for a in config.arms}
+                                                     for t in config.tasks}
+    for task in config.tasks:
+        for seed in config.seeds:
+            for arm in config.arms:
+                start = time.perf_counter()
+                evaluated = 0.0
+
+                def on_epoch(epoch: int, model: nn.Module, arm: str = arm, seed: int = seed,
+                             task: str = task) -> None:
+                    nonlocal evaluated
+                    if epoch not in (config.short_epochs, config.epochs):
+                        return
+                    begin = time.perf_counter()
+                    scores = evaluate_sets(model, task, data)
+                    evaluated += time.perf_counter() - begin
+                    models[task].append({"arm": arm, "seed": seed, "epochs": epoch,
+                                         "scores": scores})
+                    if epoch == config.epochs:
+                        per_seed[task][arm].append(scores)
+
+                train(task, arm, data, config, seed, on_epoch)
+                train_time[task][arm].append(time.perf_counter() - start - evaluated)
+                final = per_seed[task][arm][-1]
+                log(f"{task} seed {seed} {arm:>22s}: clean {final['clean']:.3f} shift "
+                    f"{final['shift mean']:.3f} relit {final.get('relit mean', float('nan')):.3f}"
+                    f" ({train_time[task][arm][-1]:.0f} s)")
+    return {
+        "study": "value study: Mitsuba 3 path-traced scenes, one training lighting family, "
+                 "four unseen test families",
+        "command": command,
+        "config": asdict(config),
+        "train_family": TRAIN_FAMILY,
+        "test_families": list(TEST_FAMILIES),
+        "tasks": {"colour": f"colour class of the central object {ALBEDO_CLASSES}, accuracy",
+                  "segmentation": f"per-pixel classes (floor/wall, {', '.join(SHAPES)}), mIoU"},
+        "physics": {"severity": PHYSICS_SEVERITY, "bench_severities": list(BENCH_SEVERITIES),
+                    "brightness_levels": list(BRIGHTNESS_LEVELS)},
+        "data": data.info,
+        "per_seed": per_seed,
+        "summary": {t: {a: summarise(r) for a, r in arms.items() if r}
+                    for t, arms in per_seed.items()},
+        "models": models,
+        "correlation": {t: correlations(m) for t, m in models.items()},
+        "train_time_s": {t: {a: float(np.mean(v)) for a, v in arms.items() if v}
+                         for t, arms in train_time.items()},
+        "total_time_s": time.perf_counter() - start_all,
+        "machine": {"python": platform.python_version(), "torch": torch.__version__,
+                    "threads": torch.get_num_threads(), "cpu_count": os.cpu_count()},
+    }
+
+
+def markdown(results: dict[str, Any]) -> str:
+    """The results as markdown tables (mean ± std over seeds, best per column in bold)."""
+    families = ["clean", *results["test_families"], "shift mean"]
+    synthetic = ["relit mean", "brightness mean", "albumentations"]
+    seeds = len(results["config"]["seeds"])
+    lines = ["# Value study: PhysicsRelight against lighting it was not built from", "",
+             f"Command: `{results['command']}`", "",
+             f"Images: Mitsuba 3 path traces (independent of the library's renderer), "
+             f"{results['data'].get('train_scenes')} training scenes under "
+             f"`{results['train_family']}` only, {results['data'].get('test_scenes')} held-out "
+             f"test scenes under `{results['train_family']}` (clean) and the unseen families "
+             f"{', '.join(f'`{f}`' for f in results['test_families'])}. Mean ± std over {seeds} "
+             f"seeds, {results['config']['epochs']} epochs.", ""]
+    for task, summary in results["summary"].items():
+        metric = "accuracy" if task == "colour" else "mean IoU"
+        lines += [f"## {task} ({results['tasks'][task]})", "",
+                  f"True shift ({metric}):", "",
+                  "| arm | " + " | ".join(families) + " |", "|---|" + "---|" * len(families)]
+        for arm, table in summary.items():
+            cells = []
+            for name in families:
+                best = max(s[name]["mean"] for a, s in summary.items() if a != "upper_bound")
+                text = f"{table[name]['mean']:.3f} ± {table[name]['std']:.3f}"
+                bold = arm != "upper_bound" and table[name]["mean"] == best
+                cells.append(f"**{text}**" if bold else text)
+            lines.append(f"| {arm} | " + " | ".join(cells) + " |")
+        if "none" in summary:
+            lines += ["", "Difference to `none` (points; seed std of `none` on the shift mean: "
+                      f"{100 * summary['none']['shift mean']['std']:.1f}):", "",
+                      "| arm | clean | " + " | ".join(results["test_families"])
+                      + " | shift mean |", "|---|" + "---|" * (len(families))]
+            for arm, table in summary.items():
+                if arm != "none":
+                    deltas = [100 * (table[n]["mean"] - summary["none"][n]["mean"])
+                              for n in families]
+                    lines.append(f"| {arm} | " + " | ".join(f"{d:+.1f}" for d in deltas) + " |")
+        names = [n for n in synthetic if n in next(iter(summary.values()))]
+        lines += ["", f"Synthetic shifts of the clean test set ({metric}):", "",
+                  "| arm | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+        lines += [f"| {arm} | " + " | ".join(f"{t[n]['mean']:.3f} ± {t[n]['std']:.3f}"
+                                            for n in names) + " |"
+                  for arm, t in summary.items()]
+        corr = results["correlation"][task]
+        lines += ["", "Does the synthetic set rank models like the true shift does? Spearman "
+                  "rank correlation with the true shift mean, over models (arms x seeds x "
+                  f"{results['config']['short_epochs']} or {results['config']['epochs']} "
+                  "epochs):", "",
+                  "| benchmark | " + " | ".join(f"{k} ({v['models']})" for k, v in corr.items())
+                  + " |", "|---|" + "---|" * len(corr)]
+        for name, text in BENCHMARKS.items():
+            if name in next(iter(corr.values())):
+                lines.append(f"| {text} | " + " | ".join(f"{v[name]:.2f}" for v in corr.values())
+                             + " |")
+        lines.append("")
+    times = results["train_time_s"]
+    lines += ["Training time per run (s, under shared load): " + "; ".join(
+        f"{task}: " + ", ".join(f"{a} {t:.0f}" for a, t in arms.items())
+        for task, arms in times.items()) + f". Total {results['total_time_s']:.0f} s.", ""]
+    return "\n".join(lines)
+
+
+def write_outputs(results: dict[str, Any], out: Path, results_dir: Path | None) -> list[Path]:
+    written = []
+    for folder in [out] + ([results_dir] if results_dir is not None else []):
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / f"{RESULTS_NAME}.json"
+        temporary = path.with_name(path.name + ".tmp")
+        temporary.write_text(json.dumps(results, indent=1) + "\n", encoding="utf-8")
+        os.replace(temporary, path)
+        (folder / f"{RESULTS_NAME}.md").write_text(markdown(results), encoding="utf-8")
+        written += [path, folder / f"{RESULTS_NAME}.md"]
+    return written
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("runs/value_study"),
+                        help="the render command's folder (renders, caches, outputs)")
+    parser.add_argument("--epochs", type=int, default=Config.epochs)
+    parser.add_argument("--short-epochs", type=int, default=Config.short_epochs)
+    parser.add_argument("--seeds", type=int, default=len(Config.seeds))
+    parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS))
+    parser.add_argument("--tasks", nargs="+", choices=TASKS, default=list(TASKS))
+    parser.add_argument("--train-limit", type=int, default=None)
+    parser.add_argument("--test-limit", type=int, default=None)
+    parser.add_argument("--results-dir", type=Path, default=RESULTS_DIR)
+    parser.add_argument("--no-results", action="store_true",
+                        help="write only under --out, not the committed results")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+    config = Config(epochs=args.epochs, short_epochs=min(args.short_epochs, args.epochs),
+                    seeds=tuple(range(args.seeds)), arms=tuple(args.arms),
+                    tasks=tuple(args.tasks), train_limit=args.train_limit,
+                    test_limit=args.test_limit)
+    command = "python -m benchmarks.value_study.run " + " ".join(shlex.quote(a) for a in argv)
+    results = run_study(config, args.out, command=command.strip())
+    for path in write_outputs(results, args.out, None if args.no_results else args.results_dir):
+        print(f"wrote {path}")
+    print(markdown(results))
+    return results
+
+
+if __name__ == "__main__":
+    main()
+

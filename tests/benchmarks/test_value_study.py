@@ -1,0 +1,87 @@
+"""benchmarks/value_study: the harness on tiny synthetic data, and one tiny Mitsuba render."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from benchmarks.value_study.arms import make_augment
+from benchmarks.value_study.data import Split, StudyData, brightness_sets
+from benchmarks.value_study.run import Config, markdown, run_study
+from benchmarks.value_study.scenes import FAMILIES, TEST_FAMILIES, TRAIN_FAMILY
+
+
+def synthetic_split(count: int, size: int, seed: int) -> Split:
+    """Each family's images are one grey level per family (family k: 40 + 40 k), plus noise."""
+    generator = torch.Generator().manual_seed(seed)
+    images = {}
+    for k, family in enumerate(FAMILIES):
+        noise = torch.randint(0, 10, (count, 3, size, size), generator=generator)
+        images[family] = (40 + 40 * k + noise).to(torch.uint8)
+    return Split(images=images, albedo_class=torch.arange(count) % 4,
+                 segmentation=torch.randint(0, 4, (count, size, size), generator=generator),
+                 seeds=list(range(count)))
+
+
+def synthetic_data(count: int = 8, size: int = 16) -> StudyData:
+    train, test = synthetic_split(count, size, 0), synthetic_split(count, size, 1)
+    clean = test.images[TRAIN_FAMILY]
+    variants = {arm: train.images[TRAIN_FAMILY][:, None].repeat(1, 2, 1, 1, 1)
+                for arm in ("physics", "physics_true_scene")}
+    test_sets = {"relit s1": clean, "relit s2": clean, "albumentations": clean,
+                 **brightness_sets(clean)}
+    return StudyData(train=train, test=test, true_scene={}, variants=variants,
+                     test_sets=test_sets, info={"train_scenes": count, "test_scenes": count})
+
+
+def test_upper_bound_sees_the_test_families_and_the_others_do_not() -> None:
+    data = synthetic_data()
+    indices = torch.arange(8).repeat(20)
+    levels = {}
+    for arm in ("none", "upper_bound"):
+        batch = make_augment(arm, data.train.images, data.variants, 0)(
+            indices, torch.Generator().manual_seed(0))
+        levels[arm] = {int(v) // 40 - 1 for v in (batch * 255).round().flatten().tolist()}
+    assert levels["none"] == {0}
+    assert levels["upper_bound"] == set(range(len(FAMILIES)))
+
+
+def test_harness_table_structure() -> None:
+    config = Config(epochs=2, short_epochs=1, seeds=(0, 1), arms=("none", "upper_bound"))
+    results = run_study(config, root=None, data=synthetic_data(), log=lambda _: None)
+    for task in ("colour", "segmentation"):
+        summary = results["summary"][task]
+        assert set(summary) == {"none", "upper_bound"}
+        row = summary["none"]
+        for name in ("clean", *TEST_FAMILIES, "shift mean", "relit mean", "brightness mean"):
+            assert 0.0 <= row[name]["mean"] <= 1.0 and row[name]["std"] >= 0.0
+        # arms x seeds x the two training lengths
+        assert len(results["models"][task]) == 2 * 2 * 2
+        assert results["correlation"][task]["all models"]["models"] == 8
+    text = markdown(results)
+    assert "| upper_bound |" in text and "shift mean" in text and "Spearman" in text
+
+
+def test_brightness_is_monotone() -> None:
+    images = torch.full((1, 3, 4, 4), 100, dtype=torch.uint8)
+    sets = brightness_sets(images)
+    means = [float(sets[f"brightness s{s}"].float().mean()) for s in range(1, 6)]
+    assert means == sorted(means) and means[0] > 100
+
+
+def test_mitsuba_render_maps() -> None:
+    pytest.importorskip("mitsuba")
+    from benchmarks.value_study import scenes
+
+    scene = scenes.sample_scene(3, "train")
+    render = scenes.render(scene, scenes.sample_lighting(scene, "lamps"), size=16, spp=4)
+    assert render.image.shape == (16, 16, 3) and render.image.dtype == np.uint8
+    # The central object is in the middle of the view, with its own shape class.
+    assert render.segmentation[7:9, 7:9].max() == scene["central"]["shape"] + 1
+    assert (render.depth > 0).all()
+    assert np.allclose(np.linalg.norm(render.normals, axis=-1), 1.0, atol=1e-3)
+    # Normals face the camera (OpenCV frame: z forward, so mostly negative z).
+    assert (render.normals[..., 2] < 0).mean() > 0.9
+    # The floor (bottom rows) faces up, which is -y in the camera frame (y down).
+    assert render.normals[-1, :, 1].mean() < -0.3
