@@ -12,64 +12,21 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
-EXIT_FAILED = 1
-"""Exit code when some files failed (the others were done)."""
-
-EXIT_USAGE = 2
-"""Exit code of a user error (bad path, unknown estimator, bad option), as argparse uses."""
-
-EXIT_INTERRUPTED = 130
-"""Exit code after Ctrl-C (128 + SIGINT)."""
-
-
-class HelpFormatter(argparse.HelpFormatter):
-    """Help that shows each option's default (unless it is None/False or already in the text)."""
-
-    def _get_help_string(self, action: argparse.Action) -> str | None:
-        text = action.help or ""
-        default = action.default
-        if ("default" in text or default in (None, False, argparse.SUPPRESS)
-                or action.option_strings == [] or isinstance(default, bool)):
-            return text
-        shown = ",".join(map(str, default)) if isinstance(default, (list, tuple)) else default
-        return f"{text} (default: {shown})".replace("%", "%%") if text else f"default: {shown}"
-
-
-def argument_type(parse: Callable[[str], Any], name: str | None = None) -> Callable[[str], Any]:
-    """Turn a parser's ValueError into argparse's usage error."""
-    def convert(text: str) -> Any:
-        try:
-            return parse(text)
-        except ValueError as error:
-            raise argparse.ArgumentTypeError(str(error)) from None
-
-    convert.__name__ = name or parse.__name__
-    return convert
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
-    return value
-
-
-def _fov(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected degrees, got {text!r}") from None
-    if not 1.0 <= value <= 179.0:
-        raise argparse.ArgumentTypeError(f"the field of view must be in [1, 179] degrees, got "
-                                         f"{text}")
-    return value
+from physlit_aug.cli_common import (
+    EXIT_FAILED,
+    EXIT_INTERRUPTED,
+    EXIT_USAGE,
+    HelpFormatter,
+    add_estimator_arguments,
+    add_file_job_arguments,
+    positive_int,
+    report_error,
+    report_failure,
+    user_errors,
+)
 
 
 def _severity(text: str) -> int:
@@ -80,63 +37,6 @@ def _severity(text: str) -> int:
     if not 1 <= value <= 5:
         raise argparse.ArgumentTypeError(f"severity must be in 1..5, got {text}")
     return value
-
-
-def user_errors() -> tuple[type[BaseException], ...]:
-    """Exceptions that mean a user error (reported as one ``error:`` line, exit 2)."""
-    from physlit_aug.estimators.base import EstimatorNotAvailableError
-
-    return (OSError, ValueError, TypeError, ImportError, EstimatorNotAvailableError)
-
-
-def report_error(command: str, error: BaseException | str) -> None:
-    """``physlit-aug <command>: error: <message>`` on stderr (continuation lines kept)."""
-    from physlit_aug.files import describe_error
-
-    text = error if isinstance(error, str) else str(error)
-    first, _, rest = text.partition("\n")
-    first = " ".join(first.split()) or (describe_error(error) if not isinstance(error, str)
-                                        else "failed")
-    print(f"physlit-aug {command}: error: {first}" + (f"\n{rest}" if rest else ""),
-          file=sys.stderr)
-
-
-def report_failure(command: str, source: Path, reason: str) -> None:
-    """One failed file, as it happens (above the progress bar)."""
-    from tqdm import tqdm
-
-    tqdm.write(f"physlit-aug {command}: failed: {source}: {reason}", file=sys.stderr)
-
-
-def add_estimator_arguments(parser: argparse.ArgumentParser, max_side: int = 512) -> None:
-    """``--depth``, ``--intrinsics`` (with its choices), ``--fov``, ``--max-side``,
-    ``--no-shadows``: the scene-estimation options of every command that relights files."""
-    from physlit_aug.estimators.base import available_decomposers, available_depth_estimators
-
-    parser.add_argument("--depth", default=None,
-                        help="depth estimator: 'bundled' (default), 'midas:DIR', 'hf:DIR' or a "
-                             f"registered name ({', '.join(available_depth_estimators())})")
-    parser.add_argument("--intrinsics", default=None, choices=available_decomposers(),
-                        help="intrinsic decomposer (default: bundled)")
-    parser.add_argument("--fov", type=_fov, default=None,
-                        help="horizontal field of view in degrees, 1..179 (default: the "
-                             "estimator's, 60)")
-    parser.add_argument("--max-side", type=_positive_int, default=max_side,
-                        help="working resolution of the estimators (longest side, pixels)")
-    parser.add_argument("--no-shadows", action="store_true", help="no cast shadows")
-
-
-def add_file_job_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--shard``, ``--strict``, ``--quiet``: the options of every command that works through
-    files."""
-    from physlit_aug.files import parse_shard
-
-    parser.add_argument("--shard", type=argument_type(parse_shard, "shard"), default=None,
-                        help="i/n: handle shard i of n (default: torchrun's RANK/WORLD_SIZE, "
-                             "else 0/1)")
-    parser.add_argument("--strict", action="store_true",
-                        help="stop at the first file that fails (default: report it, go on)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -205,9 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo = commands.add_parser("demo", formatter_class=HelpFormatter,
                                help="render procedural rooms and relight them (PNG grid)")
     demo.add_argument("--out", default="demo_out", help="output folder")
-    demo.add_argument("--rooms", type=_positive_int, default=4, help="rows of the grid")
-    demo.add_argument("--lightings", type=_positive_int, default=4, help="relit columns")
-    demo.add_argument("--size", type=_positive_int, default=192, help="image side in pixels")
+    demo.add_argument("--rooms", type=positive_int, default=4, help="rows of the grid")
+    demo.add_argument("--lightings", type=positive_int, default=4, help="relit columns")
+    demo.add_argument("--size", type=positive_int, default=192, help="image side in pixels")
     demo.add_argument("--seed", type=int, default=0, help="seed of the rooms and draws")
     demo.add_argument("--images", nargs="*", type=Path, default=None,
                       help="your own images for the estimated-geometry grid")
@@ -224,7 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "failed.")
     relight.add_argument("inputs", nargs="+", help="image files and/or folders")
     relight.add_argument("--out", required=True, help="output folder (not inside an input)")
-    relight.add_argument("--variants", type=_positive_int, default=4, help="copies per image")
+    relight.add_argument("--variants", type=positive_int, default=4, help="copies per image")
     relight.add_argument("--severity", type=_severity, default=3, help="1..5")
     relight.add_argument("--seed", type=int, default=0, help="base seed of the draws")
     add_estimator_arguments(relight)
@@ -236,11 +136,11 @@ def build_parser() -> argparse.ArgumentParser:
     scene_commands = scenes.add_subparsers(dest="scenes_command", required=True)
     export = scene_commands.add_parser("export", formatter_class=HelpFormatter,
                                        help="write PNG previews + npz shards")
-    export.add_argument("--n", type=_positive_int, required=True, help="number of scenes")
-    export.add_argument("--size", type=_positive_int, default=128, help="image side in pixels")
+    export.add_argument("--n", type=positive_int, required=True, help="number of scenes")
+    export.add_argument("--size", type=positive_int, default=128, help="image side in pixels")
     export.add_argument("--out", required=True, help="output folder")
     export.add_argument("--seed", type=int, default=0, help="seed of scene 0")
-    export.add_argument("--shard-size", type=_positive_int, default=64, help="scenes per shard")
+    export.add_argument("--shard-size", type=positive_int, default=64, help="scenes per shard")
     export.add_argument("--no-shadows", action="store_true", help="skip shadow rays")
     export.add_argument("--quiet", action="store_true", help="no progress bar")
     export.set_defaults(run=_cmd_scenes_export)

@@ -1,5 +1,6 @@
 """Relighting image files on disk (what ``physlit-aug relight`` runs), and the file helpers every
-path that writes shares: atomic writes with the umask's mode, sharding, finding images.
+path that writes shares: sharding, finding images (the atomic writes live in
+:mod:`physlit_aug.io` and are importable from here too).
 
 Outputs are PNG files ``<out>/<relative path>_v<k>.png``, where the relative path is the
 input's path relative to its folder (inputs given as folders keep their tree; with several
@@ -9,96 +10,36 @@ names that would still collide are refused, all listed, before any work starts. 
 not lie inside an input folder (its outputs would become inputs on the next run).
 
 Each output is written to a temporary file in its folder and renamed into place
-(:func:`atomic_write`), so an interrupted run leaves only complete files, and a rerun skips every
-output that already exists. A file that cannot be read or relit is reported with the reason and
-the run goes on (``strict=True`` stops at it). Variant ``k`` of an image is drawn from a
-generator seeded with ``(seed, relative path, k)``, so the result does not depend on the order,
-on sharding, on which files were already done, or on other inputs.
+(:func:`physlit_aug.io.atomic_write`), so an interrupted run leaves only complete files, and a
+rerun skips every output that already exists. A file that cannot be read or relit is reported
+with the reason and the run goes on (``strict=True`` stops at it). Variant ``k`` of an image is
+drawn from a generator seeded with ``(seed, relative path, k)``, so the result does not depend on
+the order, on sharding, on which files were already done, or on other inputs.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, TYPE_CHECKING
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
-from PIL import Image
 from torch import Tensor
 
-from physlit_aug.image_types import (
-    IMAGE_SUFFIXES,
-    UnreadableImageError,
-    keep_grayscale,
-    read_image,
-)
+from physlit_aug.image_types import IMAGE_SUFFIXES, keep_grayscale, read_image
+from physlit_aug.io import atomic_write as atomic_write
+from physlit_aug.io import atomic_write_bytes as atomic_write_bytes
+from physlit_aug.io import current_umask as current_umask
+from physlit_aug.io import describe_error as describe_error
+from physlit_aug.io import save_png_atomic as save_png_atomic
 
 if TYPE_CHECKING:
     from physlit_aug.transforms import PhysicsRelight
-
-
-# --- atomic writes --------------------------------------------------------------------------------
-
-def current_umask() -> int:
-    """This process's umask (read from ``/proc`` where it can be, so no other thread ever sees a
-    changed umask; otherwise set and restored)."""
-    try:
-        with open("/proc/self/status", encoding="ascii") as status:
-            for line in status:
-                if line.startswith("Umask:"):
-                    return int(line.split()[1], 8)
-    except (OSError, ValueError):
-        pass
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-def atomic_write(path: str | Path, write: Callable[[IO[bytes]], object]) -> Path:
-    """Write a file through ``write(handle)`` atomically, with the mode a plain ``open`` gives.
-
-    The bytes go to a temporary file in the same folder (created if missing), are flushed and
-    fsynced, the file gets mode ``0o666 & ~umask`` (``mkstemp`` creates it 0600, which other
-    users of a shared folder cannot read) and is renamed onto ``path`` with ``os.replace``: a
-    reader sees the old file or the complete new one, never a part. On any error the temporary
-    file is removed and ``path`` is untouched.
-
-    Returns:
-        ``path``.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            write(stream)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.chmod(temporary, 0o666 & ~current_umask())
-        os.replace(temporary, path)
-    finally:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
-    return path
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
-    """:func:`atomic_write` of ``data``."""
-    return atomic_write(path, lambda stream: stream.write(data))
-
-
-def save_png_atomic(image: np.ndarray, path: str | Path) -> Path:
-    """Write an ``(H,W)``, ``(H,W,2)``, ``(H,W,3)`` or ``(H,W,4)`` uint8 array as PNG (L, LA,
-    RGB, RGBA) with :func:`atomic_write`."""
-    picture = Image.fromarray(image[:, :, 0] if image.ndim == 3 and image.shape[2] == 1
-                              else image)
-    return atomic_write(path, lambda stream: picture.save(stream, format="PNG"))
 
 
 # --- sharding -------------------------------------------------------------------------------------
@@ -239,14 +180,6 @@ def variant_seed(seed: int, relative: Path, variant: int) -> int:
     """A 63-bit seed for the draw of ``(seed, relative path, variant)``."""
     digest = hashlib.sha256(f"{seed}:{relative.as_posix()}:{variant}".encode()).digest()
     return int.from_bytes(digest[:8], "little") % (1 << 63)
-
-
-def describe_error(error: BaseException) -> str:
-    """One line saying why a file failed (the exception's message, or its type)."""
-    if isinstance(error, UnreadableImageError):
-        return f"unreadable: {' '.join(error.reason.split())}"
-    text = " ".join(str(error).split())
-    return text if text else type(error).__name__
 
 
 def to_pixels(image: Tensor) -> np.ndarray:

@@ -3,14 +3,14 @@ package loads no optional part; no module grows past the size a reader can hold.
 
 Layers, lowest first (a module may import its own layer and the ones below, never above):
 
-0. core: ``physics``, ``checks``, ``image_types``, ``_version``;
+0. core: ``physics``, ``checks``, ``image_types``, ``io`` (atomic writes), ``_version``;
 1. models: ``estimators`` (not ``estimators.api`` nor the package's facade), ``lighting``,
    ``scenes``; these three are siblings and import none of each other;
 2. image-level API: ``render``/``relight``/``fit_lighting`` (``relighting``), ``estimate``
    (``estimators.api``), ``ground_truth``, the latent path's core (``latent``), ``cache``;
 3. transforms: ``transforms``, ``config``, ``latent.relight``;
-4. applications: ``adapters``, ``datasets``, ``files``, ``bench``, ``cli``, ``demo``, the
-   package itself.
+4. applications: ``adapters``, ``datasets``, ``files``, ``bench``, ``cli`` (+ ``cli_common``),
+   ``demo``, the package itself.
 
 Imports are read from the source (ast), module-level and inside functions alike (a lazy import
 is still a dependency); only the bodies of module ``__getattr__`` functions are skipped, where
@@ -33,6 +33,7 @@ TIERS: dict[str, int] = {
     "physlit_aug._version": 0,
     "physlit_aug.checks": 0,
     "physlit_aug.image_types": 0,
+    "physlit_aug.io": 0,
     "physlit_aug.physics": 0,
     "physlit_aug.estimators": 1,
     "physlit_aug.lighting": 1,
@@ -52,6 +53,7 @@ TIERS: dict[str, int] = {
     "physlit_aug.files": 4,
     "physlit_aug.bench": 4,
     "physlit_aug.cli": 4,
+    "physlit_aug.cli_common": 4,
     "physlit_aug.demo": 4,
 }
 """Layer of each module: the entry of its longest dotted prefix."""

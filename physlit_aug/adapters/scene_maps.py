@@ -41,6 +41,7 @@ from torchvision import tv_tensors
 from torchvision.transforms import InterpolationMode
 from torchvision.transforms.v2 import functional as F
 
+from physlit_aug.adapters.depth_resampling import resample_depth
 from physlit_aug.cache import CompactScene, expand_scene
 from physlit_aug.estimators.depth import fill_depth_holes
 from physlit_aug.physics.geometry import DEFAULT_FOV_DEG, intrinsics_from_fov
@@ -125,8 +126,6 @@ def _wrap(out: Tensor, like: SceneMaps) -> SceneMaps:
 
 def _resample(inpt: SceneMaps, warp: Any) -> SceneMaps:
     """Depth hole-aware (normalised convolution), the other channels plainly, by ``warp``."""
-    from physlit_aug.adapters.torchvision import resample_depth  # defines Depth; imports us
-
     plain = inpt.as_subclass(Tensor)
     depth = resample_depth(plain[..., :1, :, :], warp)
     rest = warp(plain[..., 1:, :, :].reshape(-1, plain.shape[-3] - 1, *plain.shape[-2:]))

@@ -10,7 +10,7 @@ from typing import Any
 
 from physlit_aug.bench.build import SEVERITIES, parse_severities
 from physlit_aug.bench.evaluate import IMAGENET_MEAN, IMAGENET_STD
-from physlit_aug.cli import (
+from physlit_aug.cli_common import (
     EXIT_FAILED,
     EXIT_INTERRUPTED,
     EXIT_USAGE,

@@ -478,8 +478,8 @@ def write_json_atomic(path: Path, payload: Mapping[str, Any]) -> None:
 
 def write_bytes_atomic(path: Path, data: bytes) -> None:
     """Write ``data`` through a temporary file in the same folder and an atomic rename, with the
-    mode the umask gives (:func:`physlit_aug.files.atomic_write_bytes`)."""
-    from physlit_aug.files import atomic_write_bytes
+    mode the umask gives (:func:`physlit_aug.io.atomic_write_bytes`)."""
+    from physlit_aug.io import atomic_write_bytes
 
     atomic_write_bytes(path, data)
 

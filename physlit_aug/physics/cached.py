@@ -39,9 +39,9 @@ from torch import Tensor
 
 from physlit_aug.physics.brdf import MIN_ROUGHNESS
 from physlit_aug.physics.color import linear_to_srgb_clipped
-from physlit_aug.physics.compiling import constant, mark_dynamic_dims, with_light_slots
+from physlit_aug.physics.compiling import constant, mark_dynamic_dims
 from physlit_aug.physics.geometry import depth_to_points
-from physlit_aug.physics.lights import Lighting
+from physlit_aug.physics.lights import Lighting, with_light_slots
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.physics.sh import SH_BAND, SH_ZONAL_A, sh_basis, sh_basis_terms
 from physlit_aug.physics.shading import EPS, ratio_trust, unclipped_diffuse
@@ -372,8 +372,8 @@ def compiled_shade_srgb(prepared: PreparedRelight, lighting: Lighting,
     graph serves every call of a process for a given dtype and device.
 
     What would make ``torch.compile`` build another graph is kept out of it: the lights are
-    padded to :data:`~physlit_aug.physics.compiling.LAMP_SLOTS` lamps and
-    :data:`~physlit_aug.physics.compiling.SUN_SLOTS` suns (a light that is off has zero power:
+    padded to :data:`~physlit_aug.physics.lights.LAMP_SLOTS` lamps and
+    :data:`~physlit_aug.physics.lights.SUN_SLOTS` suns (a light that is off has zero power:
     the same image), visibility is always given (1 for lights not traced), the pixels are one
     flat dimension marked dynamic (the image's height and width never enter the graph), and the
     batch dimension is marked dynamic too (batch 1 keeps its own graph: torch specialises sizes

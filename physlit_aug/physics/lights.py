@@ -15,6 +15,7 @@ delivers irradiance ``E = pi`` reflects radiance 1 (an sRGB value of 1):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from typing import Any, TypeVar
 
@@ -247,3 +248,66 @@ def match_lighting(lighting: object, batch: int, device: torch.device,
         directional_lights=None if suns is None else DirectionalLights(
             suns.direction.expand(batch, -1, -1), suns.irradiance.expand(batch, -1, -1)),
     )
+
+
+LAMP_SLOTS = 1
+SUN_SLOTS = 1
+"""Point and directional lights a compiled shading graph is built for: a lighting with fewer is
+padded with lights that are off (zero power), so the presence of a lamp or a sun never changes
+the graph (what :func:`~physlit_aug.lighting.relit_lighting` returns always has one of each)."""
+
+OFF_LAMP_POSITION = (0.0, 0.0, -1.0)
+"""Where a padding lamp sits: behind the camera, so its distance to every visible point
+(``z > 0``) is at least 1 and its zero power stays an exact zero."""
+
+
+def with_light_slots(lighting: Lighting, visibility: Tensor | None, channels: Sequence[int],
+                     pixels: int, lamps: int = LAMP_SLOTS, suns: int = SUN_SLOTS
+                     ) -> tuple[Lighting, Tensor]:
+    """``lighting`` with at least ``lamps`` point lights and ``suns`` directional lights (the
+    missing ones off), and the visibility of all its lights as one flat tensor.
+
+    Args:
+        lighting: a :class:`Lighting` of batch ``B``.
+        visibility: ``(B, len(channels), H, W)`` visibility of the lights ``channels`` (indices
+            into ``lighting``'s lights, point lights first), or None.
+        channels: which lights ``visibility`` holds (the others are fully visible).
+        pixels: ``H*W``.
+        lamps, suns: slots to fill.
+
+    Returns:
+        The padded lighting (the caller's lights first in each kind) and its visibility
+        ``(B, N+M, H*W)``, 1 where not given.
+    """
+    sh = lighting.sh
+    batch, dtype, device = sh.shape[0], sh.dtype, sh.device
+    points, suns_now = lighting.point_lights, lighting.directional_lights
+    have_lamps = 0 if points is None else points.count
+    have_suns = 0 if suns_now is None else suns_now.count
+    if have_lamps < lamps:
+        pad = lamps - have_lamps
+        position = torch.tensor(OFF_LAMP_POSITION, dtype=dtype, device=device).expand(
+            batch, pad, 3)
+        zeros = torch.zeros(batch, pad, 3, dtype=dtype, device=device)
+        points = PointLights.trusted(
+            position=position if points is None else torch.cat([points.position, position], 1),
+            intensity=zeros if points is None else torch.cat([points.intensity, zeros], 1))
+    if have_suns < suns:
+        pad = suns - have_suns
+        direction = torch.tensor((0.0, 0.0, -1.0), dtype=dtype, device=device).expand(
+            batch, pad, 3)
+        zeros = torch.zeros(batch, pad, 3, dtype=dtype, device=device)
+        suns_now = DirectionalLights.trusted(
+            direction=direction if suns_now is None
+            else torch.cat([suns_now.direction, direction], 1),
+            irradiance=zeros if suns_now is None
+            else torch.cat([suns_now.irradiance, zeros], 1))
+    # Lights the caller had keep their indices: its lamps come first, then the padding lamps,
+    # whose visibility channels are shifted in past the caller's lamps.
+    total_lamps, total_suns = max(lamps, have_lamps), max(suns, have_suns)
+    remap = [index if index < have_lamps else index - have_lamps + total_lamps
+             for index in channels]
+    flat = torch.ones(batch, total_lamps + total_suns, pixels, dtype=dtype, device=device)
+    if visibility is not None and remap:
+        flat[:, remap] = visibility.flatten(2).to(dtype)
+    return Lighting.trusted(sh, points, suns_now), flat

@@ -9,7 +9,7 @@ Layout of ``out``::
 Scene ``i`` is ``SyntheticRooms(n, size, seed_offset=seed)[i]`` (room seed ``seed + i``, its
 lighting from :func:`~physlit_aug.scenes.dataset.lighting_seed`). Every file is written to a
 temporary name in the same folder and moved into place with ``os.replace`` (atomic on POSIX;
-:func:`physlit_aug.files.atomic_write`, with the mode the umask gives), so a file that exists is
+:func:`physlit_aug.io.atomic_write`, with the mode the umask gives), so a file that exists is
 complete: an interrupted export resumes by skipping the shards already there (their previews are
 written before them); a shard that cannot be read is reported and rendered again. The manifest
 is rewritten after every shard with ``"complete": false`` until the last one.
@@ -28,7 +28,7 @@ import torch
 from PIL import Image
 from tqdm import tqdm
 
-from physlit_aug.files import atomic_write, describe_error
+from physlit_aug.io import atomic_write, describe_error
 from physlit_aug.scenes.dataset import SyntheticRooms
 
 MANIFEST_VERSION = 1
