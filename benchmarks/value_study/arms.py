@@ -93,17 +93,27 @@ def _block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
                          nn.ReLU(inplace=True))
 
 
+INPUT_POOL = 2
+"""Both models average-pool their 64-px input by this factor first: the arms act on the
+rendered 64-px images, the networks see 32 px (four times cheaper on the study's 2 shared
+cores; the 2x2 average also halves the path tracer's noise)."""
+
+
 def small_classifier(classes: int) -> nn.Module:
-    """Four 3x3 conv layers (16-32-64-64, strides 1-2-2-2), global pooling, a linear layer."""
-    return nn.Sequential(_block(3, 16), _block(16, 32, 2), _block(32, 64, 2), _block(64, 64, 2),
-                         nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(64, classes))
+    """Average pooling (:data:`INPUT_POOL`), four 3x3 conv layers (16-32-64-64, strides
+    1-2-2-2), global pooling, a linear layer."""
+    return nn.Sequential(nn.AvgPool2d(INPUT_POOL), _block(3, 16), _block(16, 32, 2),
+                         _block(32, 64, 2), _block(64, 64, 2), nn.AdaptiveAvgPool2d(1),
+                         nn.Flatten(), nn.Linear(64, classes))
 
 
 class TinyUNet(nn.Module):
-    """A three-level U-Net (8-16-32 channels) giving per-pixel class logits at full size."""
+    """A three-level U-Net (8-16-32 channels) on the input average-pooled by
+    :data:`INPUT_POOL`, its per-pixel class logits upsampled (bilinear) to the input's size."""
 
     def __init__(self, classes: int) -> None:
         super().__init__()
+        self.pool = nn.AvgPool2d(INPUT_POOL)
         self.enc1, self.enc2 = _block(3, 8), _block(8, 16, 2)
         self.enc3 = nn.Sequential(_block(16, 32, 2), _block(32, 32))
         self.up2, self.dec2 = nn.Upsample(scale_factor=2), _block(32 + 16, 16)
@@ -111,9 +121,10 @@ class TinyUNet(nn.Module):
         self.head = nn.Conv2d(8, classes, 1)
 
     def forward(self, x: Tensor) -> Tensor:
-        e1 = self.enc1(x)
+        e1 = self.enc1(self.pool(x))
         e2 = self.enc2(e1)
         e3 = self.enc3(e2)
         d2 = self.dec2(torch.cat([self.up2(e3), e2], dim=1))
         d1 = self.dec1(torch.cat([self.up1(d2), e1], dim=1))
-        return self.head(d1)
+        return nn.functional.interpolate(self.head(d1), size=x.shape[-2:], mode="bilinear",
+                                         align_corners=False)

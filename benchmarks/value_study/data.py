@@ -94,26 +94,28 @@ def true_scene_estimate(maps: dict[str, Tensor]) -> Any:
 
     albedo = maps["albedo"].clamp(0.0, 1.0)
     shading = (maps["linear"] / albedo.clamp_min(MIN_TRUE_ALBEDO)).clamp(0.0, 1e3)
-    return SceneEstimate(depth=maps["depth"], normals=maps["normals"], albedo=albedo,
+    # Stored in float16: normalised again to unit length.
+    normals = torch.nn.functional.normalize(maps["normals"], dim=1)
+    return SceneEstimate(depth=maps["depth"], normals=normals, albedo=albedo,
                          shading=shading, K=maps["K"].double().float())
 
 
 def physics_transform() -> Any:
+    """The product's transform at the study's severity, every call relit (the arm's own ``p``,
+    :data:`benchmarks.value_study.arms.PHYSICS_P`, picks between a variant and the original)."""
     import physlit_aug as pa
 
-    return pa.PhysicsRelight(severity=PHYSICS_SEVERITY, seed=0)
+    return pa.PhysicsRelight(severity=PHYSICS_SEVERITY, p=1.0, seed=0)
 
 
 @torch.no_grad()
-def relit_variants(images: Tensor, draws: int, seed: int, severity: int = PHYSICS_SEVERITY,
+def relit_variants(images: Tensor, draws: int, seed: int,
                    scenes: Callable[[Tensor, slice], Any] | None = None,
                    chunk: int = 64) -> Tensor:
     """``draws`` physically relit copies per image, uint8 ``(N,draws,3,H,W)``.
 
     ``scenes(batch, rows)`` gives the scene of a chunk (default: the transform's estimators).
     """
-    from physlit_aug.lighting import sample_relight_params
-
     transform = physics_transform()
     generator = torch.Generator().manual_seed(seed)
     out = []
@@ -123,7 +125,7 @@ def relit_variants(images: Tensor, draws: int, seed: int, severity: int = PHYSIC
         scene = transform.estimate_scene(batch) if scenes is None else scenes(batch, rows)
         context = transform.prepare(batch, scene)
         out.append(torch.stack([to_uint8(transform.transform(
-            batch, scene, sample_relight_params(scene, severity, generator, p=1.0),
+            batch, scene, transform.make_params(scene, context, generator),
             context=context)) for _ in range(draws)], dim=1))
     return torch.cat(out)
 

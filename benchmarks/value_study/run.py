@@ -22,6 +22,7 @@ benchmark predicts real lighting robustness. Results: ``benchmarks/results/value
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -200,43 +201,83 @@ def correlations(models: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def machine() -> dict[str, Any]:
+    """The machine the study ran on (CPU model, cores, threads, versions)."""
+    model = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": model, "cpu_count": os.cpu_count(), "threads": torch.get_num_threads(),
+            "python": platform.python_version(), "torch": torch.__version__,
+            "platform": platform.platform()}
+
+
+def journal_key(config: Config, data: StudyData) -> str:
+    """What a finished run depends on: the training settings (not the arm, seed or task lists,
+    which only pick runs) and the data."""
+    settings = {k: v for k, v in asdict(config).items() if k not in ("seeds", "arms", "tasks")}
+    text = json.dumps([settings, data.train.seeds, data.test.seeds, data.info.get("estimator"),
+                       sorted(data.test_sets)])
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def read_journal(path: Path | None) -> dict[tuple[str, str, int], dict[str, Any]]:
+    """Finished runs of an earlier, interrupted call (one JSON line each; a torn last line is
+    ignored)."""
+    done: dict[tuple[str, str, int], dict[str, Any]] = {}
+    if path is None or not path.exists():
+        return done
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        done[(record["task"], record["arm"], int(record["seed"]))] = record
+    return done
+
+
 def run_study(config: Config, root: Path | None, log: Callable[[str], None] = print,
               data: StudyData | None = None, command: str = "") -> dict[str, Any]:
+    """Train every (seed, task, arm) run, evaluate it after the short and the full training,
+    and summarise. With ``root``, finished runs are journalled under ``root/journal-<key>.jsonl``
+    and a rerun with the same settings continues after the last finished one."""
     start_all = time.perf_counter()
     if data is None:
         if root is None:
             raise ValueError("run_study needs the render folder (root) or the data")
         data = load_data(root, config.train_limit, config.test_limit, log=log)
-    per_seed: dict[str, dict[str, list[dict[str, float]]]] = {t: {a: [] for a in config.arms}
-                                                              for t in config.tasks}
-    models: dict[str, list[dict[str, Any]]] = {t: [] for t in config.tasks}
-    train_time: dict[str, dict[str, list[float]]] = {t: {a: [] for a in config.arms}
-                                                     for t in config.tasks}
-    for task in config.tasks:
-        for seed in config.seeds:
+    journal = None if root is None else root / f"journal-{journal_key(config, data)}.jsonl"
+    done = read_journal(journal)
+    if done:
+        log(f"{len(done)} finished runs read from {journal}")
+    records: list[dict[str, Any]] = []
+    for seed in config.seeds:  # seeds outermost: a cut-short study still has every arm
+        for task in config.tasks:
             for arm in config.arms:
-                start = time.perf_counter()
-                evaluated = 0.0
-
-                def on_epoch(epoch: int, model: nn.Module, arm: str = arm, seed: int = seed,
-                             task: str = task) -> None:
-                    nonlocal evaluated
-                    if epoch not in (config.short_epochs, config.epochs):
-                        return
-                    begin = time.perf_counter()
-                    scores = evaluate_sets(model, task, data)
-                    evaluated += time.perf_counter() - begin
-                    models[task].append({"arm": arm, "seed": seed, "epochs": epoch,
-                                         "scores": scores})
-                    if epoch == config.epochs:
-                        per_seed[task][arm].append(scores)
-
-                train(task, arm, data, config, seed, on_epoch)
-                train_time[task][arm].append(time.perf_counter() - start - evaluated)
-                final = per_seed[task][arm][-1]
+                record = done.get((task, arm, seed))
+                if record is None:
+                    record = train_and_evaluate(task, arm, data, config, seed)
+                    if journal is not None:
+                        journal.parent.mkdir(parents=True, exist_ok=True)
+                        with journal.open("a", encoding="utf-8") as handle:
+                            handle.write(json.dumps(record) + "\n")
+                records.append(record)
+                final = record["scores"][str(config.epochs)]
                 log(f"{task} seed {seed} {arm:>22s}: clean {final['clean']:.3f} shift "
                     f"{final['shift mean']:.3f} relit {final.get('relit mean', float('nan')):.3f}"
-                    f" ({train_time[task][arm][-1]:.0f} s)")
+                    f" ({record['train_time_s']:.0f} s)")
+    per_seed = {t: {a: [r["scores"][str(config.epochs)] for r in records
+                        if r["task"] == t and r["arm"] == a] for a in config.arms}
+                for t in config.tasks}
+    models = {t: [{"arm": r["arm"], "seed": r["seed"], "epochs": int(e), "scores": scores}
+                  for r in records if r["task"] == t for e, scores in r["scores"].items()]
+              for t in config.tasks}
+    train_time = {t: {a: [r["train_time_s"] for r in records if r["task"] == t and r["arm"] == a]
+                      for a in config.arms} for t in config.tasks}
     return {
         "study": "value study: Mitsuba 3 path-traced scenes, one training lighting family, "
                  "four unseen test families",
@@ -257,9 +298,29 @@ def run_study(config: Config, root: Path | None, log: Callable[[str], None] = pr
         "train_time_s": {t: {a: float(np.mean(v)) for a, v in arms.items() if v}
                          for t, arms in train_time.items()},
         "total_time_s": time.perf_counter() - start_all,
-        "machine": {"python": platform.python_version(), "torch": torch.__version__,
-                    "threads": torch.get_num_threads(), "cpu_count": os.cpu_count()},
+        "resumed_runs": len(done),
+        "machine": machine(),
     }
+
+
+def train_and_evaluate(task: str, arm: str, data: StudyData, config: Config,
+                       seed: int) -> dict[str, Any]:
+    """One run: its scores on every test set after the short and the full training, and its
+    training time (evaluation excluded)."""
+    start = time.perf_counter()
+    evaluated = 0.0
+    scores: dict[str, dict[str, float]] = {}
+
+    def on_epoch(epoch: int, model: nn.Module) -> None:
+        nonlocal evaluated
+        if epoch in (config.short_epochs, config.epochs):
+            begin = time.perf_counter()
+            scores[str(epoch)] = evaluate_sets(model, task, data)
+            evaluated += time.perf_counter() - begin
+
+    train(task, arm, data, config, seed, on_epoch)
+    return {"task": task, "arm": arm, "seed": seed, "scores": scores,
+            "train_time_s": time.perf_counter() - start - evaluated, "eval_time_s": evaluated}
 
 
 def markdown(results: dict[str, Any]) -> str:

@@ -39,11 +39,10 @@ EXPOSURE_KEY = 0.18
 NIGHT_KEY = 0.05
 MAX_DEPTH = 5
 """Path length of the integrator (up to three indirect bounces)."""
-LLVM_CANDIDATES = ("/usr/lib/x86_64-linux-gnu/libLLVM.so.19.1",
-                   "/usr/lib/x86_64-linux-gnu/libLLVM-19.so.1",
-                   "/usr/lib/x86_64-linux-gnu/libLLVM-16.so.1")
-"""libLLVM builds tried for Mitsuba's llvm variant (mitsuba 3.9's JIT emits ``fminimum``,
-which libLLVM 14-16 cannot select; 19 works)."""
+VARIANT_ENV = "PHYSLIT_MITSUBA_VARIANT"
+"""Environment variable naming the Mitsuba variant (default ``scalar_rgb``: single-threaded,
+the llvm variant is no faster and needs ``DRJIT_LIBLLVM_PATH`` to name libLLVM 19, since
+mitsuba 3.9's JIT emits ``fminimum``, which libLLVM 14-16 cannot select)."""
 
 
 def _rng(seed: int, name: str) -> np.random.Generator:
@@ -116,8 +115,8 @@ def surface_textures(scene: dict[str, Any], size: int = 64) -> np.ndarray:
         return bank.permute(0, 2, 3, 1).numpy().astype(np.float32)
     except (ImportError, ValueError):
         rng = _rng(int(scene["seed"]), "texture")
-        low = rng.uniform(0.0, 1.0, (2, 8, 8, 1))
-        low = np.kron(low, np.ones((1, size // 8, size // 8, 1)))
+        cells = rng.uniform(0.0, 1.0, (2, 8, 8, 1))
+        low = np.kron(cells, np.ones((1, size // 8, size // 8, 1)))
         tint = rng.uniform(0.1, 0.7, (2, 1, 1, 3))
         return (tint * (0.6 + 0.8 * low)).clip(0, 1).astype(np.float32)
 
@@ -263,24 +262,21 @@ _VARIANT: list[str] = []
 
 
 def set_variant(threads: int = 1) -> str:
-    """Select Mitsuba's llvm variant when a usable libLLVM is found, else ``scalar_rgb``."""
+    """Select the Mitsuba variant named by ``PHYSLIT_MITSUBA_VARIANT`` (default ``scalar_rgb``);
+    ``threads`` is drjit's thread count for the llvm variants."""
     if _VARIANT:
         return _VARIANT[0]
-    if "DRJIT_LIBLLVM_PATH" not in os.environ:
-        for candidate in LLVM_CANDIDATES:
-            if os.path.exists(candidate):
-                os.environ["DRJIT_LIBLLVM_PATH"] = candidate
-                break
-    import drjit as dr
     import mitsuba as mi
 
-    variant = "scalar_rgb"
-    try:
-        mi.set_variant("llvm_ad_rgb")
-        variant = "llvm_ad_rgb"
+    variant = os.environ.get(VARIANT_ENV, "scalar_rgb")
+    if variant not in mi.variants():
+        raise ValueError(f"{VARIANT_ENV}={variant!r} is not a Mitsuba variant of this build "
+                         f"({', '.join(mi.variants())})")
+    mi.set_variant(variant)
+    if variant.startswith("llvm"):
+        import drjit as dr
+
         dr.set_thread_count(threads)
-    except (ImportError, AttributeError, RuntimeError):
-        mi.set_variant("scalar_rgb")
     _VARIANT.append(variant)
     return variant
 
@@ -317,7 +313,9 @@ def label_pass(scene: dict[str, Any], lighting: dict[str, Any], size: int,
             label = scene["others"][int(name.removeprefix("obj_other")[:1])]["shape"] + 1
         shape["bsdf"] = {"type": "diffuse",
                          "reflectance": {"type": "rgb", "value": [0.1 * label + 0.05] * 3}}
-    image = np.array(mi.render(mi.load_dict(description), spp=1, seed=seed + 1))[..., 0]
+    # The stubs type the seed as the llvm variants' UInt32; a Python int is what scalar takes.
+    image = np.array(mi.render(mi.load_dict(description), spp=1,
+                               seed=seed + 1))[..., 0]  # type: ignore[arg-type]
     classes = np.floor(image * 10.0).astype(np.int64)
     return np.where((classes >= 1) & (classes <= len(SHAPES)), classes, 0).astype(np.uint8)
 
@@ -337,7 +335,7 @@ def render(scene: dict[str, Any], lighting: dict[str, Any], size: int = 64, spp:
 
     textures = surface_textures(scene)
     loaded = mi.load_dict(mitsuba_dict(scene, lighting, size, spp, textures))
-    mi.render(loaded, spp=spp, seed=seed)
+    mi.render(loaded, spp=spp, seed=seed)  # type: ignore[arg-type]
     channels = {name: np.array(bitmap, dtype=np.float32)
                 for name, bitmap in loaded.sensors()[0].film().bitmap().split()}
     segmentation = label_pass(scene, lighting, size, textures, seed)

@@ -8,7 +8,7 @@ import torch
 
 from benchmarks.value_study.arms import make_augment
 from benchmarks.value_study.data import Split, StudyData, brightness_sets
-from benchmarks.value_study.run import Config, markdown, run_study
+from benchmarks.value_study.run import Config, markdown, run_study, spearman
 from benchmarks.value_study.scenes import FAMILIES, TEST_FAMILIES, TRAIN_FAMILY
 
 
@@ -61,6 +61,42 @@ def test_harness_table_structure() -> None:
         assert results["correlation"][task]["all models"]["models"] == 8
     text = markdown(results)
     assert "| upper_bound |" in text and "shift mean" in text and "Spearman" in text
+
+
+def test_interrupted_study_resumes_from_its_journal(tmp_path) -> None:
+    config = Config(epochs=1, short_epochs=1, seeds=(0,), arms=("none", "colorjitter"),
+                    tasks=("colour",))
+    data = synthetic_data()
+    first = run_study(config, root=tmp_path, data=data, log=lambda _: None)
+    journals = list(tmp_path.glob("journal-*.jsonl"))
+    assert len(journals) == 1 and len(journals[0].read_text().splitlines()) == 2
+    # A torn last line (a kill mid-write) is ignored, the finished runs are not trained again.
+    with journals[0].open("a") as handle:
+        handle.write('{"task": "colour", "arm"')
+    again = run_study(config, root=tmp_path, data=data, log=lambda _: None)
+    assert again["resumed_runs"] == 2
+    assert again["summary"] == first["summary"]
+    # Other training settings are another journal.
+    longer = Config(epochs=2, short_epochs=1, seeds=(0,), arms=("none",), tasks=("colour",))
+    assert run_study(longer, root=tmp_path, data=data, log=lambda _: None)["resumed_runs"] == 0
+
+
+def test_physics_arm_mixes_cached_variants_and_originals() -> None:
+    data = synthetic_data()
+    # Variant images one grey level above their originals.
+    data.variants["physics"] = data.train.images[TRAIN_FAMILY][:, None].repeat(1, 2, 1, 1, 1) + 1
+    batch = make_augment("physics", data.train.images, data.variants, 0)(
+        torch.arange(8).repeat(50), torch.Generator().manual_seed(0))
+    relit = (batch * 255).round().to(torch.uint8) != torch.cat(
+        [data.train.images[TRAIN_FAMILY]] * 50)
+    share = relit.flatten(1).all(1).float().mean()
+    assert 0.65 < float(share) < 0.95  # PHYSICS_P = 0.8
+
+
+def test_spearman() -> None:
+    assert spearman([1, 2, 3, 4], [10, 20, 30, 45]) == pytest.approx(1.0)
+    assert spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    assert np.isnan(spearman([1, 1, 1], [1, 2, 3]))
 
 
 def test_brightness_is_monotone() -> None:
