@@ -2,6 +2,7 @@
 
     python -m training.eval_estimators [--rooms 48] [--size 192 256] [--out DIR]
         [--cache-dir DIR] [--depth bundled] [--intrinsics bundled] [--threads 2] [--no-retinex]
+        [--assets DIR] [--mitsuba runs/mitsuba/eval] [--rgbd] [--no-rooms]
 
 Held-out rooms (seeds :data:`EVAL_SEEDS`, never used for training or validation, lightings drawn
 from a generator of their own) have exact ground truth:
@@ -406,7 +407,8 @@ def evaluate(depth_name: str = "bundled", intrinsics_name: str = "bundled", room
         prediction = depth(photo)
         assert prediction.normals is not None
         p_albedo, p_shading = decomposer(photo, prediction.normals)
-        stats = plausibility(prediction.normals, p_albedo, p_shading, photo)
+        stats: dict[str, Any] = dict(plausibility(prediction.normals, p_albedo, p_shading,
+                                                  photo))
         sobel_stats = plausibility(sobel_normals(photo), p_albedo, p_shading, photo)
         stats["sobel_normals_neighbour_deg"] = sobel_stats["normals_neighbour_deg"]
         stats["size"] = list(photo.shape[-2:])
@@ -486,10 +488,55 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                         help="cache of the rendered held-out rooms (large; keep it out of git)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--no-retinex", action="store_true", help="skip the Retinex baseline")
+    parser.add_argument("--assets", default=None,
+                        help="folder with the bundled weights to evaluate (default: the "
+                             "released ones); sets --depth and --intrinsics to bundled:DIR")
+    parser.add_argument("--mitsuba", default=None, metavar="DIR",
+                        help="also evaluate on the path-traced eval shards in DIR "
+                             "(training/render_mitsuba.py --split eval)")
+    parser.add_argument("--rgbd", action="store_true",
+                        help="also the real RGB-D check (skimage.data.stereo_motorcycle)")
+    parser.add_argument("--no-rooms", action="store_true",
+                        help="skip the held-out procedural rooms (and photos, timing)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    return evaluate(args.depth, args.intrinsics, args.rooms, tuple(args.size), Path(args.out),
-                    with_retinex=not args.no_retinex, cache_dir=Path(args.cache_dir))
+    if args.assets is not None:
+        args.depth = args.intrinsics = f"bundled:{args.assets}"
+    results: dict[str, Any] = {}
+    if not args.no_rooms:
+        results = evaluate(args.depth, args.intrinsics, args.rooms, tuple(args.size),
+                           Path(args.out), with_retinex=not args.no_retinex,
+                           cache_dir=Path(args.cache_dir))
+    if args.mitsuba is not None or args.rgbd:
+        results["transfer"] = evaluate_transfer(args.depth, args.intrinsics, args.mitsuba,
+                                                args.rgbd, Path(args.out))
+    return results
+
+
+def evaluate_transfer(depth_name: str, intrinsics_name: str, mitsuba: str | None, rgbd: bool,
+                      out: Path, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Path-traced scenes and the RGB-D check (:mod:`training.estimators_transfer`), written to
+    ``estimators_transfer.json`` / ``.md`` in ``out``."""
+    from physlit_aug.estimators import get_decomposer, get_depth_estimator
+    from training import estimators_transfer as transfer
+
+    def make_depth(fov_deg: float) -> Any:
+        kwargs = {"fov_deg": fov_deg} if depth_name.split(":")[0] == "bundled" else {}
+        return get_depth_estimator(depth_name, **kwargs)
+
+    results: dict[str, Any] = {"depth": depth_name, "intrinsics": intrinsics_name}
+    start = time.time()
+    if mitsuba is not None:
+        results["mitsuba"] = transfer.mitsuba_metrics(
+            make_depth, get_decomposer(intrinsics_name), transfer.load_mitsuba_eval(mitsuba))
+        results["mitsuba"]["folder"] = str(mitsuba)
+    if rgbd:
+        results["rgbd"] = transfer.rgbd_check(make_depth)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "estimators_transfer.json").write_text(json.dumps(results, indent=2) + "\n")
+    (out / "estimators_transfer.md").write_text(transfer.transfer_markdown(results))
+    log(f"wrote {out / 'estimators_transfer.json'} and .md ({time.time() - start:.0f} s)")
+    return results
 
 
 if __name__ == "__main__":
