@@ -24,6 +24,7 @@ is relit on RGB and the alpha channel passes through unchanged.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -73,6 +74,11 @@ class ImageFormat:
     device: torch.device
     pil_mode: str | None = None
     grayscale: tuple[bool, ...] = ()
+
+    @property
+    def bit_depth(self) -> int:
+        """16 for uint16 input (a 16-bit file, array or tensor), else 8 (floats included)."""
+        return 16 if self.dtype in (torch.uint16, np.uint16) else 8
 
 
 def to_float(name: str, batch: Tensor, batched: bool = True) -> Tensor:
@@ -263,7 +269,9 @@ def read_image(path: str | Path) -> tuple[Tensor, Tensor | None, ImageFormat]:
     alpha or None, format)``.
 
     The EXIF orientation is applied (``PIL.ImageOps.exif_transpose``: phone photos come upright),
-    16-bit images are scaled by 65535, palette, CMYK and other modes are converted
+    16-bit images keep their 16 bits (scaled by 65535; ``format.bit_depth`` is 16): grey ones
+    through PIL (mode ``I;16``), colour ones (RGB, RGBA, grey with alpha in PNG or TIFF, which
+    PIL would cut to 8 bits) through OpenCV. Palette, CMYK and other modes are converted
     (:data:`_PIL_CONVERSIONS`).
 
     Raises:
@@ -274,6 +282,10 @@ def read_image(path: str | Path) -> tuple[Tensor, Tensor | None, ImageFormat]:
     path = Path(path)
     try:
         with Image.open(path) as handle:
+            if _is_16bit_colour(handle):
+                array = _read_16bit_colour(path, handle)
+                if array is not None:
+                    return to_batch(str(path), array)
             image = ImageOps.exif_transpose(handle)
             image.load()
         mode = image.mode
@@ -290,6 +302,50 @@ def read_image(path: str | Path) -> tuple[Tensor, Tensor | None, ImageFormat]:
         if path.is_file() and path.stat().st_size == 0:
             reason = "the file is empty (0 bytes)"
         raise UnreadableImageError(path, reason) from error
+
+
+_EXIF_ORIENTATION = 0x0112
+
+
+def _is_16bit_colour(handle: Any) -> bool:
+    """Whether PIL would decode this file's 16-bit colour samples to 8 bits (its raw mode, e.g.
+    ``RGB;16B``, says 16 bits while its mode is an 8-bit one)."""
+    if handle.mode not in ("RGB", "RGBA", "LA") or not handle.tile:
+        return False
+    args = handle.tile[0].args
+    rawmode = args[0] if isinstance(args, tuple) and args else args
+    return isinstance(rawmode, str) and ";16" in rawmode
+
+
+def _read_16bit_colour(path: Path, handle: Any) -> np.ndarray | None:
+    """The ``(H,W,3)`` / ``(H,W,4)`` uint16 RGB(A) pixels of a 16-bit colour file, with its EXIF
+    orientation applied; None (PIL's 8-bit decode is used, with a warning) without OpenCV."""
+    try:
+        import cv2
+    except ImportError:  # pragma: no cover - opencv is a dependency of albumentations
+        warnings.warn(f"{path}: 16-bit colour read with 8 bits (OpenCV is not installed)",
+                      stacklevel=3)
+        return None
+    handle.load()  # PIL's decode first: a truncated or broken file fails here, by name
+    array = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if array is None or array.dtype != np.uint16 or array.ndim != 3:
+        return None
+    if array.shape[2] == 2:  # grey + alpha
+        array = array[:, :, [0, 0, 0, 1]]
+    else:
+        array = array[:, :, [2, 1, 0, 3][:array.shape[2]]]  # OpenCV's BGR(A) -> RGB(A)
+    return np.ascontiguousarray(_orient(array, int(handle.getexif().get(_EXIF_ORIENTATION, 1))))
+
+
+def _orient(array: np.ndarray, orientation: int) -> np.ndarray:
+    """An ``(H,W,C)`` array turned upright from its EXIF orientation (1..8), as
+    ``PIL.ImageOps.exif_transpose`` turns an image."""
+    if orientation in (5, 6, 7, 8):
+        array = array.transpose(1, 0, 2)  # 5: transpose
+        array = {6: array[:, ::-1], 7: array[::-1, ::-1], 8: array[::-1]}.get(orientation, array)
+    else:
+        array = {2: array[:, ::-1], 3: array[::-1, ::-1], 4: array[::-1]}.get(orientation, array)
+    return array
 
 
 def _is_pil(image: object) -> bool:
