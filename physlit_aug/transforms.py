@@ -24,7 +24,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
-import math
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -32,6 +31,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from physlit_aug.config import ConfigError, RelightConfig
 from physlit_aug.estimators.api import DEFAULT_DECOMPOSER, DEFAULT_DEPTH_ESTIMATOR, estimate
 from physlit_aug.estimators.base import (
     DepthEstimator,
@@ -56,7 +56,6 @@ from physlit_aug.lighting import (
     relight_visibility,
     relit_lighting,
     sample_relight_params,
-    severity_level,
     shadow_geometry,
 )
 from physlit_aug.physics.cached import (
@@ -253,31 +252,26 @@ class PhysicsRelight(nn.Module):
                  directions: Any = None, generator: Any = None,
                  alpha_range: tuple[float, float] | None = None, compiled: bool = False) -> None:
         super().__init__()
-        severity_level(severity)
         if mode not in ("physics", "latent"):
-            raise ValueError(f"mode must be 'physics' or 'latent', got {mode!r}")
-        if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0.0 <= p <= 1.0:
-            raise ValueError(f"p must be a number in [0, 1], got {p!r}")
-        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
-            raise TypeError(f"seed must be an int or None, got {type(seed).__name__}")
-        if fov_deg is not None and not 1.0 <= float(fov_deg) <= 179.0:
-            raise ValueError(f"fov_deg must be in [1, 179] degrees, got {fov_deg}")
-        self.severity = severity
-        self.p = float(p)
-        self.seed = int(torch.randint(0, 2**62, (1,)).item()) if seed is None else seed
-        self.depth = depth
-        self.intrinsics = intrinsics
-        self.fov_deg = fov_deg
-        self.shadows = shadows
-        self.max_side = max_side
-        self.auto_exposure = bool(auto_exposure)
-        if (isinstance(fit_smoothness, bool) or not isinstance(fit_smoothness, (int, float))
-                or not 0.0 <= fit_smoothness < math.inf):
-            raise ValueError(f"fit_smoothness must be a finite number >= 0, got {fit_smoothness!r}")
-        self.fit_smoothness = float(fit_smoothness)
-        if not isinstance(compiled, bool):
-            raise TypeError(f"compiled must be a bool, got {type(compiled).__name__}")
-        self.compiled = compiled
+            raise ConfigError(f"mode must be 'physics' or 'latent', got {mode!r}")
+        config = RelightConfig(severity=severity, p=p, seed=seed, depth=depth,
+                               intrinsics=intrinsics, fov_deg=fov_deg, shadows=shadows,
+                               max_side=max_side, auto_exposure=auto_exposure,
+                               fit_smoothness=fit_smoothness, compiled=compiled)
+        if config.seed is None:
+            config = config.replace(seed=int(torch.randint(0, 2**62, (1,)).item()))
+        self.config = config
+        self.severity = config.severity
+        self.p = config.p
+        self.seed: int = config.seed  # type: ignore[assignment]  # drawn above when None
+        self.depth = config.depth
+        self.intrinsics = config.intrinsics
+        self.fov_deg = config.fov_deg
+        self.shadows = config.shadows
+        self.max_side = config.max_side
+        self.auto_exposure = config.auto_exposure
+        self.fit_smoothness = config.fit_smoothness
+        self.compiled = config.compiled
         self.last_params: Any = None  # RelightParams (physics) or LatentParams (latent mode)
         self._depth_estimator: DepthEstimator | None = None
         self._decomposer: IntrinsicDecomposer | None = None
@@ -294,6 +288,12 @@ class PhysicsRelight(nn.Module):
                                        seed=self.seed, relighter_factory=PhysicsRelight)
         elif directions is not None:
             self.lighting_prior = _bank_prior(directions)
+
+    @classmethod
+    def from_config(cls, config: RelightConfig, **kwargs: Any) -> PhysicsRelight:
+        """The transform of a :class:`~physlit_aug.config.RelightConfig` (what the adapters
+        build theirs from); ``kwargs``: the core-only arguments (``mode``, ``directions``, ...)."""
+        return cls(**config.transform_kwargs(), **kwargs)
 
     def extra_repr(self) -> str:
         return (f"severity={self.severity}, p={self.p}, seed={self.seed}, shadows={self.shadows}, "

@@ -26,15 +26,15 @@ instead of its depth estimator; the depth itself comes back unchanged.
 from __future__ import annotations
 
 from dataclasses import fields
-from typing import Annotated, Any, Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
-from albumentations.core.transforms_interface import BaseTransformInitSchema, ImageOnlyTransform
-from pydantic import BeforeValidator, Field
+from albumentations.core.transforms_interface import ImageOnlyTransform
 from torch import Tensor
 
 from physlit_aug import transforms as core
+from physlit_aug.config import RelightConfig
 from physlit_aug.estimators.depth import GivenDepth
 from physlit_aug.image_types import to_batch
 from physlit_aug.lighting import RelightParams, sample_relight_params
@@ -47,34 +47,6 @@ SEED_BOUND = 2**63 - 1
 """Exclusive upper bound of the integer seed drawn per call (a torch generator seed)."""
 
 _BOOL_FIELDS = frozenset({"applied", "lamp_on", "sun_on"})
-
-
-class _Opaque:
-    """Carries an estimator object through pydantic's ``model_dump`` unchanged (``model_dump``
-    would turn a dataclass estimator into a dict)."""
-
-    def __init__(self, value: object) -> None:
-        self.value = value
-
-
-def _estimator_spec(value: object) -> object:
-    if value is None or isinstance(value, (str, _Opaque)):
-        return value
-    if isinstance(value, (Tensor, np.ndarray)):
-        raise ValueError("pass per-image depth as the 'depth' target (transform(image=..., "
-                         "depth=...) with additional_targets={'depth': 'mask'}), not as a "
-                         "constructor argument")
-    if not callable(value):
-        raise ValueError(f"expected an estimator name (str), an estimator object or None, got "
-                         f"{type(value).__name__}")
-    return _Opaque(value)
-
-
-def _unbox(value: object) -> object:
-    return value.value if isinstance(value, _Opaque) else value
-
-
-EstimatorSpec = Annotated[Any, BeforeValidator(_estimator_spec)]
 
 
 def params_from_dict(values: dict[str, Any], dtype: torch.dtype = torch.float32,
@@ -167,41 +139,24 @@ class PhysicsRelight(ImageOnlyTransform):
         ((32, 32, 3), dtype('uint8'), ['relight_params', 'relight_seed', 'shape'])
     """
 
-    class InitSchema(BaseTransformInitSchema):
-        severity: int = Field(ge=1, le=5, strict=True)
-        depth: EstimatorSpec = None
-        intrinsics: EstimatorSpec = None
-        fov_deg: float | None = Field(default=None, ge=1.0, le=179.0)
-        shadows: bool = Field(default=True, strict=True)
-        max_side: int = Field(default=512, ge=16, strict=True)
-        depth_holes: Literal["error", "fill"] = "fill"
-        auto_exposure: bool = Field(default=True, strict=True)
-        fit_smoothness: float = Field(default=FIT_SMOOTHNESS, ge=0.0, allow_inf_nan=False)
-        compiled: bool = Field(default=False, strict=True)
-
     def __init__(self, severity: int = 3, depth: Any = None, intrinsics: Any = None,
                  fov_deg: float | None = None, shadows: bool = True, max_side: int = 512,
                  depth_holes: Literal["error", "fill"] = "fill", p: float = 0.5,
                  auto_exposure: bool = True, compiled: bool = False,
                  fit_smoothness: float = FIT_SMOOTHNESS) -> None:
-        super().__init__(p=p)
-        self.auto_exposure = auto_exposure
-        self.fit_smoothness = fit_smoothness
-        self.compiled = compiled
-        self.severity = severity
-        self.depth = _unbox(depth)
-        self.intrinsics = _unbox(intrinsics)
-        self.fov_deg = fov_deg
-        self.shadows = shadows
-        self.max_side = max_side
-        self.depth_holes = depth_holes
+        # Checked by the configuration every adapter shares (physlit_aug.config), before
+        # albumentations sees p: the same arguments are refused with the same messages.
+        config = RelightConfig(severity=severity, p=p, depth=depth, intrinsics=intrinsics,
+                               fov_deg=fov_deg, shadows=shadows, max_side=max_side,
+                               auto_exposure=auto_exposure, fit_smoothness=fit_smoothness,
+                               compiled=compiled, depth_holes=depth_holes)
+        super().__init__(p=config.p)
+        self.config = config
+        for name in self.get_transform_init_args_names():  # what A.to_dict serialises
+            setattr(self, name, getattr(config, name))
         # The core transform estimates and applies; its own generator (seed=0) is never used:
         # draws come from this transform's random_generator (see get_params).
-        self._relight = core.PhysicsRelight(severity=severity, p=1.0, seed=0, depth=self.depth,
-                                            intrinsics=self.intrinsics, fov_deg=fov_deg,
-                                            shadows=shadows, max_side=max_side,
-                                            auto_exposure=auto_exposure, compiled=compiled,
-                                            fit_smoothness=fit_smoothness)
+        self._relight = core.PhysicsRelight.from_config(config.replace(p=1.0, seed=0))
         # The scene estimated for the draw, reused by apply() when it receives the same array.
         self._scene_cache: tuple[np.ndarray, SceneEstimate] | None = None
 
@@ -212,9 +167,8 @@ class PhysicsRelight(ImageOnlyTransform):
     def _scene(self, image: np.ndarray, depth: np.ndarray | None) -> SceneEstimate:
         rgb, _, _ = to_batch("image", image)
         source = None if depth is None else GivenDepth(depth_tensor(depth),
-                                                       holes=self.depth_holes)
-        # estimate_scene passes the depth source on to estimate(), which takes estimators.
-        return self._relight.estimate_scene(rgb, source)  # type: ignore[arg-type]
+                                                       holes=self.config.depth_holes)
+        return self._relight.estimate_scene(rgb, source)
 
     def get_params(self) -> dict[str, Any]:
         """The per-call integer seed, drawn from this transform's (Compose-seeded) generator."""
@@ -227,7 +181,7 @@ class PhysicsRelight(ImageOnlyTransform):
         depth = data.get("depth")
         scene = self._scene(image, depth)
         generator = torch.Generator().manual_seed(params["relight_seed"])
-        drawn = sample_relight_params(scene, self.severity, generator, p=1.0)
+        drawn = sample_relight_params(scene, self.config.severity, generator, p=1.0)
         self._scene_cache = (image, scene) if "image" in data else None
         return {"relight_params": drawn.as_dict()}
 

@@ -50,7 +50,8 @@ from torchvision.transforms.v2 import functional as F
 from physlit_aug import transforms as core
 from physlit_aug.adapters.depth_resampling import resample_depth
 from physlit_aug.adapters.scene_maps import SceneMaps, maps_to_scene
-from physlit_aug.estimators.depth import HOLE_POLICIES, GivenDepth
+from physlit_aug.config import RelightConfig
+from physlit_aug.estimators.depth import GivenDepth
 from physlit_aug.image_types import to_batch
 from physlit_aug.lighting import RelightParams
 from physlit_aug.physics.scene import SceneEstimate
@@ -251,14 +252,13 @@ class PhysicsRelight(v2.Transform):
                  auto_exposure: bool = True, compiled: bool = False,
                  fit_smoothness: float = FIT_SMOOTHNESS) -> None:
         super().__init__()
-        if depth_holes not in HOLE_POLICIES:
-            raise ValueError(f"depth_holes must be one of {HOLE_POLICIES}, got {depth_holes!r}")
-        self.relight = core.PhysicsRelight(severity=severity, p=p, seed=seed, depth=depth,
-                                           intrinsics=intrinsics, fov_deg=fov_deg,
-                                           shadows=shadows, max_side=max_side,
-                                           auto_exposure=auto_exposure, compiled=compiled,
-                                           fit_smoothness=fit_smoothness)
-        self.depth_holes = depth_holes
+        config = RelightConfig(severity=severity, p=p, seed=seed, depth=depth,
+                               intrinsics=intrinsics, fov_deg=fov_deg, shadows=shadows,
+                               max_side=max_side, auto_exposure=auto_exposure,
+                               fit_smoothness=fit_smoothness, compiled=compiled,
+                               depth_holes=depth_holes)
+        self.relight = core.PhysicsRelight.from_config(config)
+        self.depth_holes = config.depth_holes
         self.last_params: RelightParams | None = None
         self._replay_params: RelightParams | None = None
 
@@ -318,9 +318,7 @@ class PhysicsRelight(v2.Transform):
             if maps:  # the scene travelled with the sample: no estimation
                 scene = maps_to_scene(rgb, maps[0], self.relight.fov_deg)
             else:
-                # estimate_scene passes the depth source on to estimate(), which takes
-                # estimators.
-                scene = self.relight.estimate_scene(rgb, depth)  # type: ignore[arg-type]
+                scene = self.relight.estimate_scene(rgb, depth)
             scenes[id(inpt)] = scene
             if params is None:
                 params = self.relight.make_params(scene)

@@ -29,6 +29,7 @@ from physlit_aug.physics.vectors import length
 
 _DRAWS = 22
 """Uniform numbers one :func:`sample_relight_params` call takes from the generator per sample."""
+DRAWS = _DRAWS
 
 
 def _scaled(uniform: Tensor, low: float, high: float) -> Tensor:
@@ -50,9 +51,10 @@ def reference_irradiance(scene: SceneEstimate) -> Tensor:
     return math.pi * mean.clamp_min(1e-4)
 
 
-def sample_relight_params(scene: SceneEstimate, severity: int, generator: torch.Generator,
+def sample_relight_params(scene: SceneEstimate, severity: int, generator: torch.Generator | None,
                           p: float = 1.0, points: Tensor | None = None,
-                          reference: Tensor | None = None) -> RelightParams:
+                          reference: Tensor | None = None,
+                          uniforms: Tensor | None = None) -> RelightParams:
     """Draw relighting parameters for every image of ``scene`` at ``severity`` (1..5).
 
     Random numbers come only from ``generator`` (CPU), in a fixed order, so a seed reproduces a
@@ -66,6 +68,10 @@ def sample_relight_params(scene: SceneEstimate, severity: int, generator: torch.
         p: probability that each sample is relit at all.
         points: the scene's camera-frame points (``depth_to_points``), if already computed.
         reference: :func:`reference_irradiance` of ``scene``, if already computed.
+        uniforms: ``(B, DRAWS)`` numbers in ``[0, 1)`` to use instead of drawing from
+            ``generator`` (one row per sample; the kornia adapter draws them in its
+            ``generate_parameters``); ``uniforms[i]`` gives sample ``i`` what a draw of the
+            one-image batch ``i`` would give with the same numbers.
 
     Returns:
         :class:`RelightParams` on the scene's device.
@@ -77,7 +83,13 @@ def sample_relight_params(scene: SceneEstimate, severity: int, generator: torch.
     height, width = scene.size
     # All uniforms of the draw in one call, one row per quantity (the generator hands them out
     # in order: the same numbers as one call per row).
-    draws = torch.rand(_DRAWS, batch, generator=generator)
+    if uniforms is None:
+        draws = torch.rand(_DRAWS, batch, generator=generator)
+    else:
+        if tuple(uniforms.shape) != (batch, _DRAWS):
+            raise ValueError(f"uniforms must have shape ({batch}, {_DRAWS}), got "
+                             f"{tuple(uniforms.shape)}")
+        draws = uniforms.detach().to("cpu", torch.float32).T
     applied = draws[0] < p
     # Rotation, elevation, stops, mireds, ambient: magnitude in [0.5, 1] x bound, random sign.
     bounds = torch.tensor([level.rotation_deg, level.elevation_deg, level.stops, level.mireds,
