@@ -6,10 +6,10 @@
 Scenes come from :func:`physlit_aug.scenes.mitsuba.random_scene` (train seeds from 0, eval
 seeds from :data:`~physlit_aug.scenes.mitsuba.EVAL_SEED_OFFSET`; each split uses its own photo
 textures). Every 16 scenes make one ``shard_00000.safetensors`` (written to a temporary file and
-renamed: a stopped job leaves no half shard; existing shards are skipped on a rerun, so the same
-command continues it). ``--shard i/n`` renders only the shards ``j`` with ``j % n == i`` (several
-processes side by side). A scene that fails to render is logged and left out of its shard (the
-``seed`` tensor says which scenes a shard holds).
+renamed, with the umask's mode: a stopped job leaves no half shard; existing shards are skipped on
+a rerun, so the same command continues it). ``--shard i/n`` renders only the shards ``j`` with
+``j % n == i`` (several processes side by side). A scene that fails to render is logged and left
+out of its shard (the ``seed`` tensor says which scenes a shard holds).
 
 Tensors per shard (``N`` scenes): ``image`` (N,3,H,W) float16 linear RGB, auto-exposed to a mean
 luminance of 0.18 (``exposure`` (N,) float32: the gain applied to the renderer's radiance);
@@ -22,14 +22,15 @@ or sun, same exposure) and the added light: ``target_lamp_on``/``target_sun_on``
 ``target_lamp_position`` (N,3) camera frame, ``target_lamp_intensity`` (N,3),
 ``target_sun_direction`` (N,3) camera frame, ``target_sun_irradiance`` (N,3), in the exposed
 image's units. ``manifest.json`` records the split, seeds, samples, size, Mitsuba version and
-variant, and timings. Read them back with :func:`physlit_aug.scenes.mitsuba.read_shards`.
+variant, the maps' version (:data:`~physlit_aug.scenes.mitsuba.MAPS_VERSION`; a folder of another
+version is not continued) and timings. Read them back with
+:func:`physlit_aug.scenes.mitsuba.read_shards`.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 import traceback
@@ -39,6 +40,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from physlit_aug.files import atomic_write_bytes
 from physlit_aug.scenes import mitsuba as pt
 
 SHARD_SIZE = 16
@@ -62,17 +64,15 @@ def stack_examples(examples: list[dict[str, Tensor]]) -> dict[str, Tensor]:
 
 
 def write_atomic(path: Path, tensors: dict[str, Tensor]) -> None:
-    from safetensors.torch import save_file
+    """Write a shard through :func:`physlit_aug.files.atomic_write_bytes` (a temporary file
+    renamed into place, with the umask's mode: readable by the users a plain write would let)."""
+    from safetensors.torch import save
 
-    temporary = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(temporary))
-    os.replace(temporary, path)
+    atomic_write_bytes(path, save(tensors))
 
 
 def write_manifest(out: Path, manifest: dict[str, Any]) -> None:
-    temporary = out / "manifest.json.tmp"
-    temporary.write_text(json.dumps(manifest, indent=1))
-    os.replace(temporary, out / "manifest.json")
+    atomic_write_bytes(out / "manifest.json", json.dumps(manifest, indent=1).encode())
 
 
 def render_shard(index: int, args: argparse.Namespace, log: Any) -> tuple[dict[str, Tensor],
@@ -136,6 +136,9 @@ def main(argv: list[str] | None = None) -> int:
                 "max_depth": args.max_depth, "seed_offset": args.seed_offset,
                 "relight": args.relight}
     old = {key: manifest[key] for key in settings if key in manifest}
+    if manifest:  # shards of an older render() (maps version 1: before MAPS_VERSION) differ
+        old["maps_version"] = manifest.get("maps_version", 1)
+    settings["maps_version"] = pt.MAPS_VERSION
     if old and old != {key: settings[key] for key in old}:
         log(f"error: {args.out} holds shards made with {old}, not {settings}")
         return 2

@@ -62,8 +62,8 @@ def _matplotlib(name: str) -> np.ndarray:
     import matplotlib.image
 
     files = {"grace_hopper": "grace_hopper.jpg", "minduka": "Minduka_Present_Blue_Pack.png"}
-    with matplotlib.cbook.get_sample_data(files[name]) as handle:
-        return np.asarray(matplotlib.image.imread(handle))
+    path = matplotlib.cbook.get_sample_data(files[name], asfileobj=False)
+    return np.asarray(matplotlib.image.imread(str(path)))
 
 
 _LOADERS: dict[str, Callable[[str], np.ndarray]] = {
