@@ -58,11 +58,14 @@ SEG_CLASSES = 1 + len(SHAPES)
 
 @dataclass(frozen=True)
 class Config:
-    epochs: int = 20
-    short_epochs: int = 5
+    epochs: int = 10
+    short_epochs: int = 3
     """The models after this many epochs are the 'short training' models of the correlation."""
-    batch_size: int = 32
-    learning_rate: float = 3e-3
+    short_seeds: int = 1
+    """Runs of the first this many seeds are also evaluated after ``short_epochs`` (every test
+    set is a pass over the test scenes: the evaluations cost as much as the training)."""
+    batch_size: int = 16
+    learning_rate: float = 1e-2
     weight_decay: float = 1e-4
     seeds: tuple[int, ...] = (0, 1, 2)
     arms: tuple[str, ...] = ARMS
@@ -80,6 +83,8 @@ class Config:
             raise ValueError(f"tasks must be a non-empty subset of {TASKS}, got {self.tasks}")
         if not self.seeds:
             raise ValueError("seeds must hold at least one seed")
+        if self.short_seeds < 0:
+            raise ValueError(f"short_seeds must be >= 0, got {self.short_seeds}")
 
 
 def make_model(task: str) -> nn.Module:
@@ -216,9 +221,29 @@ def machine() -> dict[str, Any]:
             "platform": platform.platform()}
 
 
+def provenance(root: Path | None) -> dict[str, Any]:
+    """The code's git commit (and whether the library had uncommitted changes) and the render
+    settings the images were made with."""
+    import subprocess
+
+    out: dict[str, Any] = {}
+    try:
+        out["commit"] = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, text=True,
+                                       capture_output=True, check=True).stdout.strip()
+        status = subprocess.run(["git", "status", "--porcelain", "physlit_aug", "benchmarks"],
+                                cwd=ROOT, text=True, capture_output=True, check=True).stdout
+        out["uncommitted"] = sorted(line[3:] for line in status.splitlines())
+    except (OSError, subprocess.CalledProcessError):
+        out["commit"] = None
+    settings = None if root is None else root / "render_settings.json"
+    if settings is not None and settings.exists():
+        out["render_settings"] = json.loads(settings.read_text())
+    return out
+
+
 def journal_key(config: Config, data: StudyData) -> str:
-    """What a finished run depends on: the training settings (not the arm, seed or task lists,
-    which only pick runs) and the data."""
+    """What a finished run depends on: the training and evaluation settings (not the arm, seed
+    or task lists, which only pick runs) and the data."""
     settings = {k: v for k, v in asdict(config).items() if k not in ("seeds", "arms", "tasks")}
     text = json.dumps([settings, data.train.seeds, data.test.seeds, data.info.get("estimator"),
                        sorted(data.test_sets)])
@@ -300,6 +325,7 @@ def run_study(config: Config, root: Path | None, log: Callable[[str], None] = pr
         "total_time_s": time.perf_counter() - start_all,
         "resumed_runs": len(done),
         "machine": machine(),
+        "provenance": provenance(root),
     }
 
 
@@ -311,9 +337,13 @@ def train_and_evaluate(task: str, arm: str, data: StudyData, config: Config,
     evaluated = 0.0
     scores: dict[str, dict[str, float]] = {}
 
+    wanted = {config.epochs}
+    if seed in config.seeds[:config.short_seeds]:
+        wanted.add(config.short_epochs)
+
     def on_epoch(epoch: int, model: nn.Module) -> None:
         nonlocal evaluated
-        if epoch in (config.short_epochs, config.epochs):
+        if epoch in wanted:
             begin = time.perf_counter()
             scores[str(epoch)] = evaluate_sets(model, task, data)
             evaluated += time.perf_counter() - begin
@@ -366,10 +396,11 @@ def markdown(results: dict[str, Any]) -> str:
                                             for n in names) + " |"
                   for arm, t in summary.items()]
         corr = results["correlation"][task]
+        config = results["config"]
         lines += ["", "Does the synthetic set rank models like the true shift does? Spearman "
-                  "rank correlation with the true shift mean, over models (arms x seeds x "
-                  f"{results['config']['short_epochs']} or {results['config']['epochs']} "
-                  "epochs):", "",
+                  "rank correlation with the true shift mean, over models (every arm and seed "
+                  f"after {config['epochs']} epochs, and the first {config['short_seeds']} "
+                  f"seed(s) after {config['short_epochs']}):", "",
                   "| benchmark | " + " | ".join(f"{k} ({v['models']})" for k, v in corr.items())
                   + " |", "|---|" + "---|" * len(corr)]
         for name, text in BENCHMARKS.items():
@@ -404,6 +435,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                         help="the render command's folder (renders, caches, outputs)")
     parser.add_argument("--epochs", type=int, default=Config.epochs)
     parser.add_argument("--short-epochs", type=int, default=Config.short_epochs)
+    parser.add_argument("--short-seeds", type=int, default=Config.short_seeds,
+                        help="how many seeds' runs are also evaluated after --short-epochs")
     parser.add_argument("--seeds", type=int, default=len(Config.seeds))
     parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS))
     parser.add_argument("--tasks", nargs="+", choices=TASKS, default=list(TASKS))
@@ -415,6 +448,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     args = parser.parse_args(argv)
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     config = Config(epochs=args.epochs, short_epochs=min(args.short_epochs, args.epochs),
+                    short_seeds=args.short_seeds,
                     seeds=tuple(range(args.seeds)), arms=tuple(args.arms),
                     tasks=tuple(args.tasks), train_limit=args.train_limit,
                     test_limit=args.test_limit)

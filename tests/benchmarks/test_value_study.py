@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -56,14 +58,15 @@ def test_harness_table_structure() -> None:
         row = summary["none"]
         for name in ("clean", *TEST_FAMILIES, "shift mean", "relit mean", "brightness mean"):
             assert 0.0 <= row[name]["mean"] <= 1.0 and row[name]["std"] >= 0.0
-        # arms x seeds x the two training lengths
-        assert len(results["models"][task]) == 2 * 2 * 2
-        assert results["correlation"][task]["all models"]["models"] == 8
+        # arms x seeds after the full training, the first seed's runs after the short one too
+        assert len(results["models"][task]) == 2 * 2 + 2
+        assert results["correlation"][task]["all models"]["models"] == 6
+        assert sorted(m["epochs"] for m in results["models"][task]) == [1, 1, 2, 2, 2, 2]
     text = markdown(results)
     assert "| upper_bound |" in text and "shift mean" in text and "Spearman" in text
 
 
-def test_interrupted_study_resumes_from_its_journal(tmp_path) -> None:
+def test_interrupted_study_resumes_from_its_journal(tmp_path: Path) -> None:
     config = Config(epochs=1, short_epochs=1, seeds=(0,), arms=("none", "colorjitter"),
                     tasks=("colour",))
     data = synthetic_data()
