@@ -68,12 +68,8 @@ SIBLINGS = ("physlit_aug.estimators", "physlit_aug.lighting", "physlit_aug.scene
 SIZE_LIMITS = {"physlit_aug": 700, "training": 800}
 """Largest module, in lines, per folder."""
 
-SIZE_ALLOWED = {
-    # Issue 27: being split by the estimators' owner; remove each entry once split.
-    "physlit_aug/estimators/bundled.py",
-    "physlit_aug/scenes/layout.py",
-    "training/train_estimators.py",
-}
+SIZE_ALLOWED: set[str] = set()
+"""Modules allowed over the limit while being split (none now)."""
 
 
 def module_name(path: Path) -> str:

@@ -22,6 +22,12 @@ class ConfigError(ValueError):
     """A config that is not what the trainer reads (the message names the key)."""
 
 
+def require(ok: bool, message: str) -> None:
+    """Raise :class:`ConfigError` with ``message`` unless ``ok`` (a trainer's range checks)."""
+    if not ok:
+        raise ConfigError(message)
+
+
 def _parse(where: str, hint: Any, value: Any) -> Any:
     origin = typing.get_origin(hint)
     if origin in (typing.Union, types.UnionType):

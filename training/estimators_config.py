@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from training.config import ConfigError, parse_section, read_yaml
+from training.common import load_validated
+from training.config import ConfigError, require
 from training.eval_estimators import EVAL_SEEDS
 
 TRAINABLE = {"both": ("depth", "intrinsics"), "depth": ("depth",),
@@ -128,10 +129,6 @@ def validate_config(config: Config) -> None:
     """Value checks across fields (ranges, disjoint seeds); raises :class:`ConfigError`."""
     d, t, a, lo = config.data, config.train, config.augment, config.loss
 
-    def require(ok: bool, message: str) -> None:
-        if not ok:
-            raise ConfigError(message)
-
     require(d.train_seeds[0] < d.train_seeds[1], f"data.train_seeds empty: {d.train_seeds}")
     require(d.val_seeds[0] < d.val_seeds[1], f"data.val_seeds empty: {d.val_seeds}")
     for name, (lo_s, hi_s) in (("data.val_seeds", d.val_seeds),
@@ -192,9 +189,7 @@ def validate_config(config: Config) -> None:
 
 def load_config(path: str | Path) -> Config:
     """Read and validate a YAML config; unknown keys, wrong types and bad values are errors."""
-    config = parse_section(Config, read_yaml(path))
-    validate_config(config)
-    return config
+    return load_validated(Config, path, validate_config)
 
 
 def config_dict(config: Config) -> dict[str, Any]:

@@ -95,6 +95,7 @@ from physlit_aug.estimators.bundled import (
 )
 from physlit_aug.estimators.nets import UNet, depth_net_config, intrinsic_net_config
 from physlit_aug.physics.color import linear_to_srgb
+from training.common import RunLog, pick_device, save_checkpoint
 from training.config import ConfigError
 from training.estimators_config import (
     TRAINABLE,
@@ -182,12 +183,6 @@ def validate(nets: Nets, val: dict[str, Tensor], device: torch.device) -> dict[s
 # --- the run -------------------------------------------------------------------------------------
 
 
-def pick_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
-
-
 def progress(step: int, train_seconds: float, config: TrainConfig) -> float:
     """Fraction of the run done: by steps, or by the time budget when that comes first."""
     done = step / config.steps
@@ -205,12 +200,6 @@ def lr_factor(step: int, done: float, config: TrainConfig) -> float:
     fraction = min(1.0, max(0.0, (done - start) / (1.0 - start)))
     low = config.min_lr_fraction
     return low + (1.0 - low) * 0.5 * (1.0 + math.cos(math.pi * fraction))
-
-
-def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
 
 
 def init_source(path: Path, device: torch.device) -> dict[str, Any]:
@@ -310,13 +299,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         config = dataclasses.replace(config, output=OutputConfig(assets_dir=args.assets_dir))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    log_file = open(out / "log.txt", "a")
-
-    def log(message: str) -> None:
-        line = f"[{time.strftime('%H:%M:%S')}] {message}"
-        print(line, flush=True)
-        log_file.write(line + "\n")
-        log_file.flush()
+    log = RunLog(out)
 
     device = pick_device(config.device)
     if device.type == "cpu":
@@ -515,7 +498,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     write_assets(nets, Path(config.output.assets_dir), manifest)
     log(f"wrote weights and {MANIFEST_FILE} to {config.output.assets_dir} "
         f"({train_seconds:.0f} s of training)")
-    log_file.close()
+    log.close()
     return manifest
 
 

@@ -68,7 +68,8 @@ from physlit_aug.latent import scene_latent
 from physlit_aug.latent.inversion import multiscale_ssim_loss, ssim_map
 from physlit_aug.latent.loaders import load_generator, save_generator, write_json_atomic
 from physlit_aug.latent.stylegan2 import Generator, to_unit_range
-from training.config import ConfigError, parse_section, read_yaml
+from training.common import RunLog, load_validated, pick_device, save_checkpoint
+from training.config import ConfigError, require
 
 MANIFEST_NAME = "generator_manifest.json"
 SAMPLES_NAME = "generator_samples.png"
@@ -158,10 +159,6 @@ def validate_config(config: Config) -> None:
     """Range checks; raises :class:`ConfigError` naming the key."""
     d, m, t, lo, e = config.data, config.model, config.train, config.loss, config.eval
 
-    def require(ok: bool, message: str) -> None:
-        if not ok:
-            raise ConfigError(message)
-
     require(config.threads >= 1, f"threads must be >= 1, got {config.threads}")
     require(config.device == "auto" or config.device == "cpu"
             or config.device.startswith("cuda"), f"device must be auto, cpu or cuda[:N], got "
@@ -192,9 +189,7 @@ def validate_config(config: Config) -> None:
 
 def load_config(path: str | Path) -> Config:
     """Read and validate a YAML config (unknown keys, wrong types and bad values are errors)."""
-    config = parse_section(Config, read_yaml(path))
-    validate_config(config)
-    return config
+    return load_validated(Config, path, validate_config)
 
 
 def config_dict(config: Config) -> dict[str, Any]:
@@ -367,12 +362,6 @@ def warm_start(G: Generator, path: Path) -> dict[str, Any]:
     return {"path": str(path), "sha256": digest}
 
 
-def pick_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
-
-
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", required=True, help="YAML config (unknown keys are errors)")
@@ -424,13 +413,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     assets_dir = Path(config.output.assets_dir)
-    log_file = open(out / "log.txt", "a")  # kept open for the whole run
-
-    def log(message: str) -> None:
-        line = f"[{time.strftime('%H:%M:%S')}] {message}"
-        print(line, flush=True)
-        log_file.write(line + "\n")
-        log_file.flush()
+    log = RunLog(out)  # kept open for the whole run
 
     torch.manual_seed(config.seed)
     G = build_generator(config.model).to(device)
@@ -523,9 +506,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         state = {"G": G.state_dict(), "G_ema": G_ema.state_dict(), "opt": opt.state_dict(),
                  "step": step, "train_seconds": train_seconds, "pool_z": pool_z,
                  "pool_images": pool_images, "data_rng": data_rng.get_state()}
-        tmp = checkpoint_path.with_suffix(".tmp")
-        torch.save(state, tmp)
-        tmp.replace(checkpoint_path)
+        save_checkpoint(checkpoint_path, state)
 
     def evaluate_and_log() -> dict[str, float]:
         metrics = evaluate(G_ema, eval_z.to(device), eval_targets, mean_image)
@@ -592,7 +573,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         metrics = evaluate_and_log()
     if step % config.train.assets_every:
         assets(metrics)
-    log_file.close()
+    log.close()
     return manifest(metrics)
 
 

@@ -81,6 +81,7 @@ from physlit_aug import checks
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.scenes import layout as layout_module
 from physlit_aug.scenes import lighting as lighting_module
+from physlit_aug.scenes import room_recipe
 from physlit_aug.scenes.layout import RoomBatch
 from physlit_aug.scenes.lighting import cat_lighting_params, room_lighting
 from physlit_aug.scenes.render import RoomRender, render_room
@@ -196,7 +197,7 @@ class _Stream:
         return (zlib.crc32(repr(self._key()).encode()) & SEED_MASK) / (SEED_MASK + 1)
 
 
-class _LayoutDraws(layout_module._Draws):
+class _LayoutDraws(room_recipe._Draws):
     """Stand-in for the layout sampler's draw object, fed by a :class:`_Stream`.
 
     Continuous draws come from the latent; discrete ones (``chance``, ``index``) are constants of
@@ -256,19 +257,19 @@ def _sampler_draws(layout_streams: list[_Stream] | None,
                    lighting_stream: _Stream | None) -> Iterator[None]:
     """Route the samplers' draws to streams while inside (a process-wide lock serialises users).
 
-    The scene sampler builds its own draw object from a seed (``layout._Draws(seed)``) and the
-    lighting sampler its own ``lighting._Uniform(generator)``; both names are swapped for the
+    The scene sampler builds its own draw object from a seed (``room_recipe._Draws(seed)``) and
+    the lighting sampler its own ``lighting._Uniform(generator)``; both names are swapped for the
     duration, the seed passed to the layout sampler being the index of the stream.
     """
     with _PATCH_LOCK:
-        saved = layout_module._Draws, lighting_module._Uniform
+        saved = room_recipe._Draws, lighting_module._Uniform
         try:
             if layout_streams is not None:
                 streams = layout_streams
                 def draws(seed: int) -> _LayoutDraws:
                     return _LayoutDraws(streams[int(seed)])
 
-                layout_module._Draws = draws  # type: ignore[misc,assignment]
+                room_recipe._Draws = draws  # type: ignore[misc,assignment]
             if lighting_stream is not None:
                 stream = lighting_stream
                 def uniform(generator: torch.Generator) -> _LightingUniform:
@@ -277,11 +278,11 @@ def _sampler_draws(layout_streams: list[_Stream] | None,
                 lighting_module._Uniform = uniform  # type: ignore[misc,assignment]
             yield
         finally:
-            layout_module._Draws, lighting_module._Uniform = saved  # type: ignore[misc]
+            room_recipe._Draws, lighting_module._Uniform = saved  # type: ignore[misc]
 
 
 def _layout_stream(**kwargs: Any) -> _Stream:
-    return _Stream(layout_module.__file__, _LAYOUT_ROOT, "_Draws.", **kwargs)
+    return _Stream(room_recipe.__file__, _LAYOUT_ROOT, "_Draws.", **kwargs)
 
 
 def _lighting_stream(**kwargs: Any) -> _Stream:

@@ -21,7 +21,7 @@ from physlit_aug.latent.directions import DirectionBank, shading_change
 from physlit_aug.latent.loaders import load_generator, save_generator
 from physlit_aug.latent.stylegan2 import Generator
 from physlit_aug.physics.color import srgb_to_linear
-from training import losses
+from training import directions_targets, losses
 from training import train_directions as td
 from training.config import ConfigError, parse_section
 
@@ -222,7 +222,7 @@ def test_targets_scale_with_the_edit_strength(tmp_path: Path, generator_path: Pa
         calls.append((params, strength))
         return lighting.scale_change(params, strength)
 
-    monkeypatch.setattr(td, "scale_change", recording)
+    monkeypatch.setattr(directions_targets, "scale_change", recording)
     config = td.load_config(_tiny("impl2", tmp_path, generator_path, alpha=[0.0, 4.0]))
     model = td.DirectionModel(load_generator(config.generator), config)
     estimators = td.make_estimators(config, seed=0)
