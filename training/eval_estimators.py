@@ -38,6 +38,7 @@ import json
 import os
 import platform
 import statistics
+import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -498,6 +499,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                         help="also the real RGB-D check (skimage.data.stereo_motorcycle)")
     parser.add_argument("--no-rooms", action="store_true",
                         help="skip the held-out procedural rooms (and photos, timing)")
+    parser.add_argument("--record", action="store_true",
+                        help="write the headline metrics into the manifest of --assets")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.assets is not None:
@@ -507,10 +510,41 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         results = evaluate(args.depth, args.intrinsics, args.rooms, tuple(args.size),
                            Path(args.out), with_retinex=not args.no_retinex,
                            cache_dir=Path(args.cache_dir))
+    if args.record and args.assets is None:
+        parser.error("--record needs --assets (the manifest it writes into)")
     if args.mitsuba is not None or args.rgbd:
         results["transfer"] = evaluate_transfer(args.depth, args.intrinsics, args.mitsuba,
                                                 args.rgbd, Path(args.out))
+    if args.record:
+        record_metrics(Path(args.assets), results, "python -m training.eval_estimators "
+                       + " ".join(sys.argv[1:] if argv is None else list(argv)))
     return results
+
+
+def record_metrics(assets: Path, results: dict[str, Any], command: str) -> dict[str, Any]:
+    """Put the headline numbers of ``results`` (:func:`main`'s) into the manifest of ``assets``
+    under ``metrics``: ``held_out_rooms`` (the estimators' row), ``mitsuba_eval`` (its rows) and
+    ``rgbd_stereo_motorcycle``; each with the command that measured it. Keys the run did not
+    measure are kept as they were. Returns the new manifest."""
+    from physlit_aug.estimators.bundled import MANIFEST_FILE
+
+    path = assets / MANIFEST_FILE
+    manifest = json.loads(path.read_text())
+    metrics = manifest.setdefault("metrics", {})
+    rooms = results.get("rooms")
+    if rooms:
+        label = next(iter(rooms))
+        metrics["held_out_rooms"] = {**rooms[label], **results["rooms_setup"],
+                                     "command": command}
+    transfer = results.get("transfer", {})
+    if "mitsuba" in transfer:
+        m = transfer["mitsuba"]
+        metrics["mitsuba_eval"] = {**{k: m[k] for k in ("scenes", "seeds", "size", "folder")},
+                                   **m["rows"], "command": command}
+    if "rgbd" in transfer:
+        metrics["rgbd_stereo_motorcycle"] = {**transfer["rgbd"], "command": command}
+    path.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    return manifest
 
 
 def evaluate_transfer(depth_name: str, intrinsics_name: str, mitsuba: str | None, rgbd: bool,

@@ -435,7 +435,8 @@ class BundledDepth(_BundledNet):
         K = intrinsics_from_fov(self.fov_deg, *size, device=x.device, dtype=torch.float32)
         rays = ray_channels(K, *size)
         log_depth, normals = decode_geometry(net(depth_net_input(net, x, rays))["geometry"])
-        normals = face_camera(normals, self._rays(*normals.shape[-2:], normals.device),
+        out_height, out_width = normals.shape[-2:]
+        normals = face_camera(normals, self._rays(out_height, out_width, normals.device),
                               FACING_MARGIN)
         return log_depth.to(image.device), normals.to(image.device)
 

@@ -122,6 +122,7 @@ class UNet(nn.Module):
         out: dict[str, Tensor] = {}
         for name, blocks in self.decoders.items():
             y = x
+            assert isinstance(blocks, nn.ModuleList)
             for index, block in enumerate(blocks):
                 skip = skips[len(skips) - 2 - index]
                 y = F.interpolate(y, size=skip.shape[-2:], mode="bilinear", align_corners=False)

@@ -120,7 +120,8 @@ def test_batches_mix_path_traced_crops_and_respect_their_masks(tmp_path: Path) -
                                       torch.zeros_like(batch["albedo"]), batch["albedo"])
     again = te.compute_losses(nets, scrambled, config, _gen(2))
     for key in ("depth", "gradient", "ssi", "ssi_gradient", "albedo"):
-        assert float(again[key]) == pytest.approx(float(losses[key]), rel=1e-4, abs=1e-7), key
+        assert float(again[key].detach()) == pytest.approx(float(losses[key].detach()),
+                                                           rel=1e-4, abs=1e-7), key
 
 
 def test_scale_shift_invariant_and_depth_normal_losses_know_their_answers() -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +13,12 @@ import torch
 from torch import Tensor
 
 from physlit_aug.estimators.base import DepthPrediction
+from physlit_aug.estimators.bundled import (
+    ASSETS_DIR,
+    DEPTH_WEIGHTS_FILE,
+    INTRINSICS_WEIGHTS_FILE,
+    MANIFEST_FILE,
+)
 from physlit_aug.physics.geometry import DEFAULT_FOV_DEG
 from physlit_aug.scenes.mitsuba import EVAL_SEED_OFFSET
 from training import estimators_transfer as et
@@ -145,8 +152,19 @@ def test_rgbd_check_scores_the_true_depth_zero_and_the_cli_writes_reports(
     # The command line with the bundled nets on a two-scene eval folder (no procedural rooms).
     _shard(tmp_path / "eval", [EVAL_SEED_OFFSET, EVAL_SEED_OFFSET + 1])
     out = tmp_path / "out"
+    assets = tmp_path / "assets"
+    assets.mkdir()
+    for name in (DEPTH_WEIGHTS_FILE, INTRINSICS_WEIGHTS_FILE):
+        shutil.copy(ASSETS_DIR / name, assets / name)
+    (assets / MANIFEST_FILE).write_text(json.dumps({"steps": 3, "metrics": {"kept": 1}}))
     eval_estimators.main(["--no-rooms", "--mitsuba", str(tmp_path / "eval"), "--threads", "1",
-                          "--out", str(out)])
+                          "--out", str(out), "--assets", str(assets), "--record"])
+    manifest = json.loads((assets / MANIFEST_FILE).read_text())
+    assert manifest["metrics"]["kept"] == 1 and manifest["steps"] == 3
+    recorded = manifest["metrics"]["mitsuba_eval"]
+    assert recorded["scenes"] == 2 and "--mitsuba" in recorded["command"]
+    assert "normals_median_deg" in recorded["assumed_fov"]
+    assert "rgbd_stereo_motorcycle" not in manifest["metrics"]
     saved = json.loads((out / "estimators_transfer.json").read_text())
     assert saved["mitsuba"]["scenes"] == 2 and "rgbd" not in saved
     assert 0.0 <= saved["mitsuba"]["rows"]["assumed_fov"]["normals_median_deg"] <= 180.0
