@@ -22,13 +22,13 @@ when the DataLoader is seeded (``torch.manual_seed`` or ``DataLoader(generator=.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import os
 from dataclasses import dataclass
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from physlit_aug.config import ConfigError, RelightConfig
@@ -58,8 +58,11 @@ from physlit_aug.lighting import (
     sample_relight_params,
     shadow_geometry,
 )
+from physlit_aug.lighting.shadows import SHADOW_STEPS
 from physlit_aug.physics.cached import (
     PreparedRelight,
+    compiled_light_visibility,
+    compiled_shade_srgb,
     prepare_relight,
     relight_prepared,
     relight_prepared_pixelwise,
@@ -134,8 +137,9 @@ def shade_srgb(prepared: PreparedRelight, lighting: Lighting,
     """The per-pixel stage of a relight: shading from the cached buffers, clipped, in sRGB.
 
     Eager it uses :func:`~physlit_aug.physics.cached.relight_prepared`; under ``torch.compile``
-    (``PhysicsRelight(compiled=True)``) the pixelwise arrangement, which inductor fuses with the
-    encoding into one loop over pixels.
+    the pixelwise arrangement, which inductor fuses with the encoding into one loop over pixels
+    (``PhysicsRelight(compiled=True)`` runs that arrangement through
+    :func:`~physlit_aug.physics.cached.compiled_shade_srgb`, which keeps one graph).
     """
     if is_compiling():
         relit = relight_prepared_pixelwise(prepared, lighting, visibility)
@@ -144,22 +148,22 @@ def shade_srgb(prepared: PreparedRelight, lighting: Lighting,
     return linear_to_srgb_clipped(relit)
 
 
-@functools.cache
-def _compiled_shade_srgb() -> Any:
-    """:func:`shade_srgb` under ``torch.compile``, one per process, shared by all transforms.
-
-    Shapes are left to torch's default: the first size compiles a kernel for that size, a second
-    one recompiles with dynamic sizes. (``dynamic=True`` from the start compiled five times
-    slower and ran 30% slower at 256 x 256 here.)
-    """
-    return torch.compile(shade_srgb)
-
-
-@functools.cache
-def _compiled_trace() -> Any:
-    """:func:`~physlit_aug.physics.shadows.screen_space_visibility` under ``torch.compile`` (its
-    fused marching loop), one per process, shared by all transforms, sizes as above."""
-    return torch.compile(screen_space_visibility)
+def compiled_visibility(scene: SceneEstimate, params: RelightParams,
+                        geometry: ShadowGeometry | None = None) -> Tensor:
+    """:func:`~physlit_aug.lighting.relight_visibility` of the lamp and the sun, ``(B,2,H,W)``,
+    through the compiled trace (:func:`~physlit_aug.physics.cached.compiled_light_visibility`):
+    every light traced, on or off, so shapes never depend on the draw. Where a light is on, the
+    same visibility as the eager path (tested); where it is off, its value is not used."""
+    geometry = shadow_geometry(scene) if geometry is None else geometry
+    traced = compiled_light_visibility(geometry.points, geometry.depth, geometry.K,
+                                       geometry.extent, params.lamp_position,
+                                       params.sun_direction, steps=SHADOW_STEPS)
+    # 1 - strength (1 - traced), before upsampling (affine blend, linear upsampling).
+    strength = params.shadow_strength.view(-1, 1, 1, 1).to(traced.dtype)
+    traced = traced.sub_(1.0).mul_(strength).add_(1.0)
+    if geometry.scaled:
+        traced = F.interpolate(traced, size=geometry.size, mode="bilinear", align_corners=False)
+    return traced
 
 
 def _bank_prior(directions: Any) -> dict[str, Any]:
@@ -215,10 +219,12 @@ class PhysicsRelight(nn.Module):
             :func:`~physlit_aug.physics.shadows.screen_space_visibility`): faster per call once
             compiled, the same image to float rounding (sRGB within 5e-7; the shadow test is the
             eager one's, sample for sample). Needs what inductor needs (a C++
-            compiler on CPU, Triton on CUDA); each process compiles on its first calls (seconds,
-            less with inductor's disk cache warm), again for new light combinations, and once
-            more, for any size, when a second image size comes. In a ``DataLoader``, pass
-            ``persistent_workers=True``: new workers each epoch would compile again.
+            compiler on CPU, Triton on CUDA). Each process compiles twice, on its first call
+            (the shading stage and the shadow trace; seconds, less with inductor's disk cache
+            warm), and never again for other image sizes, batch sizes or draws: lamp and sun
+            are always shaded and traced (zero power where off) and sizes are dynamic (a scene
+            with roughness and ``f0`` builds one more shading graph). In a ``DataLoader``,
+            pass ``persistent_workers=True``: new workers each epoch would compile again.
 
     Images smaller than 16 pixels on a side are refused when the scene is estimated (also with
     ``depth=``; see :mod:`physlit_aug.estimators.api`); with ``scene=`` any size from 1 x 1 works.
@@ -484,13 +490,38 @@ class PhysicsRelight(nn.Module):
             raise ValueError(f"params has batch size {params.batch_size}, image has "
                              f"{image.shape[0]}")
         params = params.to(image.device)
-        if not bool(params.applied.any()):
+        # The compiled path has no data-dependent branch (no host synchronisation): a batch
+        # that relights nothing is shaded and then not used.
+        if not self.compiled and not bool(params.applied.any()):
             return image.clone()
         if context is None:
             context = self.prepare(image, scene, base)
-        base = base_for_draw(context.base, params, context.mean_basis)
+        if self.compiled and context.prepared is not None:
+            return self._transform_compiled(image, params, context)
         # A lamp or sun that is off in the whole batch adds nothing: it is not shaded at all.
-        lighting, lit = lit_lights_only(relit_lighting(base, params, context.mean_basis), params)
+        lighting, lit = self._drawn_lighting(params, context, lit_only=True)
+        visibility = None
+        # Visibility multiplies only lights that are on; with none on it is skipped (exactly 1).
+        if self.shadows and lit:
+            visibility = relight_visibility(context.scene, params, geometry=context.shadow,
+                                            lights=lit, trace=screen_space_visibility)
+        if context.prepared is None:
+            out = self._relight_strips(context, lighting, visibility)
+        else:
+            out = shade_srgb(context.prepared, lighting, visibility)
+        if bool(params.applied.all()):
+            return out
+        return torch.where(params.applied.view(-1, 1, 1, 1), out, image)
+
+    def _drawn_lighting(self, params: RelightParams, context: RelightContext,
+                        lit_only: bool) -> tuple[Lighting, list[int]]:
+        """The draw's new lighting, auto-exposed when asked, and its lights' channels (0 lamp,
+        1 sun); ``lit_only``: without the lamp or sun where no sample has it on
+        (:func:`~physlit_aug.lighting.lit_lights_only`, a host synchronisation)."""
+        base = base_for_draw(context.base, params, context.mean_basis)
+        lighting, lit = relit_lighting(base, params, context.mean_basis), [0, 1]
+        if lit_only:
+            lighting, lit = lit_lights_only(lighting, params)
         if self.auto_exposure:
             meter, base_luminance = context.meter, context.base_luminance
             if meter is None:  # a context prepared while auto_exposure was off
@@ -499,20 +530,23 @@ class PhysicsRelight(nn.Module):
             if base is not context.base:  # the draw carries its own environment
                 base_luminance = None
             lighting = auto_expose(lighting, base, params, meter, base_luminance=base_luminance)
-        visibility = None
-        # Visibility multiplies only lights that are on; with none on it is skipped (exactly 1).
-        if self.shadows and lit:
-            visibility = relight_visibility(
-                context.scene, params, geometry=context.shadow, lights=lit,
-                trace=_compiled_trace() if self.compiled else screen_space_visibility)
-        if context.prepared is None:
-            out = self._relight_strips(context, lighting, visibility)
-        elif self.compiled:
-            out = _compiled_shade_srgb()(context.prepared, lighting, visibility)
-        else:
-            out = shade_srgb(context.prepared, lighting, visibility)
-        if bool(params.applied.all()):
-            return out
+        return lighting, lit
+
+    def _transform_compiled(self, image: Tensor, params: RelightParams,
+                            context: RelightContext) -> Tensor:
+        """:meth:`transform` through the compiled stages, with shapes that do not depend on
+        the draw: the lamp and the sun are always shaded (zero power where off), both are
+        always traced (:func:`~physlit_aug.physics.cached.compiled_light_visibility`), and
+        samples that are not relit are put back by a mask. One graph per stage serves every
+        image size, batch size and draw of the process (tested with torch's counters)."""
+        assert context.prepared is not None
+        lighting, _ = self._drawn_lighting(params, context, lit_only=False)
+        visibility: Tensor | None = None
+        channels: tuple[int, ...] = ()
+        if self.shadows:
+            visibility = compiled_visibility(context.scene, params, context.shadow)
+            channels = (0, 1)
+        out = compiled_shade_srgb(context.prepared, lighting, visibility, channels)
         return torch.where(params.applied.view(-1, 1, 1, 1), out, image)
 
     @torch.no_grad()

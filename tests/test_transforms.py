@@ -1,6 +1,7 @@
 """PhysicsRelight: types in = types out, replay, seeds, per-sample p, workers, bad input."""
 
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -167,7 +168,7 @@ def test_bad_arguments_are_named() -> None:
     with pytest.raises(TypeError, match="seed"):
         PhysicsRelight(seed="0")  # type: ignore[arg-type]
     with pytest.raises(TypeError, match="params must be RelightParams"):
-        _transform()(_image(), params={"stops": 1}, depth=_depth())  # type: ignore[arg-type]
+        _transform()(_image(), params={"stops": 1}, depth=_depth())
     for bad in (-0.1, float("nan"), float("inf"), True, "0.1"):
         with pytest.raises(ValueError, match="fit_smoothness must be a finite number"):
             PhysicsRelight(fit_smoothness=bad)  # type: ignore[arg-type]
@@ -234,7 +235,12 @@ def test_the_context_is_kept_for_the_same_scene_and_image_only(
     t = _transform(severity=5)
     built: list[int] = []
     build = t._build_context
-    monkeypatch.setattr(t, "_build_context", lambda *a: built.append(1) or build(*a))
+
+    def counted(*args: Any) -> Any:
+        built.append(1)
+        return build(*args)
+
+    monkeypatch.setattr(t, "_build_context", counted)
     scene, image = _given_scene(2, 24), _image(batch=2)
     first = t(image, scene=scene)
     replay = t(image, params=t.last_params, scene=scene)
@@ -354,25 +360,35 @@ def test_a_4096_image_with_a_given_scene_stays_within_the_stated_memory_bound() 
     assert 0 < report["growth_bytes"] < bound, report
 
 
+def _counted_stages(monkeypatch: pytest.MonkeyPatch, backend: str) -> dict[str, int]:
+    """Route the compiled stages through fresh ``torch.compile`` objects of ``backend`` and
+    count their calls."""
+    from physlit_aug.physics import cached
+    from physlit_aug.physics.shadows import screen_space_visibility
+
+    calls = {"shade": 0, "trace": 0}
+    torch._dynamo.reset()
+    shade = torch.compile(cached.shade_pixels_srgb, backend=backend)
+    trace = torch.compile(screen_space_visibility, backend=backend)
+
+    def counted_shade(*args: Any) -> torch.Tensor:
+        calls["shade"] += 1
+        return shade(*args)
+
+    def counted_trace(*args: Any, **kwargs: Any) -> torch.Tensor:
+        calls["trace"] += 1
+        return trace(*args, **kwargs)
+
+    monkeypatch.setattr(cached, "_compiled_shade", lambda _: counted_shade)
+    monkeypatch.setattr(cached, "_compiled_trace", lambda _: counted_trace)
+    return calls
+
+
 def test_compiled_shading_and_shadows_give_the_eager_image(monkeypatch: pytest.MonkeyPatch) -> None:
     # PhysicsRelight(compiled=True): the per-pixel stage (the pixelwise arrangement and the
-    # polynomial sRGB branch) and the shadow trace under torch.compile against the eager
-    # transform, same draw.
-    from physlit_aug import transforms
-
-    calls: dict[str, int] = {"shade": 0, "trace": 0}
-    compiled_stage, compiled_trace = transforms._compiled_shade_srgb(), transforms._compiled_trace()
-
-    def counted_stage(*args: object) -> torch.Tensor:
-        calls["shade"] += 1
-        return compiled_stage(*args)
-
-    def counted_trace(*args: object, **kwargs: object) -> torch.Tensor:
-        calls["trace"] += 1
-        return compiled_trace(*args, **kwargs)
-
-    monkeypatch.setattr(transforms, "_compiled_shade_srgb", lambda: counted_stage)
-    monkeypatch.setattr(transforms, "_compiled_trace", lambda: counted_trace)
+    # polynomial sRGB branch) and the shadow trace under torch.compile (inductor) against the
+    # eager transform, same draw.
+    calls = _counted_stages(monkeypatch, "inductor")
     eager, compiled = _transform(severity=4), _transform(severity=4, compiled=True)
     image = _image(batch=2)
     scene = eager.estimate_scene(image, _depth(2))
@@ -388,3 +404,30 @@ def test_compiled_shading_and_shadows_give_the_eager_image(monkeypatch: pytest.M
     assert int(codes.abs().max()) <= 1
     with pytest.raises(TypeError, match="compiled"):
         _transform(compiled="yes")
+
+
+def test_compiled_transform_keeps_one_graph_per_stage_across_sizes_batches_and_draws(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # Issue target: at most 2 compiles in a run of mixed image sizes, batch sizes and draws
+    # (lamp and/or sun on or off, p < 1). Counted by torch's own counters, graphs traced with
+    # the "eager" backend (the graph count is dynamo's; inductor only generates code per graph).
+    from torch._dynamo.utils import counters
+
+    calls = _counted_stages(monkeypatch, "eager")
+    eager, compiled = _transform(severity=5, p=0.8), _transform(severity=5, p=0.8,
+                                                                  compiled=True)
+    before = counters["stats"]["unique_graphs"]
+    kinds = set()
+    for index, (batch, size) in enumerate([(1, 24), (3, 32), (1, 40), (2, 24), (4, 28),
+                                           (1, 36), (5, 20), (2, 44), (1, 30), (3, 26),
+                                           (1, 24), (2, 32)]):
+        image = _image(batch=batch, size=size, seed=index)
+        scene = _given_scene(batch, size)
+        params = eager.make_params(scene)
+        kinds.add((bool(params.lamp_on.any()), bool(params.sun_on.any()),
+                   bool(params.applied.all())))
+        torch.testing.assert_close(compiled(image, scene=scene, params=params),
+                                   eager(image, scene=scene, params=params), atol=2e-6, rtol=0)
+    assert len(kinds) >= 3  # the draws mixed lamps, suns and skipped samples
+    assert calls["shade"] == 12 and calls["trace"] == 12
+    assert counters["stats"]["unique_graphs"] - before == 2

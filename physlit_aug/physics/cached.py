@@ -39,12 +39,13 @@ from torch import Tensor
 
 from physlit_aug.physics.brdf import MIN_ROUGHNESS
 from physlit_aug.physics.color import linear_to_srgb_clipped
-from physlit_aug.physics.compiling import constant, mark_dynamic_dims
+from physlit_aug.physics.compiling import constant, mark_dynamic_dims, size_oblivious
 from physlit_aug.physics.geometry import depth_to_points
-from physlit_aug.physics.lights import Lighting, with_light_slots
+from physlit_aug.physics.lights import DirectionalLights, Lighting, PointLights, with_light_slots
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.physics.sh import SH_BAND, SH_ZONAL_A, sh_basis, sh_basis_terms
 from physlit_aug.physics.shading import EPS, ratio_trust, unclipped_diffuse
+from physlit_aug.physics.shadows import screen_space_visibility
 
 
 @dataclass(frozen=True)
@@ -365,19 +366,42 @@ def _compiled_shade(backend: str) -> Any:
     return torch.compile(shade_pixels_srgb, backend=backend)
 
 
+_PREPARED_MAPS = ("basis", "normals", "points", "n_dot_x", "x_norm2", "inv_x_norm",
+                  "effective_albedo", "kept", "n_dot_v", "alpha2", "view_term", "f0")
+"""The per-pixel fields of :class:`PreparedRelight` (``(B, C, H*W)``, None where absent)."""
+
+
+def _dense_lighting(lighting: Lighting) -> Lighting:
+    """``lighting`` with dense tensors, its batch dimension marked dynamic (compiled graphs
+    guard on strides: an expanded and a dense input would each build a graph)."""
+    def dense(value: Tensor) -> Tensor:
+        value = value.contiguous()
+        mark_dynamic_dims(value, (0,))
+        return value
+
+    points, suns = lighting.point_lights, lighting.directional_lights
+    return Lighting.trusted(
+        dense(lighting.sh),
+        None if points is None else PointLights.trusted(dense(points.position),
+                                                        dense(points.intensity)),
+        None if suns is None else DirectionalLights.trusted(dense(suns.direction),
+                                                            dense(suns.irradiance)))
+
+
 def compiled_shade_srgb(prepared: PreparedRelight, lighting: Lighting,
                         visibility: Tensor | None = None, channels: Sequence[int] = (),
                         backend: str = "inductor") -> Tensor:
     """The relit sRGB image ``(B,3,H,W)`` from the compiled per-pixel stage, built so that one
-    graph serves every call of a process for a given dtype and device.
+    graph serves every call of a process for a given dtype, device and kind of scene (diffuse,
+    or with roughness and ``f0``).
 
     What would make ``torch.compile`` build another graph is kept out of it: the lights are
     padded to :data:`~physlit_aug.physics.lights.LAMP_SLOTS` lamps and
     :data:`~physlit_aug.physics.lights.SUN_SLOTS` suns (a light that is off has zero power:
     the same image), visibility is always given (1 for lights not traced), the pixels are one
-    flat dimension marked dynamic (the image's height and width never enter the graph), and the
-    batch dimension is marked dynamic too (batch 1 keeps its own graph: torch specialises sizes
-    0 and 1).
+    flat dimension (the image's height and width never enter the graph), every input is dense,
+    and the batch and pixel dimensions are dynamic without specialising on 1
+    (:func:`~physlit_aug.physics.compiling.size_oblivious`).
 
     Args:
         prepared: :func:`prepare_relight` of the batch.
@@ -392,13 +416,59 @@ def compiled_shade_srgb(prepared: PreparedRelight, lighting: Lighting,
     """
     pixels = prepared.height * prepared.width
     padded, flat = with_light_slots(lighting, visibility, channels, pixels)
-    for name in ("basis", "normals", "points", "n_dot_x", "x_norm2", "inv_x_norm",
-                 "effective_albedo", "kept", "n_dot_v", "alpha2", "view_term", "f0"):
+    for name in _PREPARED_MAPS:
         mark_dynamic_dims(getattr(prepared, name), (0, 2))
     mark_dynamic_dims(flat, (0, 2))
-    mark_dynamic_dims(padded.sh, (0,))
-    for lights in (padded.point_lights, padded.directional_lights):
-        for value in vars(lights).values():
-            mark_dynamic_dims(value, (0,))
-    out = _compiled_shade(backend)(prepared, padded, flat)
+    with size_oblivious():
+        out = _compiled_shade(backend)(prepared, _dense_lighting(padded), flat)
     return out.view(prepared.batch_size, 3, prepared.height, prepared.width)
+
+
+@functools.cache
+def _compiled_trace(backend: str) -> Any:
+    """:func:`~physlit_aug.physics.shadows.screen_space_visibility` under ``torch.compile``
+    (its fused marching loop), one per process and backend."""
+    return torch.compile(screen_space_visibility, backend=backend)
+
+
+def compiled_light_visibility(points: Tensor, depth: Tensor, K: Tensor, extent: Tensor,
+                              lamp_position: Tensor, sun_direction: Tensor, steps: int,
+                              backend: str = "inductor") -> Tensor:
+    """Binary visibility of a lamp and a sun for every image, ``(B,2,h,w)`` (lamp first), from
+    one compiled trace of all ``2B`` rays sets.
+
+    Every (image, light) pair is traced whether the light is on or not: the trace's batch is
+    always ``2B`` and its inputs have one shape for lamps and suns alike (the sun's direction
+    and reach expanded over the pixels), so no data-dependent shape, host synchronisation or
+    second graph arises (a light that is off has zero power: its visibility does not matter).
+    Sizes are dynamic as in :func:`compiled_shade_srgb`.
+
+    Args:
+        points, depth, K: the shadow buffer's camera points ``(B,3,h,w)``, depth ``(B,1,h,w)``
+            and intrinsics ``(B,3,3)``.
+        extent: ``(B,1,1,1)`` how far rays toward the sun march.
+        lamp_position: ``(B,3)``; sun_direction: ``(B,3)`` unit, toward the sun.
+        steps: marching samples per ray.
+        backend: as for :func:`compiled_shade_srgb`.
+    """
+    batch, _, height, width = depth.shape
+    to_lamp = lamp_position[:, :, None, None] - points
+    lamp_distance = torch.linalg.vector_norm(to_lamp, dim=1, keepdim=True).clamp_min(1e-6)
+    to_light = torch.stack([to_lamp / lamp_distance,
+                            sun_direction[:, :, None, None].expand(batch, 3, height, width)], 1)
+    reach = torch.stack([lamp_distance, extent.expand(batch, 1, height, width)], 1)
+
+    def pairs(value: Tensor) -> Tensor:  # (B, ...) -> (2B, ...), image-major, dense
+        value = value[:, None].expand(batch, 2, *value.shape[1:]).reshape(
+            2 * batch, *value.shape[1:]).contiguous()
+        mark_dynamic_dims(value, (0, 2, 3) if value.ndim == 4 else (0,))
+        return value
+
+    rays = to_light.reshape(2 * batch, 3, height, width)
+    distance = reach.reshape(2 * batch, 1, height, width)
+    for value in (rays, distance):
+        mark_dynamic_dims(value, (0, 2, 3))
+    with size_oblivious():
+        traced = _compiled_trace(backend)(pairs(points), pairs(depth), pairs(K), rays, distance,
+                                          steps=steps)
+    return traced.view(batch, 2, height, width)

@@ -7,8 +7,10 @@ and small constant tensors that stay constants there.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 import torch._dynamo
@@ -48,3 +50,17 @@ def mark_dynamic_dims(tensor: Tensor | None, dims: Sequence[int]) -> None:
         return
     for dim in dims:
         torch._dynamo.maybe_mark_dynamic(tensor, dim)
+
+
+def size_oblivious() -> contextlib.AbstractContextManager[object]:
+    """A context in which ``torch.compile`` reasons about dynamic sizes without specialising
+    on 0 and 1, so that a graph first compiled for a batch of one image also serves batches of
+    sixteen (and the other way round): the graph count then does not depend on which batch
+    size came first. Where torch lacks the option, a context that does nothing."""
+    from torch.fx.experimental import _config as fx_config
+
+    if hasattr(fx_config, "backed_size_oblivious"):
+        patch: Any = getattr(fx_config, "patch")  # noqa: B009  (installed by torch at import)
+        return patch(backed_size_oblivious=True)
+    return contextlib.nullcontext()
+

@@ -89,3 +89,57 @@ def test_compiled_pixelwise_relight_and_encoding_equal_eager() -> None:
     compiled = torch.compile(encode, fullgraph=True)
     expected = linear_to_srgb_clipped(relight_prepared(prepared, target))
     torch.testing.assert_close(compiled(prepared, target), expected, atol=2e-6, rtol=0)
+
+
+def test_compiled_stages_pad_lights_and_keep_one_graph_per_kind_of_scene() -> None:
+    # compiled_shade_srgb pads missing lamps/suns with lights that are off and traces every
+    # image's lamp and sun: the same values as the eager functions, one graph for every size,
+    # batch and combination of lights (a glossy scene adds one shading graph). Graphs traced
+    # with the "eager" backend (dynamo's graph count; inductor would generate code per graph).
+    from torch._dynamo.utils import counters
+
+    from physlit_aug.physics.cached import compiled_light_visibility, compiled_shade_srgb
+    from physlit_aug.physics.shadows import screen_space_visibility
+
+    torch._dynamo.reset()
+    before = counters["stats"]["unique_graphs"]
+    light = _lighting(dtype=torch.float32, seed=3)
+    assert light.point_lights is not None and light.directional_lights is not None
+    cases = [(16, 1, True, True, False), (20, 1, False, True, False), (24, 3, True, False, False),
+             (18, 5, False, False, False), (17, 2, True, True, False), (16, 1, True, True, True),
+             (20, 4, False, True, True)]
+    for size, batch, lamp, sun, materials in cases:
+        scene = _sphere_scene(size=size, dtype=torch.float32, materials=materials)
+        seen, image = _observed(scene, _lighting(dtype=torch.float32, seed=0))
+        seen = seen.select(torch.zeros(batch, dtype=torch.long))
+        image = image.expand(batch, -1, -1, -1)
+        lamps = pa.PointLights(position=light.point_lights.position.expand(batch, -1, -1),
+                               intensity=light.point_lights.intensity.expand(batch, -1, -1))
+        suns = pa.DirectionalLights(
+            direction=light.directional_lights.direction.expand(batch, -1, -1),
+            irradiance=light.directional_lights.irradiance.expand(batch, -1, -1))
+        target = pa.Lighting(sh=light.sh.expand(batch, -1, -1),
+                             point_lights=lamps if lamp else None,
+                             directional_lights=suns if sun else None)
+        prepared = prepare_relight(srgb_to_linear(image), seen)
+        count = int(lamp) + int(sun)
+        visibility = torch.rand(batch, count, size, size) if count else None
+        torch.testing.assert_close(
+            compiled_shade_srgb(prepared, target, visibility, range(count), backend="eager"),
+            linear_to_srgb_clipped(relight_prepared(prepared, target, visibility)),
+            atol=1e-6, rtol=0)
+        points = depth_to_points(seen.depth, seen.K)
+        extent = seen.depth.flatten(1).amax(dim=1).view(-1, 1, 1, 1)
+        lamp_at, sun_to = lamps.position[:, 0], suns.direction[:, 0]
+        traced = compiled_light_visibility(points, seen.depth, seen.K, extent, lamp_at, sun_to,
+                                           steps=16, backend="eager")
+        to_lamp = lamp_at[:, :, None, None] - points
+        distance = to_lamp.norm(dim=1, keepdim=True)
+        expected = torch.cat([
+            screen_space_visibility(points, seen.depth, seen.K, to_lamp / distance, distance,
+                                    steps=16),
+            screen_space_visibility(points, seen.depth, seen.K, sun_to[:, :, None, None],
+                                    extent, steps=16)], dim=1)
+        assert torch.equal(traced, expected)
+    # shading (diffuse), shading (glossy), trace
+    assert counters["stats"]["unique_graphs"] - before == 3
