@@ -194,15 +194,25 @@ BENCHMARKS = {"relit mean": "physlit-aug bench build copies (severities 1-5, mea
 
 def correlations(models: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Spearman rank correlation, over models, of each benchmark's score with the true shift's
-    (all models, and without the upper bound, which trained on the shift)."""
+    (all models, and without the upper bound, which trained on the shift).
+
+    ``"<benchmark> drop"`` ranks the drops from the clean score instead (benchmark - clean
+    against shift - clean): whether the benchmark sees robustness beyond what clean accuracy
+    already tells.
+    """
     out: dict[str, dict[str, Any]] = {}
     for subset, keep in (("all models", lambda m: True),
                          ("without upper_bound", lambda m: m["arm"] != "upper_bound")):
         chosen = [m for m in models if keep(m)]
         truth = [m["scores"]["shift mean"] for m in chosen]
+        clean = [m["scores"]["clean"] for m in chosen]
+        drop = [t - c for t, c in zip(truth, clean, strict=True)]
+        names = [n for n in BENCHMARKS if n in chosen[0]["scores"]]
         out[subset] = {"models": len(chosen), **{
-            name: spearman([m["scores"][name] for m in chosen], truth)
-            for name in BENCHMARKS if name in chosen[0]["scores"]}}
+            name: spearman([m["scores"][name] for m in chosen], truth) for name in names}}
+        out[subset].update({f"{name} drop": spearman(
+            [m["scores"][name] - c for m, c in zip(chosen, clean, strict=True)], drop)
+            for name in names if name != "clean"})
     return out
 
 
@@ -407,6 +417,10 @@ def markdown(results: dict[str, Any]) -> str:
             if name in next(iter(corr.values())):
                 lines.append(f"| {text} | " + " | ".join(f"{v[name]:.2f}" for v in corr.values())
                              + " |")
+        for name, text in BENCHMARKS.items():
+            if f"{name} drop" in next(iter(corr.values())):
+                lines.append(f"| {text}, drop from clean vs the shift's drop | " + " | ".join(
+                    f"{v[name + ' drop']:.2f}" for v in corr.values()) + " |")
         lines.append("")
     times = results["train_time_s"]
     lines += ["Training time per run (s, under shared load): " + "; ".join(
