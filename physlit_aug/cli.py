@@ -89,6 +89,8 @@ def _cmd_relight(args: argparse.Namespace) -> int:
         return EXIT_INTERRUPTED
     where = f" in {args.out}" + (f", shard {shard[0]}/{shard[1]}" if shard[1] > 1 else "")
     print(summary.line("relight") + where)
+    if summary.failed:
+        print(summary.failures("physlit-aug relight"), file=sys.stderr)
     return EXIT_FAILED if summary.failed else 0
 
 

@@ -27,7 +27,8 @@ class HelpFormatter(argparse.HelpFormatter):
     def _get_help_string(self, action: argparse.Action) -> str | None:
         text = action.help or ""
         default = action.default
-        if ("default" in text or default in (None, False, argparse.SUPPRESS)
+        # identity, not ==: a default of 0 is shown (0 == False)
+        if ("default" in text or default is None or default is argparse.SUPPRESS
                 or action.option_strings == [] or isinstance(default, bool)):
             return text
         shown = ",".join(map(str, default)) if isinstance(default, (list, tuple)) else default

@@ -7,7 +7,9 @@ input's path relative to its folder (inputs given as folders keep their tree; wi
 inputs, each folder's files sit under the folder's name) and a non-PNG source keeps its suffix
 (``img.png -> img_v0.png``, ``img.jpg -> img.jpg_v0.png``), so two inputs never share an output;
 names that would still collide are refused, all listed, before any work starts. ``--out`` must
-not lie inside an input folder (its outputs would become inputs on the next run).
+not lie inside an input folder, nor an input inside ``--out`` (a rerun would read its own
+outputs). A 16-bit source gives 16-bit PNGs, any other 8-bit ones; grey stays grey and an alpha
+channel is kept.
 
 Each output is written to a temporary file in its folder and renamed into place
 (:func:`physlit_aug.io.atomic_write`), so an interrupted run leaves only complete files, and a
@@ -134,15 +136,18 @@ def find_images(inputs: Sequence[str | Path], prefix_folders: bool = False) -> l
 
 
 def check_output_folder(out: Path, inputs: Sequence[str | Path]) -> None:
-    """Refuse an output folder inside (or equal to) an input folder: its outputs would become
-    inputs on the next run."""
+    """Refuse an output folder inside (or equal to) an input folder, and an input (file or
+    folder) inside the output folder: either way a rerun would read its own outputs. Paths are
+    compared resolved (symbolic links followed)."""
     target = Path(out).resolve()
     for entry in map(Path, inputs):
-        if entry.is_dir():
-            source = entry.resolve()
-            if target == source or source in target.parents:
-                raise ValueError(f"output folder {out} must not be inside the input folder "
-                                 f"{entry} (its outputs would become inputs); choose another")
+        source = entry.resolve()
+        if entry.is_dir() and (target == source or source in target.parents):
+            raise ValueError(f"output folder {out} must not be inside the input folder "
+                             f"{entry} (its outputs would become inputs); choose another")
+        if target in source.parents:
+            raise ValueError(f"input {entry} is inside the output folder {out} (outputs would "
+                             "be read as inputs); choose another output folder")
 
 
 def check_collisions(jobs: Sequence[Job], name: Callable[[Job], Path]) -> None:
@@ -182,9 +187,13 @@ def variant_seed(seed: int, relative: Path, variant: int) -> int:
     return int.from_bytes(digest[:8], "little") % (1 << 63)
 
 
-def to_pixels(image: Tensor) -> np.ndarray:
-    """A float ``(1,C,H,W)`` batch in [0, 1] as an ``(H,W,C)`` uint8 array (rounded)."""
-    return (image[0].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().cpu().numpy()
+def to_pixels(image: Tensor, bit_depth: int = 8) -> np.ndarray:
+    """A float ``(1,C,H,W)`` batch in [0, 1] as an ``(H,W,C)`` uint8 array (``bit_depth`` 8) or
+    uint16 array (16), rounded."""
+    pixels = image[0].permute(1, 2, 0).clamp(0, 1).float()
+    if bit_depth == 16:
+        return (pixels * 65535.0).round().cpu().numpy().astype(np.uint16)
+    return (pixels * 255.0).round().byte().cpu().numpy()
 
 
 # --- relighting files -----------------------------------------------------------------------------
@@ -224,6 +233,15 @@ class RunSummary:
         return (f"{what}: {self.done} done, {self.skipped} skipped as already done, "
                 f"{len(self.failed)} failed ({self.written} files written)")
 
+    def failures(self, what: str, limit: int = 50) -> str:
+        """The failed files, for the end of a run: a heading, then ``  <file>: <reason>`` per
+        file (the first ``limit``, then how many more)."""
+        lines = [f"{what}: {len(self.failed)} file(s) failed:"]
+        lines += [f"  {source}: {reason}" for source, reason in self.failed[:limit]]
+        if len(self.failed) > limit:
+            lines.append(f"  ... and {len(self.failed) - limit} more")
+        return "\n".join(lines)
+
 
 class FileFailedError(RuntimeError):
     """A file failed with ``strict=True``."""
@@ -258,7 +276,7 @@ def _relight_one(job: Job, out: Path, todo: Sequence[int], seed: int,
                 relit = relit[:, :1]
             if alpha is not None:
                 relit = torch.cat([relit, alpha], dim=1)
-            yield save_png_atomic(to_pixels(relit), output_path(out, job, k))
+            yield save_png_atomic(to_pixels(relit, fmt.bit_depth), output_path(out, job, k))
 
 
 def iter_relight(inputs: Sequence[str | Path], out: str | Path, variants: int = 4,

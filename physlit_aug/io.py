@@ -66,10 +66,25 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
 
 
 def save_png_atomic(image: np.ndarray, path: str | Path) -> Path:
-    """Write an ``(H,W)``, ``(H,W,2)``, ``(H,W,3)`` or ``(H,W,4)`` uint8 array as PNG (L, LA,
-    RGB, RGBA) with :func:`atomic_write`."""
-    picture = Image.fromarray(image[:, :, 0] if image.ndim == 3 and image.shape[2] == 1
-                              else image)
+    """Write an ``(H,W)``, ``(H,W,1)``, ``(H,W,2)``, ``(H,W,3)`` or ``(H,W,4)`` uint8 or uint16
+    array as an 8- or 16-bit PNG (grey, grey + alpha, RGB, RGBA) with :func:`atomic_write`.
+
+    16-bit grey goes through PIL (mode ``I;16``); 16-bit colour through OpenCV, which PIL cannot
+    write (16-bit grey + alpha is written as RGBA with three equal channels).
+    """
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.dtype == np.uint16 and image.ndim == 3:
+        import cv2
+
+        order = [2, 1, 0, 3][:image.shape[2]] if image.shape[2] != 2 else [0, 0, 0, 1]
+        ok, encoded = cv2.imencode(".png", np.ascontiguousarray(image[:, :, order]))
+        if not ok:
+            raise OSError(f"cannot encode a {image.shape} uint16 array as PNG")
+        return atomic_write_bytes(path, encoded.tobytes())
+    if image.dtype not in (np.uint8, np.uint16):
+        raise TypeError(f"save_png_atomic takes uint8 or uint16 pixels, got {image.dtype}")
+    picture = Image.fromarray(image)
     return atomic_write(path, lambda stream: picture.save(stream, format="PNG"))
 
 

@@ -10,6 +10,7 @@ from PIL import Image
 
 from physlit_aug.datasets import ImageFiles, RelitDataset
 from physlit_aug.estimators.retinex import RetinexDecomposer
+from physlit_aug.image_types import UnreadableImageError
 from physlit_aug.transforms import PhysicsRelight
 
 SIZE = 20
@@ -130,3 +131,43 @@ class _ConstantDepth:
         from physlit_aug.estimators.base import DepthPrediction
 
         return DepthPrediction(depth=torch.full_like(image[:, :1], 3.0))
+
+
+def test_from_folder_resizes_photos_of_different_sizes_into_one_batch(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    for name, (height, width) in {"a.png": (30, 40), "b.jpg": (50, 20), "c.png": (24, 24)}.items():
+        Image.fromarray((rng.random((height, width, 3)) * 255).astype(np.uint8)).save(
+            tmp_path / name)
+    transform = PhysicsRelight(seed=0, intrinsics=RetinexDecomposer(iterations=2, levels=1),
+                               depth=_ConstantDepth())
+    unsized = RelitDataset.from_folder(tmp_path, transform=transform, num_variants=1)
+    with pytest.raises(ValueError, match=r"different sizes \(item 0: 30x40, item 1: 50x20"):
+        RelitDataset.collate([unsized[0], unsized[1]])
+    data = RelitDataset.from_folder(tmp_path, size=(16, 20), transform=transform, num_variants=2)
+    loader = torch.utils.data.DataLoader(data, batch_size=3, collate_fn=RelitDataset.collate)
+    batch = next(iter(loader))
+    assert batch["image"].shape == (3, 3, 16, 20) and batch["variants"].shape == (3, 2, 3, 16, 20)
+    # covered, then centre-cropped: the middle of the 50x20 photo, aspect kept
+    files = ImageFiles(tmp_path, size=16)
+    image, _ = files[1]
+    assert image.shape == (3, 16, 16) and image.dtype == torch.uint8
+    with pytest.raises(ValueError, match="size must be a positive int"):
+        ImageFiles(tmp_path, size=0)
+
+
+def test_unreadable_and_16bit_files_in_a_folder(tmp_path: Path) -> None:
+    ramp = np.linspace(0, 65535, SIZE)[None, :].repeat(SIZE, 0).round().astype(np.uint16)
+    Image.fromarray(ramp).save(tmp_path / "deep.png")
+    (tmp_path / "empty.png").write_bytes(b"")
+    (tmp_path / "text.jpg").write_text("no")
+    files = ImageFiles(tmp_path)
+    assert len(files) == 3
+    with pytest.raises(UnreadableImageError, match=r"empty.png: the file is empty"):
+        files[[p.name for p in files.files].index("empty.png")]
+    with pytest.warns(UserWarning, match=r"(?s)2 unreadable image\(s\) left out.*empty.png.*"
+                                         r"text.jpg"):
+        files = ImageFiles(tmp_path, skip_unreadable=True)
+    image, _ = files[0]
+    # 16 bits scaled to 8 (not clipped to white), grey as three equal channels
+    np.testing.assert_array_equal(image[0].numpy(), (ramp / 257).round())
+    assert torch.equal(image[0], image[2])

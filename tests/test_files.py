@@ -1,4 +1,5 @@
-"""Relighting files: outputs, resumability, order-independent determinism, the CLI."""
+"""Relighting files: outputs, resumability, order-independent determinism, the CLI; fault
+injection (a disk full in the middle of a run, a run killed with SIGKILL, --strict)."""
 
 from pathlib import Path
 
@@ -10,7 +11,7 @@ from PIL import Image
 from physlit_aug.cli import main
 from physlit_aug.estimators.base import DepthPrediction, register_depth_estimator
 from physlit_aug.estimators.retinex import RetinexDecomposer
-from physlit_aug.files import find_images, relight_files
+from physlit_aug.files import FileFailedError, find_images, iter_relight, relight_files
 from physlit_aug.transforms import PhysicsRelight
 
 
@@ -76,3 +77,135 @@ def test_cli_relight(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
     assert (out / "a_v0.png").exists() and (out / "sub" / "b_v0.png").exists()
     with pytest.raises(SystemExit):
         main(["relight", str(source), "--out", str(out), "--severity", "9"])
+
+
+# --- fault injection: nothing lost, nothing corrupted ---------------------------------------------
+
+def _photos(root: Path, count: int) -> Path:
+    rng = np.random.default_rng(1)
+    folder = root / "photos"
+    folder.mkdir(parents=True)
+    for i in range(count):
+        Image.fromarray((rng.random((20, 24, 3)) * 255).astype(np.uint8)).save(folder / f"{i}.png")
+    return folder
+
+
+def _tree(out: Path) -> dict[str, bytes]:
+    return {p.relative_to(out).as_posix(): p.read_bytes() for p in sorted(out.rglob("*"))
+            if p.is_file()}
+
+
+def test_a_write_failing_mid_run_loses_nothing_already_written(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import errno
+    import os
+
+    source = _photos(tmp_path, 4)
+    reference = tmp_path / "reference"
+    list(relight_files([source], reference, variants=2, transform=_transform(), progress=False))
+    expected = _tree(reference)
+    assert len(expected) == 8
+
+    out, calls = tmp_path / "out", {"n": 0}
+    real_fsync = os.fsync
+
+    def disk_full_on_the_fourth_write(fd: int) -> None:
+        calls["n"] += 1
+        if calls["n"] == 4:  # variant 1 of the second image: the disk is full
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", disk_full_on_the_fourth_write)
+    steps = list(iter_relight([source], out, variants=2, transform=_transform(),
+                              progress=False))
+    monkeypatch.setattr(os, "fsync", real_fsync)
+    failed = [step for step in steps if step.error is not None]
+    assert [(s.source.name, s.error) for s in failed] == [("1.png", "[Errno 28] No space left "
+                                                                    "on device")]
+    assert [p.name for p in failed[0].written] == ["1_v0.png"]  # its first variant was kept
+    assert sum(len(s.written) for s in steps) == 7  # the run went on past the failure
+    partial = _tree(out)
+    assert set(partial) == set(expected) - {"1_v1.png"}  # no temporary file left behind
+    assert all(partial[name] == expected[name] for name in partial)  # every file complete
+    again = list(relight_files([source], out, variants=2, transform=_transform(),
+                               progress=False))
+    assert [p.name for p in again] == ["1_v1.png"]
+    assert _tree(out) == expected
+
+
+def test_strict_raises_at_the_first_failure_naming_it(tmp_path: Path) -> None:
+    source = _photos(tmp_path, 3)
+    (source / "1.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")
+    with pytest.warns(UserWarning, match=r"1.png: unreadable"):
+        written = list(relight_files([source], tmp_path / "lenient", variants=1,
+                                     transform=_transform(), progress=False))
+    assert sorted(p.name for p in written) == ["0_v0.png", "2_v0.png"]
+    with pytest.raises(FileFailedError, match=r"photos/1.png: unreadable"):
+        list(relight_files([source], tmp_path / "strict", variants=1, transform=_transform(),
+                           progress=False, strict=True))
+    assert sorted(_tree(tmp_path / "strict")) == ["0_v0.png"]
+
+
+_SLOW_CLI = '''
+import sys, time, torch
+from physlit_aug.estimators.base import DepthPrediction, register_depth_estimator
+from physlit_aug.estimators.base import register_decomposer
+from physlit_aug.estimators.retinex import RetinexDecomposer
+
+
+class SlowWall:
+    identity = "slow_wall_test"
+    resolution_free = True
+
+    def __call__(self, image):
+        time.sleep(0.25)  # room for the test to kill the run in the middle
+        rows = torch.linspace(2.0, 4.0, image.shape[-2], dtype=image.dtype)
+        return DepthPrediction(depth=rows.view(1, 1, -1, 1).expand_as(image[:, :1]).clone())
+
+
+register_depth_estimator("slow_wall_test", SlowWall)
+register_decomposer("slow_fast_retinex", lambda: RetinexDecomposer(iterations=2, levels=1))
+from physlit_aug.cli import main
+sys.exit(main(sys.argv[1:]))
+'''
+
+
+def test_a_killed_run_resumes_to_the_same_files(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    source = _photos(tmp_path, 10)
+    script = tmp_path / "slow_cli.py"
+    script.write_text(_SLOW_CLI)
+
+    def command(out: Path) -> list[str]:
+        return [sys.executable, str(script), "relight", str(source), "--out", str(out),
+                "--variants", "3", "--depth", "slow_wall_test", "--intrinsics",
+                "slow_fast_retinex", "--quiet"]
+
+    reference = tmp_path / "reference"  # the same estimators, in this process, not killed
+    list(relight_files([source], reference, variants=3, transform=_transform(), progress=False))
+    expected = _tree(reference)
+    assert len(expected) == 30
+
+    out = tmp_path / "out"
+    process = subprocess.Popen(command(out), stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 240
+    while len(list(out.rglob("*_v*.png"))) < 7 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    process.send_signal(signal.SIGKILL)  # no handler runs: as a power cut or the OOM killer
+    process.wait(timeout=60)
+    done = {p.relative_to(out).as_posix() for p in out.glob("*_v*.png")}
+    assert 7 <= len(done) < 30
+    partial = _tree(out)
+    # every visible output is complete; a killed write can only leave a hidden temporary file
+    assert all(partial[name] == expected[name] for name in done)
+    assert all(name.startswith(".") and name.endswith(".tmp") for name in set(partial) - done)
+    result = subprocess.run(command(out), check=True, capture_output=True, text=True,
+                            timeout=300)
+    assert f"{30 - len(done)} files written" in result.stdout
+    final = {name: data for name, data in _tree(out).items() if not name.startswith(".")}
+    assert final == expected

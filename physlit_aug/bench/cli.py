@@ -72,6 +72,8 @@ def _cmd_bench_build(args: argparse.Namespace) -> int:
     summary.skipped = sum(sources.values())
     summary.done = len(sources) - summary.skipped
     print(summary.line("bench build") + f" in {args.out}, shard {shard[0]}/{shard[1]}")
+    if summary.failed:
+        print(summary.failures("physlit-aug bench build"), file=sys.stderr)
     return EXIT_FAILED if summary.failed else 0
 
 
@@ -156,7 +158,8 @@ def add_bench_parser(commands: Any) -> argparse.ArgumentParser:
     evaluate.add_argument("--no-plot", action="store_true", help="JSON only (no matplotlib)")
     evaluate.add_argument("--severities", type=severities, default=None,
                           help="subset to evaluate (default: every severity_<s> folder)")
-    evaluate.add_argument("--batch-size", type=_argument_type(_positive_int), default=32)
+    evaluate.add_argument("--batch-size", type=_argument_type(_positive_int), default=32,
+                          help="images per batch")
     evaluate.add_argument("--device", default="cpu", help="torch device (default cpu)")
     evaluate.add_argument("--workers", type=int, default=0, help="DataLoader workers")
     evaluate.add_argument("--size", type=_argument_type(_positive_int), default=224,

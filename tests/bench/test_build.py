@@ -28,6 +28,7 @@ from physlit_aug.estimators.base import (
     register_depth_estimator,
 )
 from physlit_aug.estimators.retinex import RetinexDecomposer
+from physlit_aug.files import FileFailedError
 from physlit_aug.lighting import RelightParams
 from physlit_aug.transforms import PhysicsRelight
 
@@ -298,3 +299,58 @@ def test_importing_bench_does_not_import_matplotlib() -> None:
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                             check=False)
     assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_bad_source_files_are_listed_and_the_build_goes_on(source: Path, tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture[str]
+                                                           ) -> None:
+    import os
+    import stat
+
+    (source / "cat" / "empty.png").write_bytes(b"")
+    (source / "dog" / "text.jpg").write_text("not an image")
+    data = (source / "cat" / "a.png").read_bytes()
+    (source / "dog" / "cut.png").write_bytes(data[: len(data) // 3])
+    out = tmp_path / "out"
+    argv = ["bench", "build", str(source), str(out), "--severities", "1,3", "--depth",
+            "bench_wall_test", "--intrinsics", "bench_fast_retinex", "--quiet"]
+    previous = os.umask(0o022)
+    try:
+        code = _run_cli(argv)
+    finally:
+        os.umask(previous)
+    captured = capsys.readouterr()
+    assert code == 1 and "Traceback" not in captured.err
+    assert "bench build: 3 done, 0 skipped as already done, 3 failed (6 files written)" in (
+        captured.out)
+    listed = captured.err.split("3 file(s) failed:\n")[1].splitlines()
+    assert [line.split(": ")[0].strip() for line in listed] == [
+        str(source / "cat" / "empty.png"), str(source / "dog" / "cut.png"),
+        str(source / "dog" / "text.jpg")]
+    assert sorted(_images(out)) == sorted(f"severity_{s}/{n}" for s in (1, 3) for n in SOURCES)
+    assert len(read_manifests(out)) == 6  # no line for a file that failed
+    for path in out.rglob("*"):
+        mode = stat.S_IMODE(path.stat().st_mode)
+        assert mode == (0o755 if path.is_dir() else 0o644), (path, oct(mode))
+    before = _snapshot(out)
+    assert _run_cli(argv) == 1  # the bad files are still bad; nothing new is written
+    assert "0 done, 3 skipped as already done, 3 failed (0 files written)" in (
+        capsys.readouterr().out)
+    assert _snapshot(out) == before
+    with pytest.raises(FileFailedError, match="cat/empty.png: unreadable: the file is empty"):
+        build_relit_set(source, tmp_path / "strict", severities=[1], transform=_transform(),
+                        progress=False, strict=True)
+
+
+def test_a_16bit_grey_source_is_relit_grey_not_white(tmp_path: Path) -> None:
+    grey = (np.linspace(0, 1, 32)[None, :] * np.linspace(0.3, 1, 32)[:, None])
+    source = tmp_path / "src"
+    (source / "sixteen").mkdir(parents=True)
+    Image.fromarray((grey * 65535).round().astype(np.uint16)).save(source / "sixteen" / "x.png")
+    out = tmp_path / "out"
+    build_relit_set(source, out, severities=[2], transform=_transform(), progress=False)
+    # outputs are 8-bit sRGB PNG, what ImageFolder loaders read
+    relit = np.asarray(Image.open(out / "severity_2" / "sixteen" / "x.png"), np.float64)
+    assert relit.shape == (32, 32, 3) and np.array_equal(relit[..., 0], relit[..., 2])  # grey
+    assert 20 < relit.mean() < 235  # not the all-white image of convert("RGB")
+    assert np.corrcoef(relit[..., 0].ravel(), grey.ravel())[0, 1] > 0.9
