@@ -17,7 +17,8 @@ One safetensors file per image, with JSON metadata: the format version
 with a warning naming it. The key is the SHA-256 of the image content (bytes, shape, dtype)
 together with the estimator identity, the library version and the format, so a new estimator,
 new weights or a new release never reads stale entries. Writes are atomic (a temporary file in
-the same folder, then ``os.replace``). Loading never executes code (safetensors holds only
+the same folder, then ``os.replace``: :func:`physlit_aug.io.atomic_write_bytes`, with the mode
+the umask gives). Loading never executes code (safetensors holds only
 tensors and strings).
 """
 
@@ -25,8 +26,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 import warnings
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -34,11 +33,12 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 from safetensors import SafetensorError, safe_open
-from safetensors.torch import save_file
+from safetensors.torch import save
 from torch import Tensor
 
 from physlit_aug.estimators.base import resize_intrinsics
 from physlit_aug.estimators.retinex import least_squares_shading
+from physlit_aug.io import atomic_write_bytes
 from physlit_aug.physics.color import srgb_to_linear
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
@@ -295,13 +295,6 @@ class SceneCache:
         info = {**(metadata or {}), "format": str(CACHE_FORMAT),
                 "sha256": tensors_checksum(tensors)}
         path = self.path(key)
-        handle, temporary = tempfile.mkstemp(dir=self.folder, suffix=".tmp")
-        os.close(handle)
-        try:
-            save_file(tensors, temporary, metadata={k: json.dumps(v) if not isinstance(v, str)
-                                                     else v for k, v in info.items()})
-            os.replace(temporary, path)
-        finally:
-            if os.path.exists(temporary):
-                os.unlink(temporary)
-        return path
+        data = save(tensors, metadata={k: json.dumps(v) if not isinstance(v, str) else v
+                                       for k, v in info.items()})
+        return atomic_write_bytes(path, data)  # the umask's mode (mkstemp's 0600 is not)

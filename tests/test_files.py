@@ -209,3 +209,45 @@ def test_a_killed_run_resumes_to_the_same_files(tmp_path: Path) -> None:
     assert f"{30 - len(done)} files written" in result.stdout
     final = {name: data for name, data in _tree(out).items() if not name.startswith(".")}
     assert final == expected
+
+
+def test_every_writer_gives_the_mode_the_umask_gives(tmp_path: Path) -> None:
+    """Files written through a temporary file (mkstemp: 0600) or by safetensors' save_file
+    (0600) would be unreadable to the other users of a shared folder."""
+    import os
+    import stat
+
+    from physlit_aug.bench import build_relit_set
+    from physlit_aug.cache import SceneCache, cache_key
+    from physlit_aug.estimators.bundled import save_net
+    from physlit_aug.estimators.nets import UNet, UNetConfig
+    from physlit_aug.io import atomic_write_bytes
+    from physlit_aug.latent.loaders import save_tensors_atomic, write_json_atomic
+    from physlit_aug.relighting import fit_lighting
+    from physlit_aug.scenes.export import export_scenes
+
+    source = _photos(tmp_path, 1)
+    image = torch.rand(1, 3, 20, 24)
+    transform = _transform()
+    previous = os.umask(0o027)
+    try:
+        written = [atomic_write_bytes(tmp_path / "w" / "bytes.bin", b"x")]
+        written += list(relight_files([source], tmp_path / "relit", variants=1,
+                                      transform=transform, progress=False))
+        build_relit_set(source, tmp_path / "bench", severities=[1], transform=transform,
+                        progress=False)
+        export_scenes(n=1, size=16, out=tmp_path / "scenes", shadows=False, progress=False)
+        scene = transform.estimate_scene(image)
+        written.append(SceneCache(tmp_path / "cache").save(
+            cache_key(image, "test", "0"), scene, fit_lighting(image, scene)))
+        save_net(UNet(UNetConfig(3, (4, 8), {"out": (1, 0)})),
+                 tmp_path / "net.safetensors")
+        save_tensors_atomic(tmp_path / "bank.safetensors", {"w": torch.zeros(2)})
+        write_json_atomic(tmp_path / "bank.json", {"a": 1})
+    finally:
+        os.umask(previous)
+    files = [p for p in tmp_path.rglob("*") if p.is_file() and "photos" not in p.parts]
+    assert len(files) >= 10 and all(p in files for p in written)
+    modes = {p.relative_to(tmp_path).as_posix(): oct(stat.S_IMODE(p.stat().st_mode))
+             for p in files if p.name != "slow_cli.py"}
+    assert set(modes.values()) == {"0o640"}, modes

@@ -267,13 +267,16 @@ def _not_available(path: Path, problem: str) -> BundledWeightsError:
 
 def save_net(net: UNet, path: str | Path, extra: dict[str, str] | None = None) -> None:
     """Write a net's weights (float16) and architecture as safetensors (no code, no pickle)."""
-    from safetensors.torch import save_file
+    from safetensors.torch import save
+
+    from physlit_aug.io import atomic_write_bytes
 
     metadata = {"format": WEIGHTS_FORMAT, "config": net.config.to_json(), **(extra or {})}
     # float16 storage halves the files; inference runs in float32 (the loader converts).
     state = {k: (v.half() if v.is_floating_point() else v).detach().cpu().contiguous()
              for k, v in net.state_dict().items()}
-    save_file(state, str(path), metadata=metadata)
+    # atomic, with the umask's mode (safetensors' save_file creates files 0600)
+    atomic_write_bytes(path, save(state, metadata=metadata))
 
 
 def load_net(path: str | Path) -> UNet:
