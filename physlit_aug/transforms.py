@@ -89,6 +89,17 @@ pixels, each prepared and shaded in turn, so their memory stays bounded."""
 STRIP_PIXELS = 1 << 18
 """Pixels per strip when a batch above :data:`CONTEXT_CACHE_MAX_PIXELS` is shaded in strips."""
 
+CUDA_WHOLE_BATCH_PIXELS = 1 << 25
+"""On a CUDA device, batches up to this many pixels (``B*H*W``; a batch of 512 images of
+256 x 256, about 3.7 GB of shading buffers) are prepared and shaded whole, in one pass per
+stage: strips there would be a Python loop of small kernels. Above it, strips as on the CPU."""
+
+
+def whole_batch_pixels(device: torch.device) -> int:
+    """The largest batch (in pixels) shaded whole on ``device`` (see
+    :data:`CONTEXT_CACHE_MAX_PIXELS`, :data:`CUDA_WHOLE_BATCH_PIXELS`)."""
+    return CUDA_WHOLE_BATCH_PIXELS if device.type == "cuda" else CONTEXT_CACHE_MAX_PIXELS
+
 MEMORY_BYTES_PER_PIXEL = 64
 MEMORY_FLOOR_BYTES = 600_000_000
 """Stated bound of the memory one call with ``scene=`` holds beyond its input and scene: at most
@@ -127,9 +138,21 @@ class _CachedContext:
     context: RelightContext
 
     def matches(self, image: Tensor, scene: SceneEstimate, base: Lighting | None) -> bool:
-        return (self.scene is scene and self.base is base and self.image.shape == image.shape
+        return (self.base is base and self.image.shape == image.shape
                 and self.image.dtype == image.dtype and self.image.device == image.device
-                and torch.equal(self.image, image))
+                and same_scene(self.scene, scene) and torch.equal(self.image, image))
+
+
+def same_scene(kept: SceneEstimate, scene: SceneEstimate) -> bool:
+    """Whether ``scene`` is ``kept`` or holds equal maps (the same scene carried by another
+    object: rebuilt from a cache entry or a ``SceneMaps`` each call). Comparing reads the maps
+    once, far less than preparing them again (the fit, metering and bases)."""
+    if scene is kept:
+        return True
+    ours, theirs = kept.tensors(), scene.tensors()
+    return ours.keys() == theirs.keys() and all(
+        a.shape == b.shape and a.dtype == b.dtype and a.device == b.device and torch.equal(a, b)
+        for a, b in ((ours[name], theirs[name]) for name in ours))
 
 
 def shade_srgb(prepared: PreparedRelight, lighting: Lighting,
@@ -394,7 +417,8 @@ class PhysicsRelight(nn.Module):
         The context of the last call is kept: calling again with the same ``scene`` object, the
         same ``base`` object (or None) and an equal ``image`` returns it without recomputing.
         """
-        return self._prepare(image, scene, base, key=scene)
+        with torch.autocast(image.device.type, enabled=False):  # see forward
+            return self._prepare(image, scene, base, key=scene)
 
     def _prepare(self, image: Tensor, scene: SceneEstimate, base: Lighting | None,
                  key: SceneEstimate | None, checked: bool = False) -> RelightContext:
@@ -420,7 +444,7 @@ class PhysicsRelight(nn.Module):
         if not checked:
             scene = match_scene(scene, b, height, width, batch_image.device, batch_image.dtype)
         shadow = shadow_geometry(scene) if self.shadows else None
-        if b * height * width > CONTEXT_CACHE_MAX_PIXELS:
+        if b * height * width > whole_batch_pixels(batch_image.device):
             # Huge batch: global terms strip by strip, shading buffers only while shading.
             if base is None:
                 base = fit_linear_lighting(batch_image, scene, max_pixels=STRIP_PIXELS,
@@ -489,7 +513,11 @@ class PhysicsRelight(nn.Module):
         if params.batch_size != image.shape[0]:
             raise ValueError(f"params has batch size {params.batch_size}, image has "
                              f"{image.shape[0]}")
-        params = params.to(image.device)
+        with torch.autocast(image.device.type, enabled=False):  # see forward
+            return self._transform(image, scene, params.to(image.device), base, context)
+
+    def _transform(self, image: Tensor, scene: SceneEstimate, params: RelightParams,
+                   base: Lighting | None, context: RelightContext | None) -> Tensor:
         # The compiled path has no data-dependent branch (no host synchronisation): a batch
         # that relights nothing is shaded and then not used.
         if not self.compiled and not bool(params.applied.any()):
@@ -586,10 +614,14 @@ class PhysicsRelight(nn.Module):
         if params is not None and params.batch_size != rgb.shape[0]:
             raise ValueError(f"params has batch size {params.batch_size}, image has "
                              f"{rgb.shape[0]}")
-        context = self._prepare(rgb, scene, None, key=key, checked=True)
-        if params is None:
-            params = self.make_params(scene, context=context)
-        self.last_params = params
-        out = self.transform(rgb, scene, params, context=context)
+        # The relighting maths in the input's own precision (float32 for 8-bit and half
+        # inputs) also inside a caller's autocast region, which would otherwise run its
+        # matrix products in bfloat16/float16; estimation above runs under it.
+        with torch.autocast(rgb.device.type, enabled=False):
+            context = self._prepare(rgb, scene, None, key=key, checked=True)
+            if params is None:
+                params = self.make_params(scene, context=context)
+            self.last_params = params
+            out = self.transform(rgb, scene, params, context=context)
         del rgb, context  # not needed for the conversion back (peak memory of huge images)
         return from_batch(out, alpha, fmt)

@@ -250,7 +250,13 @@ def test_the_context_is_kept_for_the_same_scene_and_image_only(
     image.mul_(0.5)  # the caller reuses its buffer: the kept context must not be used
     changed = t(image, params=t.last_params, scene=scene)
     assert len(built) == 2 and not torch.equal(changed, first)
-    t(image, params=t.last_params, scene=SceneEstimate(**scene.tensors()))  # another object
+    # The same scene carried by another object (rebuilt from a cache entry, SceneMaps...):
+    # reused, the same image; another scene (one map changed): built again.
+    copy = SceneEstimate(**{name: value.clone() for name, value in scene.tensors().items()})
+    assert torch.equal(t(image, params=t.last_params, scene=copy), changed)
+    assert len(built) == 2
+    moved = SceneEstimate(**{**scene.tensors(), "depth": scene.depth * 1.01})
+    t(image, params=t.last_params, scene=moved)
     assert len(built) == 3
     t.clear_cache()
     t(image, params=t.last_params, scene=scene)
