@@ -251,3 +251,41 @@ def test_every_writer_gives_the_mode_the_umask_gives(tmp_path: Path) -> None:
     modes = {p.relative_to(tmp_path).as_posix(): oct(stat.S_IMODE(p.stat().st_mode))
              for p in files if p.name != "slow_cli.py"}
     assert set(modes.values()) == {"0o640"}, modes
+
+
+def test_a_damaged_export_shard_is_named_and_rendered_again(tmp_path: Path) -> None:
+    from physlit_aug.scenes.export import export_scenes
+
+    out = tmp_path / "scenes"
+    export_scenes(n=3, size=16, out=out, shard_size=2, shadows=False, progress=False)
+    expected = _tree(out)
+    shard = out / "shards" / "shard_00001.npz"
+    shard.write_bytes(shard.read_bytes()[:40])  # cut: what a broken copy leaves
+    (out / "shards" / "shard_00000.npz").unlink()  # gone: what an interrupted export leaves
+    with pytest.warns(UserWarning, match=r"shard_00001.npz cannot be read .*rendering it again"):
+        export_scenes(n=3, size=16, out=out, shard_size=2, shadows=False, progress=False)
+    assert _tree(out) == expected
+
+
+def test_ctrl_c_ends_relight_with_130_and_a_resume_hint(tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch,
+                                                        capsys: pytest.CaptureFixture[str]
+                                                        ) -> None:
+    import physlit_aug.files as files
+
+    source = _photos(tmp_path, 3)
+    real = files._relight_one
+    calls = {"n": 0}
+
+    def interrupted_on_the_second(*args: object, **kwargs: object) -> object:
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(files, "_relight_one", interrupted_on_the_second)
+    code = main(["relight", str(source), "--out", str(tmp_path / "out"), "--variants", "1",
+                 "--depth", "wall_test", "--intrinsics", "retinex", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 130 and "interrupted after 1 new images" in err and "rerun" in err
+    assert "Traceback" not in err and sorted(_tree(tmp_path / "out")) == ["0_v0.png"]
