@@ -65,12 +65,11 @@ import physlit_aug as pa
 from benchmarks.relight_accuracy import fit_gain_field, ssim
 from physlit_aug.estimators.bundled import BundledDepth, BundledIntrinsics
 from physlit_aug.lighting import RelightParams
+from physlit_aug.metrics import aligned_absrel, angular_error_deg, psnr, si_mse
 from physlit_aug.physics.color import linear_to_srgb_clipped, srgb_to_linear
 from physlit_aug.physics.geometry import intrinsics_from_fov
 from physlit_aug.physics.lights import DirectionalLights, PointLights
 from physlit_aug.scenes.mitsuba import KINDS, NEAR_CLIP, read_manifest, read_shards
-from training.eval_directions import psnr
-from training.eval_estimators import aligned_absrel, angular_error_deg, si_mse
 
 DEFAULT_DATA = "runs/mitsuba/eval"
 HF_SIGMA = 4.0
@@ -348,6 +347,7 @@ def tables(raw: dict[str, Any]) -> dict[str, Any]:
     sun: list[bool] = raw["sun"]
     keep = {"all": [True] * len(sun), "indoor (lamp)": [not s for s in sun],
             "outdoor (sun)": list(sun)}
+    keep.update({kind: [k == kind for k in raw["kind"]] for kind in KINDS})
     methods: dict[str, dict[str, dict[str, dict[str, float]]]] = {}
     for method, metrics in raw["per_image"].items():
         methods[method] = {
@@ -408,7 +408,15 @@ def markdown(summary: dict[str, Any], raw: dict[str, Any], setup: dict[str, Any]
               + "; with true maps put in (all scenes): "
               + ", ".join(f"{m.replace('estimated scene with ', '')} {100 * v:.0f}%"
                           for m, v in summary["recovered_swaps"].items()) + ".", "",
-              "Estimators on these scenes (valid pixels): normals median "
+              "By scene kind (PSNR; recovered share):", "",
+              "| kind | scenes | (a) estimated | (b) true | (c) best global gain | recovered |",
+              "|---|---|---|---|---|---|"]
+    for kind in KINDS:
+        if kind in methods[ESTIMATED]:
+            lines.append(f"| {kind} | {methods[ESTIMATED][kind]['psnr']['n']} | "
+                         + " | ".join(cell(m, kind, "psnr", ".1f") for m in (ESTIMATED, TRUE, GAIN))
+                         + f" | {100 * rec[kind]:.0f}% |")
+    lines += ["", "Estimators on these scenes (valid pixels): normals median "
               f"**{est['normals_median_deg']:.1f} deg**, within 11.25 deg "
               f"{est['normals_within_11_25']:.3f}, depth AbsRel after scale and shift "
               f"{est['depth_absrel_aligned']:.3f}, albedo si-MSE {est['albedo_si_mse']:.4f}; "
