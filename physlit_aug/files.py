@@ -94,8 +94,14 @@ def shard_of(relative: Path, count: int) -> int:
         >>> shard_of(Path("cat/1.png"), 1)
         0
     """
-    digest = hashlib.sha256(relative.as_posix().encode()).digest()
+    digest = hashlib.sha256(_path_bytes(relative)).digest()
     return int.from_bytes(digest[:8], "little") % count
+
+
+def _path_bytes(relative: Path) -> bytes:
+    """The bytes of a path as the file system holds them (a name that is not UTF-8 comes back
+    with its own bytes through ``surrogateescape`` instead of failing to encode)."""
+    return relative.as_posix().encode("utf-8", "surrogateescape")
 
 
 # --- finding inputs -------------------------------------------------------------------------------
@@ -129,6 +135,7 @@ def find_images(inputs: Sequence[str | Path], prefix_folders: bool = False) -> l
             jobs.append(Job(entry, Path(entry.name)))
         else:
             raise FileNotFoundError(f"input {entry} does not exist")
+    jobs = list(dict.fromkeys(jobs))  # a file named twice is one job
     if not jobs:
         raise FileNotFoundError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in "
                                 f"{', '.join(map(str, inputs))}")
@@ -139,6 +146,8 @@ def check_output_folder(out: Path, inputs: Sequence[str | Path]) -> None:
     """Refuse an output folder inside (or equal to) an input folder, and an input (file or
     folder) inside the output folder: either way a rerun would read its own outputs. Paths are
     compared resolved (symbolic links followed)."""
+    if Path(out).exists() and not Path(out).is_dir():
+        raise NotADirectoryError(f"output folder {out} exists and is not a folder")
     target = Path(out).resolve()
     for entry in map(Path, inputs):
         source = entry.resolve()
@@ -183,7 +192,8 @@ def output_path(out: Path, job: Job, variant: int) -> Path:
 
 def variant_seed(seed: int, relative: Path, variant: int) -> int:
     """A 63-bit seed for the draw of ``(seed, relative path, variant)``."""
-    digest = hashlib.sha256(f"{seed}:{relative.as_posix()}:{variant}".encode()).digest()
+    digest = hashlib.sha256(f"{seed}:".encode() + _path_bytes(relative)
+                            + f":{variant}".encode()).digest()
     return int.from_bytes(digest[:8], "little") % (1 << 63)
 
 
@@ -247,6 +257,41 @@ class FileFailedError(RuntimeError):
     """A file failed with ``strict=True``."""
 
 
+SETTINGS_FILE = ".physlit-aug-relight.json"
+"""The settings an output folder of :func:`iter_relight` was made with (hidden, in ``out``)."""
+
+
+def relight_settings(transform: PhysicsRelight, seed: int) -> dict[str, object]:
+    """What decides the outputs of :func:`iter_relight` besides the inputs: the seed of the
+    draws, the severity, the estimators and the transform's shading options."""
+    return {"seed": seed, "severity": transform.severity,
+            "estimator": transform.estimator_identity(), "shadows": transform.shadows,
+            "auto_exposure": transform.auto_exposure,
+            "fit_smoothness": transform.fit_smoothness}
+
+
+def check_settings(out: Path, settings: Mapping[str, object]) -> None:
+    """Record ``settings`` in ``out`` (:data:`SETTINGS_FILE`), or refuse them when the folder
+    holds outputs made with others: a rerun skips existing outputs, so it would mix them."""
+    import json
+
+    path = out / SETTINGS_FILE
+    if path.exists():
+        try:
+            found = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            found = None  # unreadable (e.g. cut by a full disk): written again below
+        if isinstance(found, dict) and found != dict(settings):
+            changed = ", ".join(f"{key}={found.get(key)!r} (now {value!r})"
+                                for key, value in settings.items() if found.get(key) != value)
+            raise ValueError(f"{out} holds outputs made with other settings: {changed}; use a "
+                             "new output folder (or the same settings)")
+        if found == dict(settings):
+            return
+    text = json.dumps(dict(settings), indent=1, sort_keys=True) + "\n"
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
 def relight_jobs(inputs: Sequence[str | Path], out: str | Path,
                  shard: Sequence[int] = (0, 1)) -> list[Job]:
     """The inputs of :func:`iter_relight`, checked (``out`` outside the inputs, no shared output
@@ -297,7 +342,7 @@ def iter_relight(inputs: Sequence[str | Path], out: str | Path, variants: int = 
     out = Path(out)
     transform = transform or PhysicsRelight(severity=severity, seed=seed)
     jobs = relight_jobs(inputs, out, shard)
-    transform.estimator_identity()  # resolves the estimators: fails before the first file
+    check_settings(out, relight_settings(transform, seed))  # resolves the estimators too
     for job in tqdm(jobs, desc="relight", unit="image", disable=not progress):
         todo = [k for k in range(variants) if not output_path(out, job, k).exists()]
         if not todo:

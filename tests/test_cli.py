@@ -17,7 +17,7 @@ import pytest
 from PIL import Image
 
 from physlit_aug.cli import build_parser, main
-from physlit_aug.files import relight_files
+from physlit_aug.files import SETTINGS_FILE, relight_files
 from physlit_aug.transforms import PhysicsRelight
 from tests.bench import test_build
 
@@ -68,8 +68,9 @@ def _mixed_folder(root: Path) -> Path:
 
 
 def _outputs(out: Path) -> dict[str, bytes]:
+    """The files under ``out`` (not the settings record of a relight folder)."""
     return {p.relative_to(out).as_posix(): p.read_bytes() for p in sorted(out.rglob("*"))
-            if p.is_file()}
+            if p.is_file() and p.name != SETTINGS_FILE}
 
 
 def _expected(variants: int) -> set[str]:
@@ -307,3 +308,27 @@ def test_shards_split_the_work_and_max_side_reaches_the_transform(
                                max_side=512)
     list(relight_files([folder], other, variants=2, transform=transform, progress=False))
     assert _outputs(other) != _outputs(whole)  # the retinex works at the working size
+
+
+def test_a_rerun_with_other_settings_is_refused_and_special_names_work(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    folder = tmp_path / "in"
+    folder.mkdir()
+    Image.fromarray(_photo(0)).save(folder / "a.png")
+    not_utf8 = os.fsdecode(b"caf\xe9.png")  # a Latin-1 name, not valid UTF-8
+    Image.fromarray(_photo(1)).save(folder / not_utf8)
+    out = tmp_path / "out"
+    argv = ["relight", str(folder), str(folder / "a.png"), "--out", str(out), "--variants", "1"]
+    assert main([*argv, *FAST]) == 0  # a.png named twice (folder and file): relit once each way
+    assert {p.name for p in out.rglob("*.png")} == {"a_v0.png", os.fsdecode(b"caf\xe9_v0.png")}
+    capsys.readouterr()
+    assert main([*argv, "--seed", "1", *FAST]) == 2
+    err = capsys.readouterr().err
+    assert "holds outputs made with other settings: seed=0 (now 1)" in err
+    assert main([*argv, "--severity", "5", *FAST]) == 2
+    assert "severity=3 (now 5)" in capsys.readouterr().err
+    assert main([*argv[:3], str(folder / "a.png"), *argv[3:], *FAST]) == 0  # duplicate dropped
+    assert "0 done, 3 skipped" in capsys.readouterr().out
+    (tmp_path / "file").write_text("x")
+    assert main(["relight", str(folder), "--out", str(tmp_path / "file"), *FAST]) == 2
+    assert "exists and is not a folder" in capsys.readouterr().err

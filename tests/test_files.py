@@ -11,7 +11,13 @@ from PIL import Image
 from physlit_aug.cli import main
 from physlit_aug.estimators.base import DepthPrediction, register_depth_estimator
 from physlit_aug.estimators.retinex import RetinexDecomposer
-from physlit_aug.files import FileFailedError, find_images, iter_relight, relight_files
+from physlit_aug.files import (
+    SETTINGS_FILE,
+    FileFailedError,
+    find_images,
+    iter_relight,
+    relight_files,
+)
 from physlit_aug.transforms import PhysicsRelight
 
 
@@ -91,8 +97,9 @@ def _photos(root: Path, count: int) -> Path:
 
 
 def _tree(out: Path) -> dict[str, bytes]:
+    """The files under ``out`` (not the settings record of a relight folder)."""
     return {p.relative_to(out).as_posix(): p.read_bytes() for p in sorted(out.rglob("*"))
-            if p.is_file()}
+            if p.is_file() and p.name != SETTINGS_FILE}
 
 
 def test_a_write_failing_mid_run_loses_nothing_already_written(
@@ -106,16 +113,16 @@ def test_a_write_failing_mid_run_loses_nothing_already_written(
     expected = _tree(reference)
     assert len(expected) == 8
 
-    out, calls = tmp_path / "out", {"n": 0}
+    out = tmp_path / "out"
     real_fsync = os.fsync
 
-    def disk_full_on_the_fourth_write(fd: int) -> None:
-        calls["n"] += 1
-        if calls["n"] == 4:  # variant 1 of the second image: the disk is full
+    def disk_full_at_one_write(fd: int) -> None:
+        written = os.readlink(f"/proc/self/fd/{fd}")  # the temporary file of one output
+        if Path(written).name.startswith(".1_v1.png."):  # variant 1 of the second image
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         real_fsync(fd)
 
-    monkeypatch.setattr(os, "fsync", disk_full_on_the_fourth_write)
+    monkeypatch.setattr(os, "fsync", disk_full_at_one_write)
     steps = list(iter_relight([source], out, variants=2, transform=_transform(),
                               progress=False))
     monkeypatch.setattr(os, "fsync", real_fsync)
