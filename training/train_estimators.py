@@ -171,6 +171,7 @@ def validate(nets: Nets, val: dict[str, Tensor], device: torch.device) -> dict[s
             assert prediction.normals is not None
             outputs.append((prediction, *decomposer(image, prediction.normals)))
         (prediction, albedo, shading), (_, albedo_other, _) = outputs
+        assert prediction.normals is not None
         target = {key: value.to(device) for key, value in val.items()}
         metrics = prediction_metrics(prediction.depth, prediction.normals, albedo, shading,
                                      target)
