@@ -29,7 +29,9 @@ depth has no metric scale). Compared, on the same scenes:
 (d) the estimated scene with true maps put in: the normals; the albedo and shading; the depth
     and normals (the true geometry);
 (e) ``pa.relight``: the public function with ``fit_lighting(image, scene)`` plus the added
-    light, on the estimated scene (no shadows, the estimate's own shading as the denominator).
+    light, on the estimated scene (no shadows, the estimate's own shading as the denominator);
+(f) the estimated scene's relight with its change (in linear RGB) blurred like the high-pass
+    below: what falling back to the smooth part of the change everywhere would give.
 
 Reported: PSNR (sRGB) and SSIM against the exact render, the **recovered share**
 ``(a - c) / (b - c)`` of mean PSNR, by scene group (indoor lamp / outdoor sun); the estimators'
@@ -80,11 +82,12 @@ WRONG_DEG = 20.0
 BATCH = 16
 ESTIMATED, TRUE = "estimated scene", "true scene"
 GAIN = "oracle: best global gain"
+SMOOTHED = "estimated scene, its change low-passed"
+PUBLIC = "pa.relight, estimated scene (fit + added light, no shadows)"
 METHODS = (ESTIMATED, TRUE, "estimated scene with the true normals",
            "estimated scene with the true albedo and shading",
            "estimated scene with the true depth and normals",
-           "pa.relight, estimated scene (fit + added light, no shadows)",
-           "unchanged", GAIN, "oracle: best quadratic gain field")
+           PUBLIC, SMOOTHED, "unchanged", GAIN, "oracle: best quadratic gain field")
 SWAPS = {"estimated scene with the true normals": ("normals",),
          "estimated scene with the true albedo and shading": ("albedo", "shading"),
          "estimated scene with the true depth and normals": ("depth", "normals")}
@@ -265,8 +268,11 @@ def relight_all(data: dict[str, Tensor], estimated: pa.SceneEstimate,
                                             context=transform.prepare(image, scene))
     sky = ~data["mask"]
     outputs[TRUE] = torch.where(sky, image, outputs[TRUE])
-    outputs[METHODS[5]] = public_relight(image, estimated, relight_params(data, estimated))
+    outputs[PUBLIC] = public_relight(image, estimated, relight_params(data, estimated))
     source, target = srgb_to_linear(image), srgb_to_linear(exact)
+    # The graceful-failure reference: only the smooth part of the estimated relight's change.
+    change = srgb_to_linear(outputs[ESTIMATED]) - source
+    outputs[SMOOTHED] = linear_to_srgb_clipped(source + change - high_pass(change))
     outputs["unchanged"] = image
     outputs[GAIN] = linear_to_srgb_clipped(fit_gain_field(source, target, 0))
     outputs["oracle: best quadratic gain field"] = linear_to_srgb_clipped(
