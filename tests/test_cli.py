@@ -17,7 +17,7 @@ import pytest
 from PIL import Image
 
 from physlit_aug.cli import build_parser, main
-from physlit_aug.files import SETTINGS_FILE, relight_files
+from physlit_aug.files import SETTINGS_FILE, relight_files, shard_of
 from physlit_aug.transforms import PhysicsRelight
 from tests.bench import test_build
 
@@ -298,6 +298,14 @@ def test_shards_split_the_work_and_max_side_reaches_the_transform(
         counts.append(int(out.split("relight: ")[1].split(" done")[0]))
     assert sum(counts) == 6 and min(counts) >= 1
     assert _outputs(split) == _outputs(whole)
+    torchrun = tmp_path / "torchrun"  # RANK / WORLD_SIZE when --shard is not given
+    with pytest.MonkeyPatch.context() as env:
+        env.setenv("RANK", "1")
+        env.setenv("WORLD_SIZE", "2")
+        assert main(["relight", str(folder), "--out", str(torchrun), *args]) == 0
+    assert "shard 1/2" in capsys.readouterr().out
+    assert set(_outputs(torchrun)) == {name for name in _outputs(split)
+                                       if shard_of(Path(name.split("_v")[0] + ".png"), 2) == 1}
     library = tmp_path / "library"
     transform = PhysicsRelight(severity=3, seed=0, depth="bench_wall_test", intrinsics="retinex",
                                max_side=32)
