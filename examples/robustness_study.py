@@ -56,7 +56,6 @@ import os
 import platform
 import shlex
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -68,6 +67,7 @@ import torch
 from torch import Tensor, nn
 
 import physlit_aug as pa
+from physlit_aug.io import atomic_write
 from physlit_aug.lighting import sample_relight_params
 from physlit_aug.physics.color import luminance
 from physlit_aug.physics.lights import Lighting
@@ -419,10 +419,8 @@ def load_or_build_data(config: StudyConfig, cache_dir: Path,
                                "physics_true_variants": data.physics_true_variants,
                                "test_labels": data.test_labels, "info": json.dumps(data.info)}
     payload.update({f"test:{k}": v for k, v in data.test_sets.items()})
-    handle, temporary = tempfile.mkstemp(dir=cache_dir, suffix=".tmp")
-    os.close(handle)
-    torch.save(payload, temporary)
-    os.replace(temporary, path)
+    # atomic, with the umask's mode (a bare mkstemp leaves 0600)
+    atomic_write(path, lambda handle: torch.save(payload, handle))
     data.info["from_cache"] = False
     return data
 

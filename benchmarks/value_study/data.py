@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +15,7 @@ import torch
 from torch import Tensor
 
 from benchmarks.value_study.scenes import FAMILIES, TEST_FAMILIES, TRAIN_FAMILY
+from physlit_aug.io import atomic_write
 
 PHYSICS_SEVERITY = 3
 PHYSICS_VARIANTS = 6
@@ -243,8 +242,6 @@ def load_data(root: Path, train_limit: int | None = None, test_limit: int | None
     payload: dict[str, Any] = {f"variants:{k}": v for k, v in data.variants.items()}
     payload.update({f"test:{k}": v for k, v in data.test_sets.items()})
     payload["info"] = json.dumps(data.info)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    os.close(handle)
-    torch.save(payload, temporary)
-    os.replace(temporary, path)
+    # atomic, with the umask's mode (a bare mkstemp leaves 0600)
+    atomic_write(path, lambda handle: torch.save(payload, handle))
     return data
