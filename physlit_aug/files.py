@@ -12,7 +12,8 @@ outputs). A 16-bit source gives 16-bit PNGs, any other 8-bit ones; grey stays gr
 channel is kept.
 
 Each output is written to a temporary file in its folder and renamed into place
-(:func:`physlit_aug.io.atomic_write`), so an interrupted run leaves only complete files, and a
+(:func:`physlit_aug.io.atomic_write`), so an interrupted run leaves only complete files (and, if
+killed, a hidden temporary file that the next run removes once it is 10 minutes old), and a
 rerun skips every output that already exists. A file that cannot be read or relit is reported
 with the reason and the run goes on (``strict=True`` stops at it). Variant ``k`` of an image is
 drawn from a generator seeded with ``(seed, relative path, k)``, so the result does not depend on
@@ -257,6 +258,28 @@ class FileFailedError(RuntimeError):
     """A file failed with ``strict=True``."""
 
 
+STALE_TEMPORARY_S = 600.0
+"""Age (seconds) past which a temporary file of :func:`~physlit_aug.io.atomic_write` can only
+have been left by a writer that was killed: writing one image takes a fraction of a second."""
+
+
+def remove_stale_temporaries(out: Path, age_s: float = STALE_TEMPORARY_S) -> int:
+    """Delete the temporary files (``.<name>.<random>.tmp``) that killed runs left under
+    ``out``, older than ``age_s`` (younger ones may belong to a process writing now); returns
+    how many. They are never read, only clutter."""
+    import time
+
+    removed, now = 0, time.time()
+    for temporary in out.rglob(".*.tmp") if out.is_dir() else ():
+        try:
+            if temporary.is_file() and now - temporary.stat().st_mtime > age_s:
+                temporary.unlink()
+                removed += 1
+        except OSError:  # gone already (another shard), or not ours to remove
+            pass
+    return removed
+
+
 SETTINGS_FILE = ".physlit-aug-relight.json"
 """The settings an output folder of :func:`iter_relight` was made with (hidden, in ``out``)."""
 
@@ -343,6 +366,7 @@ def iter_relight(inputs: Sequence[str | Path], out: str | Path, variants: int = 
     transform = transform or PhysicsRelight(severity=severity, seed=seed)
     jobs = relight_jobs(inputs, out, shard)
     check_settings(out, relight_settings(transform, seed))  # resolves the estimators too
+    remove_stale_temporaries(out)
     for job in tqdm(jobs, desc="relight", unit="image", disable=not progress):
         todo = [k for k in range(variants) if not output_path(out, job, k).exists()]
         if not todo:

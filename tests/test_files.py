@@ -296,3 +296,22 @@ def test_ctrl_c_ends_relight_with_130_and_a_resume_hint(tmp_path: Path,
     err = capsys.readouterr().err
     assert code == 130 and "interrupted after 1 new images" in err and "rerun" in err
     assert "Traceback" not in err and sorted(_tree(tmp_path / "out")) == ["0_v0.png"]
+
+
+def test_a_rerun_removes_the_temporaries_of_killed_writers_but_not_fresh_ones(
+        tmp_path: Path) -> None:
+    import os
+    import time
+
+    source, out = _photos(tmp_path, 1), tmp_path / "out"
+    (out / "deep").mkdir(parents=True)
+    stale = [out / ".0_v0.png.k1ll3d.tmp", out / "deep" / ".x.png.0ld.tmp"]
+    fresh = out / ".0_v1.png.wr1t1ng.tmp"  # may belong to a process writing right now
+    for path in [*stale, fresh]:
+        path.write_bytes(b"half a png")
+    hour_ago = time.time() - 3600
+    for path in stale:
+        os.utime(path, (hour_ago, hour_ago))
+    list(relight_files([source], out, variants=2, transform=_transform(), progress=False))
+    assert not any(path.exists() for path in stale) and fresh.exists()
+    assert sorted(_tree(out)) == [".0_v1.png.wr1t1ng.tmp", "0_v0.png", "0_v1.png"]

@@ -54,6 +54,7 @@ from physlit_aug.files import (
     describe_error,
     find_images,
     parse_shard,
+    remove_stale_temporaries,
     save_png_atomic,
     shard_from_env,
     shard_of,
@@ -280,6 +281,7 @@ def iter_relit_set(src: str | Path, out: str | Path, severities: Sequence[int] =
 
     identity = transform.estimator_identity()  # resolves the estimators: fails early
     out.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(out)
     manifest = out / manifest_name(shard)
     if manifest.exists():
         read_manifest(manifest, repair=True)
