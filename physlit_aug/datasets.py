@@ -274,7 +274,10 @@ class RelitDataset(Dataset):
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         image, target, depth = self._split(self.base[index])
-        rgb, _, fmt = to_batch("image", image)
+        try:
+            rgb, _, fmt = to_batch("image", image)
+        except (TypeError, ValueError) as error:  # say which item of the dataset it was
+            raise type(error)(f"item {index} of {type(self.base).__name__}: {error}") from None
         rgb = rgb.float()
         scene, lighting = self.scene_for(rgb, depth)
         generator = torch.Generator().manual_seed(item_seed(self.transform.seed, index,

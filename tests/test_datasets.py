@@ -171,3 +171,21 @@ def test_unreadable_and_16bit_files_in_a_folder(tmp_path: Path) -> None:
     # 16 bits scaled to 8 (not clipped to white), grey as three equal channels
     np.testing.assert_array_equal(image[0].numpy(), (ramp / 257).round())
     assert torch.equal(image[0], image[2])
+
+
+def test_a_bad_image_in_the_base_dataset_is_named_by_its_index() -> None:
+    class _OneBad(_Rooms):
+        def __getitem__(self, index: int) -> dict[str, object]:
+            item = super().__getitem__(index)
+            if index == 4:
+                image = item["image"]
+                assert isinstance(image, torch.Tensor)
+                item["image"] = image.permute(1, 2, 0)  # channels-last by mistake
+            return item
+
+    data = RelitDataset(_OneBad(), transform=PhysicsRelight(
+        seed=0, intrinsics=RetinexDecomposer(iterations=2, levels=1)), depth_key="depth")
+    assert data[3]["variants"].shape[0] == 4
+    with pytest.raises(ValueError, match=r"item 4 of _OneBad: image has shape \(20, 20, 3\), "
+                                         r"which looks channels-last"):
+        data[4]
