@@ -37,12 +37,12 @@ from torch import Tensor
 from benchmarks.relight_accuracy import SEED_OFFSET, SEVERITIES, summarise
 from physlit_aug.cache import SceneCache, cache_key
 from physlit_aug.lighting import sample_relight_params
+from physlit_aug.metrics import psnr
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.relighting import fit_lighting
 from physlit_aug.scenes import lighting_preset, render_relit, render_room, sample_rooms
 from physlit_aug.transforms import PhysicsRelight
-from training.eval_directions import psnr
 
 METHODS = ("estimated scene, no cache", "cache format 1 (full maps, float16)",
            "cache format 2 (compact), stored fit", "cache format 2 (compact), fit again")

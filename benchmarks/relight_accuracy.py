@@ -50,13 +50,13 @@ from torch import Tensor
 
 from physlit_aug.ground_truth import render_relit
 from physlit_aug.lighting import ambient_floor, mean_sh_basis, sample_relight_params
+from physlit_aug.metrics import psnr
 from physlit_aug.physics.color import linear_to_srgb_clipped, srgb_to_linear
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.shading import diffuse_shading
 from physlit_aug.relighting import FIT_SMOOTHNESS, fit_lighting
 from physlit_aug.scenes import RoomRender, lighting_preset, render_room, sample_rooms
 from physlit_aug.transforms import PhysicsRelight
-from training.eval_directions import psnr
 
 SEED_OFFSET = 3_000_000
 """First room seed (the estimators trained on seeds 0..255 and chose on 500000..500015)."""

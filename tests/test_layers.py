@@ -3,7 +3,8 @@ package loads no optional part; no module grows past the size a reader can hold.
 
 Layers, lowest first (a module may import its own layer and the ones below, never above):
 
-0. core: ``physics``, ``checks``, ``image_types``, ``io`` (atomic writes), ``_version``;
+0. core: ``physics``, ``checks``, ``image_types``, ``io`` (atomic writes), ``metrics``,
+   ``_version``;
 1. models: ``estimators`` (not ``estimators.api`` nor the package's facade), ``lighting``,
    ``scenes``; these three are siblings and import none of each other;
 2. image-level API: ``render``/``relight``/``fit_lighting`` (``relighting``), ``estimate``
@@ -34,6 +35,7 @@ TIERS: dict[str, int] = {
     "physlit_aug.checks": 0,
     "physlit_aug.image_types": 0,
     "physlit_aug.io": 0,
+    "physlit_aug.metrics": 0,
     "physlit_aug.physics": 0,
     "physlit_aug.estimators": 1,
     "physlit_aug.lighting": 1,
@@ -225,3 +227,23 @@ def test_no_module_is_over_its_size_limit(folder: str) -> None:
         if lines > limit and relative not in SIZE_ALLOWED:
             over[relative] = lines
     assert over == {}, f"modules over {limit} lines: {over}"
+
+
+def top_level_imports(path: Path) -> set[str]:
+    """First components of every module a file imports (module level and in functions)."""
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names.update(alias.name.split(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            names.add(node.module.split(".")[0])
+    return names
+
+
+@pytest.mark.parametrize(("folder", "other"), [("benchmarks", "training"),
+                                               ("training", "benchmarks")])
+def test_training_and_benchmarks_import_the_library_not_each_other(folder: str,
+                                                                   other: str) -> None:
+    bad = sorted(path.relative_to(ROOT).as_posix() for path in (ROOT / folder).rglob("*.py")
+                 if other in top_level_imports(path))
+    assert bad == [], f"{folder}/ files importing {other}/: {bad}"

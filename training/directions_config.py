@@ -62,8 +62,8 @@ class PhysicsConfig:
     elevation_deg: tuple[float, float] = (15.0, 60.0)
     keep_exposure: bool = False       # targets without exposure change (stops 0)
     fit_smoothness: float = FIT_SMOOTHNESS  # smoothness prior of the fit of each image's own
-                                      # lighting: the product's physics mode's (0: the fit the
-                                      # banks before this release were trained with)
+                                      # lighting: the product's physics mode's (0: no prior, the
+                                      # fit a bank that records none was trained with)
 
 
 @dataclass(frozen=True)

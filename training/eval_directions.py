@@ -82,6 +82,7 @@ from physlit_aug.latent.inversion import LPIPS, ssim_map
 from physlit_aug.latent.loaders import DEFAULT_GENERATOR_PATH, load_generator
 from physlit_aug.latent.relight import DEFAULT_DIRECTIONS_PATH, physics_draw
 from physlit_aug.latent.stylegan2 import Generator
+from physlit_aug.metrics import psnr
 from physlit_aug.physics.color import luminance, srgb_to_linear
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.sh import sh_fit
@@ -111,11 +112,6 @@ FIT_WEIGHTS_LR = 0.05
 """Adam steps and rates of the fitted rows (offsets; weights, a few numbers per image)."""
 WITH_ERROR = ("psnr_db", "lpips", "physics_residual")
 """Columns shown with the standard error of their mean."""
-
-
-def psnr(x: Tensor, y: Tensor) -> Tensor:
-    """Per-image PSNR in dB of images in ``[0, 1]``."""
-    return 10.0 * torch.log10(1.0 / (x - y).square().flatten(1).mean(1).clamp_min(1e-10))
 
 
 def sh_residual(image: Tensor, albedo: Tensor, normals: Tensor) -> Tensor:

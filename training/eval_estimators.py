@@ -48,6 +48,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from physlit_aug.metrics import aligned_absrel, angular_error_deg, si_mse
 from physlit_aug.physics.color import linear_to_srgb, luminance, srgb_to_linear
 from physlit_aug.physics.geometry import DEFAULT_FOV_DEG, intrinsics_from_fov, sobel_normals
 
@@ -66,34 +67,6 @@ RETINEX_ROOMS = 16
 # --- metrics -------------------------------------------------------------------------------------
 
 
-def angular_error_deg(predicted: Tensor, target: Tensor) -> Tensor:
-    """Per-pixel angle in degrees between unit normals ``(B,3,H,W)`` -> ``(B,H,W)``.
-
-    Example:
-        >>> n = torch.zeros(1, 3, 1, 1); n[:, 2] = -1
-        >>> m = torch.zeros(1, 3, 1, 1); m[:, 0] = 1
-        >>> angular_error_deg(n, m).item()
-        90.0
-    """
-    cosine = (predicted * target).sum(dim=1).clamp(-1.0, 1.0)
-    return torch.rad2deg(torch.acos(cosine))
-
-
-def aligned_absrel(predicted: Tensor, target: Tensor) -> Tensor:
-    """Per-image AbsRel after the least-squares scale and shift of ``predicted``, ``(B,)``.
-
-    Example:
-        >>> d = torch.rand(2, 1, 4, 4) + 1
-        >>> bool(aligned_absrel(3 * d + 1, d).max() < 1e-4)
-        True
-    """
-    p, t = predicted.flatten(1).double(), target.flatten(1).double()
-    design = torch.stack([p, torch.ones_like(p)], dim=-1)
-    solution = torch.linalg.lstsq(design, t[..., None]).solution
-    aligned = (design @ solution)[..., 0]
-    return ((aligned - t).abs() / t.clamp_min(EPS)).mean(1).float()
-
-
 def constant_depth_absrel(target: Tensor) -> Tensor:
     """Per-image AbsRel of the best constant (the mean) depth: the no-information baseline.
 
@@ -103,19 +76,6 @@ def constant_depth_absrel(target: Tensor) -> Tensor:
     """
     t = target.flatten(1)
     return ((t.mean(1, keepdim=True) - t).abs() / t.clamp_min(EPS)).mean(1)
-
-
-def si_mse(predicted: Tensor, target: Tensor) -> Tensor:
-    """Per-image scale-invariant MSE, ``(B,)``: ``min_c mean((c p - t)^2)``.
-
-    Example:
-        >>> x = torch.rand(2, 3, 4, 4)
-        >>> bool(si_mse(5 * x, x).max() < 1e-10)
-        True
-    """
-    p, t = predicted.flatten(1).double(), target.flatten(1).double()
-    scale = (p * t).sum(1, keepdim=True) / p.square().sum(1, keepdim=True).clamp_min(EPS)
-    return (scale * p - t).square().mean(1).float()
 
 
 def reconstruction_rmse(albedo: Tensor, shading: Tensor, image_srgb: Tensor) -> Tensor:

@@ -68,6 +68,7 @@ from physlit_aug.latent import scene_latent
 from physlit_aug.latent.inversion import multiscale_ssim_loss, ssim_map
 from physlit_aug.latent.loaders import load_generator, save_generator, write_json_atomic
 from physlit_aug.latent.stylegan2 import Generator, to_unit_range
+from physlit_aug.metrics import psnr
 from training.common import RunLog, load_validated, pick_device, save_checkpoint
 from training.config import ConfigError, require
 
@@ -80,7 +81,6 @@ GRID_ZOOM = 2
 GRID_SEED = 7_000_000
 """Seeds of the grid's rooms and lightings (disjoint from training and evaluation)."""
 POOL_SEED_OFFSET = 1_000_003
-PSNR_EPS = 1e-10
 MAX_WEIGHTS_MB = 15.0
 
 
@@ -248,13 +248,6 @@ def regression_losses(generated: Tensor, target: Tensor, loss: LossConfig) -> di
     return parts
 
 
-def psnr(x: Tensor, y: Tensor) -> Tensor:
-    """Per-image PSNR in dB of images in ``[0, 1]``, ``(B,)``."""
-    mse = (x - y).square().flatten(1).mean(1)
-    return 10.0 * torch.log10(1.0 / (mse + PSNR_EPS))
-
-
-@torch.no_grad()
 def generate(G: Generator, z: Tensor, batch: int = 64) -> Tensor:
     """``G(z)`` in ``[0, 1]``, const noise, in chunks."""
     return torch.cat([to_unit_range(G(z[i:i + batch], noise_mode="const"))

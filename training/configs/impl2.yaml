@@ -35,8 +35,8 @@ physics:
   f0: 0.04
   keep_exposure: true        # the embedded generator renders auto-exposed rooms: no stops
   fit_smoothness: 0.03       # the product's fit of each image's own lighting (FIT_SMOOTHNESS);
-                             # 0 (the previous release's bank): val 49% vs 52%, residual
-                             # 0.043 vs 0.028, 6.1x vs 9.1x (README)
+                             # 0 (no prior): val 49% vs 52%, residual 0.043 vs 0.028,
+                             # 6.1x vs 9.1x (docs/training_directions.md)
 train:
   iterations: 500
   batch_size: 16               # the encoder reads 75 numbers: twice the draws per step
