@@ -67,7 +67,7 @@ import torch
 from torch import Tensor, nn
 
 import physlit_aug as pa
-from physlit_aug.io import atomic_write
+from physlit_aug.io import atomic_write, atomic_write_bytes
 from physlit_aug.lighting import sample_relight_params
 from physlit_aug.physics.color import luminance
 from physlit_aug.physics.lights import Lighting
@@ -756,9 +756,7 @@ def plot_results(results: dict[str, Any], path: Path) -> None:
 
 
 def write_json_atomic(value: dict[str, Any], path: Path) -> None:
-    temporary = path.with_name(path.name + ".tmp")
-    temporary.write_text(json.dumps(value, indent=2) + "\n", encoding="utf-8")
-    os.replace(temporary, path)
+    atomic_write_bytes(path, (json.dumps(value, indent=2) + "\n").encode("utf-8"))
 
 
 def write_outputs(results: dict[str, Any], out: Path, results_dir: Path | None) -> list[Path]:

@@ -14,7 +14,7 @@ from physlit_aug.latent.directions import (
     WEIGHTINGS,
     WEIGHTS_PER,
 )
-from physlit_aug.relighting import FIT_SMOOTHNESS
+from physlit_aug.latent.editing import BankPhysics
 from training.config import parse_section, read_yaml, require
 
 KINDS = ("impl1", "impl2", "baseline")
@@ -48,22 +48,27 @@ class EstimatorConfig:
     sobel_strength: float = 4.0
 
 
+TARGETS = BankPhysics()
+"""The library's record of the physics a bank follows: the defaults of :class:`PhysicsConfig`'s
+shared fields come from it, so a bank that records no value relights as it was trained."""
+
+
 @dataclass(frozen=True)
 class PhysicsConfig:
     renderer: str = "sh_cook_torrance"
-    severity: int = 4
-    shadows: bool = True
-    roughness: float = 0.4            # Cook-Torrance targets: the scene's assumed roughness
-    f0: float = 0.04
+    severity: int = TARGETS.severity
+    shadows: bool = TARGETS.shadows
+    roughness: float = TARGETS.roughness  # Cook-Torrance targets: the scene's assumed roughness
+    f0: float = TARGETS.f0
     ambient: float = 0.35             # Lambert/Phong (impl1)
     light_intensity: float = 1.2
     phong_ks: float = 0.15
     phong_exponent: float = 16.0
     elevation_deg: tuple[float, float] = (15.0, 60.0)
-    keep_exposure: bool = False       # targets without exposure change (stops 0)
-    fit_smoothness: float = FIT_SMOOTHNESS  # smoothness prior of the fit of each image's own
-                                      # lighting: the product's physics mode's (0: no prior, the
-                                      # fit a bank that records none was trained with)
+    keep_exposure: bool = TARGETS.keep_exposure  # targets without exposure change (stops 0)
+    fit_smoothness: float = TARGETS.fit_smoothness  # smoothness prior of the fit of each
+                                      # image's own lighting: the product's physics mode's
+                                      # (0: no prior, the fit a bank that records none used)
 
 
 @dataclass(frozen=True)

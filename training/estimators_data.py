@@ -18,7 +18,6 @@ import hashlib
 import io
 import json
 import math
-import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -40,6 +39,7 @@ from physlit_aug.scenes import (
     sample_room_lighting,
     sample_rooms,
 )
+from training.common import save_checkpoint
 from training.estimators_config import Config, DataConfig
 from training.estimators_shapes import SHAPES_FORMAT, shapes_batch, uniform
 
@@ -191,9 +191,7 @@ def _cached_chunks(folder: Path, count: int, make: Callable[[int], dict[str, Ten
             chunks.append(torch.load(path, weights_only=True))
             continue
         chunk = make(index)
-        tmp = path.with_suffix(".tmp")
-        torch.save(chunk, tmp)
-        os.replace(tmp, path)
+        save_checkpoint(path, chunk)  # atomic: a killed build keeps whole chunks only
         chunks.append(chunk)
         log(f"{label}: chunk {index + 1}/{count} ({time.time() - start:.0f} s)")
     keys = set.intersection(*(set(c) for c in chunks))

@@ -57,7 +57,7 @@ class BankPhysics:
     """The physics targets a direction bank is trained to follow: the severity of the draws, cast
     shadows, the scene's assumed uniform ``roughness`` and ``f0`` (Cook-Torrance), draws that
     keep the image's exposure, and the smoothness of the fit of each image's own lighting. The
-    defaults are those of ``training/train_directions.py``'s ``physics`` section."""
+    direction trainer's ``physics`` section takes its defaults from these."""
 
     severity: int = 4
     shadows: bool = True
