@@ -429,16 +429,17 @@ def markdown(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def write_outputs(results: dict[str, Any], out: Path, results_dir: Path | None) -> list[Path]:
+def write_outputs(results: dict[str, Any], out: Path, results_dir: Path | None,
+                  name: str = RESULTS_NAME) -> list[Path]:
     written = []
     for folder in [out] + ([results_dir] if results_dir is not None else []):
         folder.mkdir(parents=True, exist_ok=True)
-        path = folder / f"{RESULTS_NAME}.json"
+        path = folder / f"{name}.json"
         temporary = path.with_name(path.name + ".tmp")
         temporary.write_text(json.dumps(results, indent=1) + "\n", encoding="utf-8")
         os.replace(temporary, path)
-        (folder / f"{RESULTS_NAME}.md").write_text(markdown(results), encoding="utf-8")
-        written += [path, folder / f"{RESULTS_NAME}.md"]
+        (folder / f"{name}.md").write_text(markdown(results), encoding="utf-8")
+        written += [path, folder / f"{name}.md"]
     return written
 
 
@@ -457,6 +458,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--train-limit", type=int, default=None)
     parser.add_argument("--test-limit", type=int, default=None)
     parser.add_argument("--results-dir", type=Path, default=RESULTS_DIR)
+    parser.add_argument("--name", default=RESULTS_NAME,
+                        help="file name of the outputs (NAME.json, NAME.md)")
     parser.add_argument("--no-results", action="store_true",
                         help="write only under --out, not the committed results")
     args = parser.parse_args(argv)
@@ -468,7 +471,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                     test_limit=args.test_limit)
     command = "python -m benchmarks.value_study.run " + " ".join(shlex.quote(a) for a in argv)
     results = run_study(config, args.out, command=command.strip())
-    for path in write_outputs(results, args.out, None if args.no_results else args.results_dir):
+    for path in write_outputs(results, args.out, None if args.no_results else args.results_dir,
+                              args.name):
         print(f"wrote {path}")
     print(markdown(results))
     return results
