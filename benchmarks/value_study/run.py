@@ -443,6 +443,34 @@ def write_outputs(results: dict[str, Any], out: Path, results_dir: Path | None,
     return written
 
 
+def pooled_correlations(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The Spearman correlations over the models of several studies on the same test scenes
+    (for instance two training lengths): more models, of more different robustness."""
+    tests = {json.dumps([r["data"].get("test_scenes"), r["test_families"]]) for r in results}
+    if len(tests) != 1:
+        raise ValueError("pooled studies must share the test scenes and families")
+    tasks = sorted(set.intersection(*(set(r["models"]) for r in results)))
+    return {"sources": [r["command"] for r in results],
+            "correlation": {t: correlations([m for r in results for m in r["models"][t]])
+                            for t in tasks}}
+
+
+def pooled_markdown(pooled: dict[str, Any]) -> str:
+    lines = ["Spearman rank correlation with the true shift mean over the models of "
+             + " and ".join(f"`{c}`" for c in pooled["sources"]) + ":", ""]
+    for task, corr in pooled["correlation"].items():
+        lines += [f"{task}:", "", "| benchmark | " + " | ".join(
+            f"{k} ({v['models']})" for k, v in corr.items()) + " |",
+            "|---|" + "---|" * len(corr)]
+        for name, text in BENCHMARKS.items():
+            for key, label in ((name, text), (f"{name} drop", f"{text}, drops from clean")):
+                if key in next(iter(corr.values())):
+                    lines.append(f"| {label} | " + " | ".join(f"{v[key]:.2f}"
+                                                             for v in corr.values()) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
@@ -455,6 +483,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--seeds", type=int, default=len(Config.seeds))
     parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS))
     parser.add_argument("--tasks", nargs="+", choices=TASKS, default=list(TASKS))
+    parser.add_argument("--pool", type=Path, nargs="+", default=None, metavar="RESULTS_JSON",
+                        help="train nothing: the Spearman correlations over the models of "
+                             "these results files together (written as NAME_pooled.md/json)")
     parser.add_argument("--train-limit", type=int, default=None)
     parser.add_argument("--test-limit", type=int, default=None)
     parser.add_argument("--results-dir", type=Path, default=RESULTS_DIR)
@@ -463,6 +494,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--no-results", action="store_true",
                         help="write only under --out, not the committed results")
     args = parser.parse_args(argv)
+    if args.pool is not None:
+        pooled = pooled_correlations([json.loads(p.read_text()) for p in args.pool])
+        folder = args.out if args.no_results else args.results_dir
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / f"{args.name}_pooled.json").write_text(json.dumps(pooled, indent=1) + "\n")
+        (folder / f"{args.name}_pooled.md").write_text(pooled_markdown(pooled))
+        print(pooled_markdown(pooled))
+        return pooled
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     config = Config(epochs=args.epochs, short_epochs=min(args.short_epochs, args.epochs),
                     short_seeds=args.short_seeds,

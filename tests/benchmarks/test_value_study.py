@@ -10,7 +10,14 @@ import torch
 
 from benchmarks.value_study.arms import make_augment
 from benchmarks.value_study.data import Split, StudyData, brightness_sets
-from benchmarks.value_study.run import Config, markdown, run_study, spearman
+from benchmarks.value_study.run import (
+    Config,
+    markdown,
+    pooled_correlations,
+    pooled_markdown,
+    run_study,
+    spearman,
+)
 from benchmarks.value_study.scenes import FAMILIES, TEST_FAMILIES, TRAIN_FAMILY
 
 
@@ -64,6 +71,13 @@ def test_harness_table_structure() -> None:
         assert sorted(m["epochs"] for m in results["models"][task]) == [1, 1, 2, 2, 2, 2]
     text = markdown(results)
     assert "| upper_bound |" in text and "shift mean" in text and "Spearman" in text
+    # Two studies on the same test scenes pool their models; other test scenes are refused.
+    pooled = pooled_correlations([results, results])
+    assert pooled["correlation"]["colour"]["all models"]["models"] == 12
+    assert "drops from clean" in pooled_markdown(pooled)
+    other = {**results, "data": {**results["data"], "test_scenes": 99}}
+    with pytest.raises(ValueError, match="test scenes"):
+        pooled_correlations([results, other])
 
 
 def test_interrupted_study_resumes_from_its_journal(tmp_path: Path) -> None:
