@@ -401,7 +401,8 @@ def compiled_shade_srgb(prepared: PreparedRelight, lighting: Lighting,
     the same image), visibility is always given (1 for lights not traced), the pixels are one
     flat dimension (the image's height and width never enter the graph), every input is dense,
     and the batch and pixel dimensions are dynamic without specialising on 1
-    (:func:`~physlit_aug.physics.compiling.size_oblivious`).
+    (:func:`~physlit_aug.physics.compiling.size_oblivious`; under inductor a graph first built
+    for a batch of one still guards on it, so the first larger batch builds a second one).
 
     Args:
         prepared: :func:`prepare_relight` of the batch.
