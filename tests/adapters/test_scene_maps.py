@@ -22,7 +22,7 @@ H, W = 48, 56
 
 
 class _NoEstimation(RetinexDecomposer):
-    def __call__(self, image: torch.Tensor, normals: torch.Tensor | None) -> Any:
+    def __call__(self, image: torch.Tensor, normals: torch.Tensor | None = None) -> Any:
         raise AssertionError("the scene travelled with the sample: nothing is estimated")
 
 
