@@ -99,23 +99,23 @@ def true_scene_estimate(maps: dict[str, Tensor]) -> Any:
                          shading=shading, K=maps["K"].double().float())
 
 
-def physics_transform() -> Any:
+def physics_transform(severity: int = PHYSICS_SEVERITY) -> Any:
     """The product's transform at the study's severity, every call relit (the arm's own ``p``,
     :data:`benchmarks.value_study.arms.PHYSICS_P`, picks between a variant and the original)."""
     import physlit_aug as pa
 
-    return pa.PhysicsRelight(severity=PHYSICS_SEVERITY, p=1.0, seed=0)
+    return pa.PhysicsRelight(severity=severity, p=1.0, seed=0)
 
 
 @torch.no_grad()
-def relit_variants(images: Tensor, draws: int, seed: int,
+def relit_variants(images: Tensor, draws: int, seed: int, severity: int = PHYSICS_SEVERITY,
                    scenes: Callable[[Tensor, slice], Any] | None = None,
                    chunk: int = 64) -> Tensor:
     """``draws`` physically relit copies per image, uint8 ``(N,draws,3,H,W)``.
 
     ``scenes(batch, rows)`` gives the scene of a chunk (default: the transform's estimators).
     """
-    transform = physics_transform()
+    transform = physics_transform(severity)
     generator = torch.Generator().manual_seed(seed)
     out = []
     for start in range(0, images.shape[0], chunk):
@@ -179,11 +179,11 @@ def albumentations_test_set(images: Tensor, seed: int = 7) -> dict[str, Tensor]:
     return {"albumentations": torch.from_numpy(out).permute(0, 3, 1, 2).contiguous()}
 
 
-def cache_key(train: Split, test: Split, draws: int) -> str:
+def cache_key(train: Split, test: Split, draws: int, severity: int = PHYSICS_SEVERITY) -> str:
     estimator = physics_transform().estimator_identity()
     import physlit_aug as pa
 
-    text = json.dumps([CACHE_FORMAT, train.seeds, test.seeds, draws, PHYSICS_SEVERITY,
+    text = json.dumps([CACHE_FORMAT, train.seeds, test.seeds, draws, severity,
                        estimator, pa.__version__, list(BENCH_SEVERITIES),
                        list(BRIGHTNESS_LEVELS)])
     return hashlib.sha256(text.encode()).hexdigest()[:12]
@@ -191,13 +191,13 @@ def cache_key(train: Split, test: Split, draws: int) -> str:
 
 def load_data(root: Path, train_limit: int | None = None, test_limit: int | None = None,
               draws: int = PHYSICS_VARIANTS, log: Callable[[str], None] = print,
-              bench: bool = True) -> StudyData:
+              bench: bool = True, severity: int = PHYSICS_SEVERITY) -> StudyData:
     """Read the renders; compute (or load from ``root/cache``) the relit variants of the
     training images and the relit / brightness / albumentations copies of the clean test set."""
     train, true_maps = read_split(root, "train", train_limit)
     test, _ = read_split(root, "test", test_limit)
     data = StudyData(train=train, test=test, true_scene=true_maps)
-    key = cache_key(train, test, draws)
+    key = cache_key(train, test, draws, severity)
     path = root / "cache" / f"derived-{key}.pt"
     if path.exists():
         stored = torch.load(path, weights_only=True)
@@ -213,7 +213,7 @@ def load_data(root: Path, train_limit: int | None = None, test_limit: int | None
     timings = {}
     start = time.perf_counter()
     images = train.images[TRAIN_FAMILY]
-    data.variants["physics"] = relit_variants(images, draws, seed=10)
+    data.variants["physics"] = relit_variants(images, draws, seed=10, severity=severity)
     timings["physics_variants_s"] = time.perf_counter() - start
     start = time.perf_counter()
     true_scene = true_scene_estimate(true_maps)
@@ -225,7 +225,7 @@ def load_data(root: Path, train_limit: int | None = None, test_limit: int | None
                                 ("depth", "normals", "albedo", "shading", "K")})
 
     data.variants["physics_true_scene"] = relit_variants(images, draws, seed=11,
-                                                         scenes=true_rows)
+                                                         severity=severity, scenes=true_rows)
     timings["physics_true_variants_s"] = time.perf_counter() - start
     clean = test.images[TRAIN_FAMILY]
     start = time.perf_counter()
@@ -236,7 +236,7 @@ def load_data(root: Path, train_limit: int | None = None, test_limit: int | None
     data.test_sets.update(albumentations_test_set(clean))
     data.info = {"estimator": physics_transform().estimator_identity(), "timings_s": timings,
                  "train_scenes": len(train.seeds), "test_scenes": len(test.seeds),
-                 "test_families": list(TEST_FAMILIES)}
+                 "test_families": list(TEST_FAMILIES), "physics_severity": severity}
     log(f"derived data computed: {timings}")
     path.parent.mkdir(parents=True, exist_ok=True)
     payload: dict[str, Any] = {f"variants:{k}": v for k, v in data.variants.items()}

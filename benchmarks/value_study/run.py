@@ -64,6 +64,8 @@ class Config:
     short_seeds: int = 1
     """Runs of the first this many seeds are also evaluated after ``short_epochs`` (every test
     set is a pass over the test scenes: the evaluations cost as much as the training)."""
+    physics_severity: int = PHYSICS_SEVERITY
+    """Severity of the relit variants the PhysicsRelight arms train on."""
     batch_size: int = 16
     learning_rate: float = 1e-2
     weight_decay: float = 1e-4
@@ -83,6 +85,8 @@ class Config:
             raise ValueError(f"tasks must be a non-empty subset of {TASKS}, got {self.tasks}")
         if not self.seeds:
             raise ValueError("seeds must hold at least one seed")
+        if self.physics_severity not in range(1, 6):
+            raise ValueError(f"physics_severity must be in 1..5, got {self.physics_severity}")
         if self.short_seeds < 0:
             raise ValueError(f"short_seeds must be >= 0, got {self.short_seeds}")
 
@@ -284,7 +288,8 @@ def run_study(config: Config, root: Path | None, log: Callable[[str], None] = pr
     if data is None:
         if root is None:
             raise ValueError("run_study needs the render folder (root) or the data")
-        data = load_data(root, config.train_limit, config.test_limit, log=log)
+        data = load_data(root, config.train_limit, config.test_limit, log=log,
+                         severity=config.physics_severity)
     journal = None if root is None else root / f"journal-{journal_key(config, data)}.jsonl"
     done = read_journal(journal)
     if done:
@@ -322,7 +327,7 @@ def run_study(config: Config, root: Path | None, log: Callable[[str], None] = pr
         "test_families": list(TEST_FAMILIES),
         "tasks": {"colour": f"colour class of the central object {ALBEDO_CLASSES}, accuracy",
                   "segmentation": f"per-pixel classes (floor/wall, {', '.join(SHAPES)}), mIoU"},
-        "physics": {"severity": PHYSICS_SEVERITY, "bench_severities": list(BENCH_SEVERITIES),
+        "physics": {"severity": config.physics_severity, "bench_severities": list(BENCH_SEVERITIES),
                     "brightness_levels": list(BRIGHTNESS_LEVELS)},
         "data": data.info,
         "per_seed": per_seed,
@@ -481,6 +486,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--short-seeds", type=int, default=Config.short_seeds,
                         help="how many seeds' runs are also evaluated after --short-epochs")
     parser.add_argument("--seeds", type=int, default=len(Config.seeds))
+    parser.add_argument("--physics-severity", type=int, default=PHYSICS_SEVERITY,
+                        choices=range(1, 6), help="severity of the PhysicsRelight arms' variants")
     parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS))
     parser.add_argument("--tasks", nargs="+", choices=TASKS, default=list(TASKS))
     parser.add_argument("--pool", type=Path, nargs="+", default=None, metavar="RESULTS_JSON",
@@ -504,7 +511,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         return pooled
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     config = Config(epochs=args.epochs, short_epochs=min(args.short_epochs, args.epochs),
-                    short_seeds=args.short_seeds,
+                    short_seeds=args.short_seeds, physics_severity=args.physics_severity,
                     seeds=tuple(range(args.seeds)), arms=tuple(args.arms),
                     tasks=tuple(args.tasks), train_limit=args.train_limit,
                     test_limit=args.test_limit)
