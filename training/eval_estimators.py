@@ -460,7 +460,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--no-rooms", action="store_true",
                         help="skip the held-out procedural rooms (and photos, timing)")
     parser.add_argument("--record", action="store_true",
-                        help="write the headline metrics into the manifest of --assets")
+                        help="write the headline metrics into the manifest of --assets "
+                             "(default: the released nets' physlit_aug/assets)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.assets is not None:
@@ -470,13 +471,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         results = evaluate(args.depth, args.intrinsics, args.rooms, tuple(args.size),
                            Path(args.out), with_retinex=not args.no_retinex,
                            cache_dir=Path(args.cache_dir))
-    if args.record and args.assets is None:
-        parser.error("--record needs --assets (the manifest it writes into)")
     if args.mitsuba is not None or args.rgbd:
         results["transfer"] = evaluate_transfer(args.depth, args.intrinsics, args.mitsuba,
                                                 args.rgbd, Path(args.out))
     if args.record:
-        record_metrics(Path(args.assets), results, "python -m training.eval_estimators "
+        from physlit_aug.estimators.bundled import ASSETS_DIR
+
+        assets = ASSETS_DIR if args.assets is None else Path(args.assets)
+        record_metrics(assets, results, "python -m training.eval_estimators "
                        + " ".join(sys.argv[1:] if argv is None else list(argv)))
     return results
 
