@@ -8,7 +8,10 @@
 #   python -m training.train_estimators --config training/configs/estimators_v2.yaml \
 #          --init-from physlit_aug/assets --out runs/estimators_v2 --assets-dir runs/estimators_v2/assets
 #   (--resume continues a stopped run.) Shards the renderer writes while this runs join at the
-# next data.mitsuba_refresh_steps. Sized for about 40 minutes on one shared CPU core.
+# next data.mitsuba_refresh_steps. Sized for about 40 minutes on one shared CPU core; the
+# shipped phase 3 ran with --time-budget-minutes 60 (2159 steps, 176 Mitsuba training scenes)
+# and was then mixed 0.7 with phase 2 by training/estimators_soup.py
+# (benchmarks/results/estimators_phase3.md).
 # Every key is checked: unknown keys are errors.
 seed: 0
 device: auto            # auto (cuda when present) | cpu | cuda | cuda:N
