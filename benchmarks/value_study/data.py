@@ -191,11 +191,17 @@ def cache_key(train: Split, test: Split, draws: int, severity: int = PHYSICS_SEV
 
 def load_data(root: Path, train_limit: int | None = None, test_limit: int | None = None,
               draws: int = PHYSICS_VARIANTS, log: Callable[[str], None] = print,
-              bench: bool = True, severity: int = PHYSICS_SEVERITY) -> StudyData:
+              bench: bool = True, severity: int = PHYSICS_SEVERITY,
+              test_split: str = "test") -> StudyData:
     """Read the renders; compute (or load from ``root/cache``) the relit variants of the
-    training images and the relit / brightness / albumentations copies of the clean test set."""
+    training images and the relit / brightness / albumentations copies of the clean test set.
+
+    ``test_split="second"`` tests on the confirmation scenes (``render --second``) instead.
+    """
+    if test_split not in ("test", "second"):
+        raise ValueError(f"test_split must be 'test' or 'second', got {test_split!r}")
     train, true_maps = read_split(root, "train", train_limit)
-    test, _ = read_split(root, "test", test_limit)
+    test, _ = read_split(root, test_split, test_limit)
     data = StudyData(train=train, test=test, true_scene=true_maps)
     key = cache_key(train, test, draws, severity)
     path = root / "cache" / f"derived-{key}.pt"
@@ -236,7 +242,8 @@ def load_data(root: Path, train_limit: int | None = None, test_limit: int | None
     data.test_sets.update(albumentations_test_set(clean))
     data.info = {"estimator": physics_transform().estimator_identity(), "timings_s": timings,
                  "train_scenes": len(train.seeds), "test_scenes": len(test.seeds),
-                 "test_families": list(TEST_FAMILIES), "physics_severity": severity}
+                 "test_families": list(TEST_FAMILIES), "physics_severity": severity,
+                 "test_split": test_split}
     log(f"derived data computed: {timings}")
     path.parent.mkdir(parents=True, exist_ok=True)
     payload: dict[str, Any] = {f"variants:{k}": v for k, v in data.variants.items()}

@@ -74,6 +74,8 @@ class Config:
     tasks: tuple[str, ...] = TASKS
     train_limit: int | None = None
     test_limit: int | None = None
+    test_split: str = "test"
+    """``"second"``: the confirmation scenes, which no setting was chosen on."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.short_epochs <= self.epochs:
@@ -289,7 +291,7 @@ def run_study(config: Config, root: Path | None, log: Callable[[str], None] = pr
         if root is None:
             raise ValueError("run_study needs the render folder (root) or the data")
         data = load_data(root, config.train_limit, config.test_limit, log=log,
-                         severity=config.physics_severity)
+                         severity=config.physics_severity, test_split=config.test_split)
     journal = None if root is None else root / f"journal-{journal_key(config, data)}.jsonl"
     done = read_journal(journal)
     if done:
@@ -378,9 +380,20 @@ def markdown(results: dict[str, Any]) -> str:
              f"Images: Mitsuba 3 path traces (independent of the library's renderer), "
              f"{results['data'].get('train_scenes')} training scenes under "
              f"`{results['train_family']}` only, {results['data'].get('test_scenes')} held-out "
-             f"test scenes under `{results['train_family']}` (clean) and the unseen families "
+             f"test scenes (split `{results['data'].get('test_split', 'test')}`) under "
+             f"`{results['train_family']}` (clean) and the unseen families "
              f"{', '.join(f'`{f}`' for f in results['test_families'])}. Mean ± std over {seeds} "
              f"seeds, {results['config']['epochs']} epochs.", ""]
+    host, origin = results.get("machine", {}), results.get("provenance", {})
+    if host:
+        render = origin.get("render_settings", {})
+        lines += [f"Machine: {host.get('cpu')}, {host.get('cpu_count')} cores shared with other "
+                  f"jobs, {host.get('threads')} torch thread, torch {host.get('torch')}; code at "
+                  f"commit `{str(origin.get('commit'))[:10]}`. Renders: Mitsuba "
+                  f"`{render.get('variant')}`, {render.get('size')} px, {render.get('spp')} spp "
+                  f"(night {render.get('night_spp')}). Derived data (relit variants, relit "
+                  "benchmark): " + ", ".join(f"{k} {v:.0f} s" for k, v in results["data"].get(
+                      "timings_s", {}).items()) + ".", ""]
     for task, summary in results["summary"].items():
         metric = "accuracy" if task == "colour" else "mean IoU"
         lines += [f"## {task} ({results['tasks'][task]})", "",
@@ -451,7 +464,8 @@ def write_outputs(results: dict[str, Any], out: Path, results_dir: Path | None,
 def pooled_correlations(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """The Spearman correlations over the models of several studies on the same test scenes
     (for instance two training lengths): more models, of more different robustness."""
-    tests = {json.dumps([r["data"].get("test_scenes"), r["test_families"]]) for r in results}
+    tests = {json.dumps([r["data"].get("test_scenes"), r["data"].get("test_split", "test"),
+                         r["test_families"]]) for r in results}
     if len(tests) != 1:
         raise ValueError("pooled studies must share the test scenes and families")
     tasks = sorted(set.intersection(*(set(r["models"]) for r in results)))
@@ -493,6 +507,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--pool", type=Path, nargs="+", default=None, metavar="RESULTS_JSON",
                         help="train nothing: the Spearman correlations over the models of "
                              "these results files together (written as NAME_pooled.md/json)")
+    parser.add_argument("--test-split", choices=("test", "second"), default="test",
+                        help="second: the confirmation scenes (render --second)")
     parser.add_argument("--train-limit", type=int, default=None)
     parser.add_argument("--test-limit", type=int, default=None)
     parser.add_argument("--results-dir", type=Path, default=RESULTS_DIR)
@@ -514,7 +530,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                     short_seeds=args.short_seeds, physics_severity=args.physics_severity,
                     seeds=tuple(range(args.seeds)), arms=tuple(args.arms),
                     tasks=tuple(args.tasks), train_limit=args.train_limit,
-                    test_limit=args.test_limit)
+                    test_limit=args.test_limit, test_split=args.test_split)
     command = "python -m benchmarks.value_study.run " + " ".join(shlex.quote(a) for a in argv)
     results = run_study(config, args.out, command=command.strip())
     for path in write_outputs(results, args.out, None if args.no_results else args.results_dir,
