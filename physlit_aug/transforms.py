@@ -244,12 +244,11 @@ class PhysicsRelight(nn.Module):
             eager one's, sample for sample). Needs what inductor needs (a C++
             compiler on CPU, Triton on CUDA). Each process compiles twice, on its first call
             (the shading stage and the shadow trace; seconds, less with inductor's disk cache
-            warm), and never again for other image sizes or draws: lamp and sun are always
-            shaded and traced (zero power where off) and sizes are dynamic. One more shading
-            graph comes for a scene with roughness and ``f0``, and under inductor for the first
-            batch of 2 or more after batches of one (``docs/benchmarks_scale.md``). In a
-            ``DataLoader``, pass ``persistent_workers=True``: new workers each epoch would
-            compile again.
+            warm), and never again for other image sizes, batch sizes or draws: lamp and sun
+            are always shaded and traced (zero power where off) and sizes are dynamic
+            (``docs/benchmarks_scale.md``); a scene with roughness and ``f0`` builds one more
+            shading graph. In a ``DataLoader``, pass ``persistent_workers=True``: new workers
+            each epoch would compile again.
 
     Images smaller than 16 pixels on a side are refused when the scene is estimated (also with
     ``depth=``; see :mod:`physlit_aug.estimators.api`); with ``scene=`` any size from 1 x 1 works.

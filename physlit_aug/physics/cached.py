@@ -41,7 +41,7 @@ from physlit_aug.physics.brdf import MIN_ROUGHNESS
 from physlit_aug.physics.color import linear_to_srgb_clipped
 from physlit_aug.physics.compiling import constant, mark_dynamic_dims, size_oblivious
 from physlit_aug.physics.geometry import depth_to_points
-from physlit_aug.physics.lights import DirectionalLights, Lighting, PointLights, with_light_slots
+from physlit_aug.physics.lights import Lighting, with_light_slots
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.physics.sh import SH_BAND, SH_ZONAL_A, sh_basis, sh_basis_terms
 from physlit_aug.physics.shading import EPS, ratio_trust, unclipped_diffuse
@@ -290,74 +290,114 @@ def relight_pixels(prepared: PreparedRelight, lighting: Lighting,
     image's height and width, so a compiled graph serves every size.
     """
     dtype = prepared.basis.dtype
-    normals = prepared.normals.split(1, dim=1)  # (B,1,HW) each
-    points = prepared.points.split(1, dim=1)
+    seen = None if visibility is None else visibility.to(dtype).unbind(1)
+    return relight_planes(prepared_planes(prepared), light_scalars(lighting, dtype), seen)
+
+
+Planes = dict[str, tuple[Tensor, ...]]
+"""Per-pixel maps one channel at a time, ``(B, H*W)`` each (:func:`prepared_planes`)."""
+Scalars = dict[str, tuple[tuple[Tensor, ...], ...]]
+"""Per-sample numbers of a lighting, ``(B, 1)`` each (:func:`light_scalars`)."""
+
+
+def prepared_planes(prepared: PreparedRelight) -> Planes:
+    """The maps :func:`relight_planes` reads, one ``(B, H*W)`` plane per channel: normals,
+    points, effective albedo and kept (3 each); glossy scenes add ``alpha2``, ``view_term``
+    (1) and ``f0`` (3)."""
+    planes = {"normals": prepared.normals.unbind(1), "points": prepared.points.unbind(1),
+              "albedo": prepared.effective_albedo.unbind(1), "kept": prepared.kept.unbind(1)}
+    if prepared.alpha2 is not None:
+        assert prepared.view_term is not None and prepared.f0 is not None
+        planes.update(alpha2=prepared.alpha2.unbind(1), view_term=prepared.view_term.unbind(1),
+                      f0=prepared.f0.unbind(1))
+    return planes
+
+
+def light_scalars(lighting: Lighting, dtype: torch.dtype) -> Scalars:
+    """A lighting's numbers as ``(B, 1)`` columns: ``sh`` the 27 zonal-scaled coefficients
+    (``[c][j]``: colour ``c``, basis function ``j``), then per lamp its position and intensity
+    (6) and per sun its direction and irradiance (6)."""
+    def columns(values: Tensor) -> tuple[Tensor, ...]:  # (B, K) -> K columns (B, 1)
+        return tuple(values[:, k, None] for k in range(values.shape[1]))
+
+    sh = _zonal_scaled(lighting.sh.to(dtype))  # (B,9,3)
+    scalars: Scalars = {"sh": tuple(columns(sh[:, :, c]) for c in range(3)),
+                        "lamps": (), "suns": ()}
+    if lighting.point_lights is not None:
+        lamps = lighting.point_lights
+        scalars["lamps"] = tuple(
+            columns(torch.cat([lamps.position[:, k], lamps.intensity[:, k]], 1).to(dtype))
+            for k in range(lamps.count))
+    if lighting.directional_lights is not None:
+        suns = lighting.directional_lights
+        scalars["suns"] = tuple(
+            columns(torch.cat([suns.direction[:, k], suns.irradiance[:, k]], 1).to(dtype))
+            for k in range(suns.count))
+    return scalars
+
+
+def relight_planes(planes: Planes, lights: Scalars,
+                   seen: Sequence[Tensor] | None = None) -> Tensor:
+    """The body of :func:`relight_pixels` on planes and columns: only elementwise operations
+    between ``(B, H*W)`` planes and ``(B, 1)`` columns, no view or reshape, so that a compiled
+    graph of it specialises neither on the image's size nor on a batch of one. ``seen``: the
+    visibility planes of the lights (lamps first). Returns ``(B,3,H*W)``."""
+    normals, points = planes["normals"], planes["points"]
     # Recomputed from normals and points (a few multiply-adds) rather than read: the loop is
     # bound by how much it reads.
     x_norm2 = points[0] * points[0] + points[1] * points[1] + points[2] * points[2]
     inv_x_norm = torch.rsqrt(x_norm2.clamp_min(EPS * EPS))
     n_dot_x = normals[0] * points[0] + normals[1] * points[1] + normals[2] * points[2]
     basis = sh_basis_terms(*normals)
-    sh = _zonal_scaled(lighting.sh.to(dtype))  # (B,9,3)
     channels = []
-    for c in range(3):
-        channel = sh[:, 0, c, None, None] * basis[0]
+    for sh in lights["sh"]:
+        channel = sh[0] * basis[0]
         for j in range(1, 9):
-            channel = channel + sh[:, j, c, None, None] * basis[j]
+            channel = channel + sh[j] * basis[j]
         channels.append(channel)
     specular: list[Tensor] = []  # per channel, summed over lights: sum_k c_k lobe_k
     at_grazing: list[Tensor] = []  # sum_k c_k lobe_k (1 - v.h)^5
-    lights: list[tuple[Tensor, Tensor, Tensor, Tensor]] = []  # (n.l, l.v, scale, colour (B,3))
-    if lighting.point_lights is not None:
-        for position, intensity in zip(lighting.point_lights.position.to(dtype).unbind(1),
-                                       lighting.point_lights.intensity.to(dtype).unbind(1),
-                                       strict=True):
-            p = [position[:, i, None, None] for i in range(3)]  # (B,1,1)
-            p_dot_x = p[0] * points[0] + p[1] * points[1] + p[2] * points[2]
-            n_dot_p = p[0] * normals[0] + p[1] * normals[1] + p[2] * normals[2]
-            p_norm2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2]
-            lights.append((*_lamp_terms(x_norm2, n_dot_x, inv_x_norm, p_norm2, p_dot_x, n_dot_p),
-                           intensity))
-    if lighting.directional_lights is not None:
-        for direction, irradiance in zip(
-                lighting.directional_lights.direction.to(dtype).unbind(1),
-                lighting.directional_lights.irradiance.to(dtype).unbind(1), strict=True):
-            d = [direction[:, i, None, None] for i in range(3)]
-            n_dot_l = d[0] * normals[0] + d[1] * normals[1] + d[2] * normals[2]
-            l_dot_v = -(d[0] * points[0] + d[1] * points[1] + d[2] * points[2]) * inv_x_norm
-            lights.append((n_dot_l, l_dot_v, torch.ones_like(n_dot_l), irradiance))
-    seen = None if visibility is None else visibility.to(dtype).split(1, dim=1)
-    for index, (n_dot_l, l_dot_v, scale, colour) in enumerate(lights):
+    terms: list[tuple[Tensor, Tensor, Tensor, Sequence[Tensor]]] = []  # n.l, l.v, scale, colour
+    for lamp in lights["lamps"]:
+        p = lamp[:3]
+        p_dot_x = p[0] * points[0] + p[1] * points[1] + p[2] * points[2]
+        n_dot_p = p[0] * normals[0] + p[1] * normals[1] + p[2] * normals[2]
+        p_norm2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2]
+        terms.append((*_lamp_terms(x_norm2, n_dot_x, inv_x_norm, p_norm2, p_dot_x, n_dot_p),
+                      lamp[3:]))
+    for sun in lights["suns"]:
+        d = sun[:3]
+        n_dot_l = d[0] * normals[0] + d[1] * normals[1] + d[2] * normals[2]
+        l_dot_v = -(d[0] * points[0] + d[1] * points[1] + d[2] * points[2]) * inv_x_norm
+        terms.append((n_dot_l, l_dot_v, torch.ones_like(n_dot_l), sun[3:]))
+    glossy = "alpha2" in planes
+    for index, (n_dot_l, l_dot_v, scale, colour) in enumerate(terms):
         if seen is not None:
             scale = scale * seen[index]
         irradiance = n_dot_l.clamp_min(0.0) * scale / math.pi
-        channels = [channels[c] + colour[:, c, None, None] * irradiance for c in range(3)]
-        if prepared.alpha2 is not None:
-            assert prepared.view_term is not None
-            lobe, grazing = _specular_lobe(prepared.alpha2, -n_dot_x * inv_x_norm,
-                                           prepared.view_term, n_dot_l, l_dot_v, scale)
+        channels = [channels[c] + colour[c] * irradiance for c in range(3)]
+        if glossy:
+            lobe, grazing = _specular_lobe(planes["alpha2"][0], -n_dot_x * inv_x_norm,
+                                           planes["view_term"][0], n_dot_l, l_dot_v, scale)
             lobe_grazing = lobe * grazing
-            lit = [colour[:, c, None, None] * lobe for c in range(3)]
-            lit_grazing = [colour[:, c, None, None] * lobe_grazing for c in range(3)]
+            lit = [colour[c] * lobe for c in range(3)]
+            lit_grazing = [colour[c] * lobe_grazing for c in range(3)]
             specular = [a + b for a, b in zip(specular, lit, strict=True)] if specular else lit
             at_grazing = ([a + b for a, b in zip(at_grazing, lit_grazing, strict=True)]
                           if at_grazing else lit_grazing)
-    albedo = prepared.effective_albedo.split(1, dim=1)
-    kept = prepared.kept.split(1, dim=1)
+    albedo, kept = planes["albedo"], planes["kept"]
     out = [channels[c].clamp_min(0.0) * albedo[c] + kept[c] for c in range(3)]
     if specular:
-        assert prepared.f0 is not None
-        f0 = prepared.f0.split(1, dim=1)
+        f0 = planes["f0"]
         out = [out[c] + f0[c] * (specular[c] - at_grazing[c]) + at_grazing[c] for c in range(3)]
     # stack, not cat: inductor lowers a cat to one loop per piece, a stack to one loop.
-    return torch.stack(out, dim=1).flatten(2)  # (B,3,1,HW) -> (B,3,HW)
+    return torch.stack(out, dim=1)  # (B,3,HW)
 
 
-def shade_pixels_srgb(prepared: PreparedRelight, lighting: Lighting,
-                      visibility: Tensor | None) -> Tensor:
-    """:func:`relight_pixels` encoded to sRGB and clipped, flat ``(B,3,H*W)``: the function
+def shade_pixels_srgb(planes: Planes, lights: Scalars, seen: Sequence[Tensor] | None) -> Tensor:
+    """:func:`relight_planes` encoded to sRGB and clipped, flat ``(B,3,H*W)``: the function
     :func:`compiled_shade_srgb` compiles (one loop over pixels under inductor)."""
-    return linear_to_srgb_clipped(relight_pixels(prepared, lighting, visibility))
+    return linear_to_srgb_clipped(relight_planes(planes, lights, seen))
 
 
 @functools.cache
@@ -366,26 +406,13 @@ def _compiled_shade(backend: str) -> Any:
     return torch.compile(shade_pixels_srgb, backend=backend)
 
 
-_PREPARED_MAPS = ("basis", "normals", "points", "n_dot_x", "x_norm2", "inv_x_norm",
-                  "effective_albedo", "kept", "n_dot_v", "alpha2", "view_term", "f0")
-"""The per-pixel fields of :class:`PreparedRelight` (``(B, C, H*W)``, None where absent)."""
-
-
-def _dense_lighting(lighting: Lighting) -> Lighting:
-    """``lighting`` with dense tensors, its batch dimension marked dynamic (compiled graphs
-    guard on strides: an expanded and a dense input would each build a graph)."""
-    def dense(value: Tensor) -> Tensor:
-        value = value.contiguous()
-        mark_dynamic_dims(value, (0,))
-        return value
-
-    points, suns = lighting.point_lights, lighting.directional_lights
-    return Lighting.trusted(
-        dense(lighting.sh),
-        None if points is None else PointLights.trusted(dense(points.position),
-                                                        dense(points.intensity)),
-        None if suns is None else DirectionalLights.trusted(dense(suns.direction),
-                                                            dense(suns.irradiance)))
+def _graph_input(value: Tensor) -> Tensor:
+    """A plane ``(B, H*W)`` or column ``(B, 1)`` as a compiled graph's input: detached from the
+    tensor it is a view of (the same memory; inductor would rebuild the view with a reshape that
+    specialises a batch of one), its dimensions of size > 1 marked dynamic."""
+    value = value.detach()
+    mark_dynamic_dims(value, (0, 1) if value.shape[1] > 1 else (0,))
+    return value
 
 
 def compiled_shade_srgb(prepared: PreparedRelight, lighting: Lighting,
@@ -401,8 +428,10 @@ def compiled_shade_srgb(prepared: PreparedRelight, lighting: Lighting,
     the same image), visibility is always given (1 for lights not traced), the pixels are one
     flat dimension (the image's height and width never enter the graph), every input is dense,
     and the batch and pixel dimensions are dynamic without specialising on 1
-    (:func:`~physlit_aug.physics.compiling.size_oblivious`; under inductor a graph first built
-    for a batch of one still guards on it, so the first larger batch builds a second one).
+    (:func:`~physlit_aug.physics.compiling.size_oblivious`). The graph takes the maps one
+    channel at a time and the lighting one number at a time (:func:`prepared_planes`,
+    :func:`light_scalars`), so it holds no view or reshape: inductor lowers those with rules
+    that specialise a batch of one, and a graph built at batch 1 would not serve batch 2.
 
     Args:
         prepared: :func:`prepare_relight` of the batch.
@@ -417,11 +446,14 @@ def compiled_shade_srgb(prepared: PreparedRelight, lighting: Lighting,
     """
     pixels = prepared.height * prepared.width
     padded, flat = with_light_slots(lighting, visibility, channels, pixels)
-    for name in _PREPARED_MAPS:
-        mark_dynamic_dims(getattr(prepared, name), (0, 2))
-    mark_dynamic_dims(flat, (0, 2))
+    dtype = prepared.basis.dtype
+    planes = {name: tuple(_graph_input(plane) for plane in value)
+              for name, value in prepared_planes(prepared).items()}
+    lights = {name: tuple(tuple(_graph_input(column) for column in group) for group in value)
+              for name, value in light_scalars(padded, dtype).items()}
+    seen = tuple(_graph_input(plane) for plane in flat.to(dtype).unbind(1))
     with size_oblivious():
-        out = _compiled_shade(backend)(prepared, _dense_lighting(padded), flat)
+        out = _compiled_shade(backend)(planes, lights, seen)
     return out.view(prepared.batch_size, 3, prepared.height, prepared.width)
 
 
