@@ -1,7 +1,7 @@
 """Render the value study's images with Mitsuba 3 (resumable; cached outside git).
 
-    python -m benchmarks.value_study.render --out runs/value_study            # full set
-    python -m benchmarks.value_study.render --out runs/value_study --train 40 --test 20
+    python -m benchmarks.value_study.render --out runs/value_study            # the study's set
+    python -m benchmarks.value_study.render --out runs/value_study --second 60  # confirmation
 
 Every scene is rendered under the training family and under every test family (the training
 scenes under the test families feed the upper-bound arm). One ``.npz`` per (split, scene,
@@ -25,7 +25,7 @@ import numpy as np
 from benchmarks.value_study import scenes
 
 SIZE = 64
-SPP = 48
+SPP = 32
 NIGHT_SPP = 16
 """Fewer samples at night: the low-light images are noisier, as a camera's are."""
 TRAIN_SEED_BASE = 0
@@ -66,7 +66,7 @@ def render_one(out: Path, split: str, seed: int, family: str, size: int, spp: in
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("runs/value_study"))
-    parser.add_argument("--train", type=int, default=300, help="training scenes")
+    parser.add_argument("--train", type=int, default=180, help="training scenes")
     parser.add_argument("--test", type=int, default=120, help="test scenes")
     parser.add_argument("--second", type=int, default=0,
                         help="scenes of the confirmation set (test families only)")

@@ -1,7 +1,7 @@
 """The value study: does PhysicsRelight help against lighting it was not built from?
 
     python -m benchmarks.value_study.render --out runs/value_study   # once (resumable)
-    python -m benchmarks.value_study.run --out runs/value_study      # <= 30 min on 2 cores
+    python -m benchmarks.value_study.run --out runs/value_study      # 14 min on 2 shared cores
 
 Images come from Mitsuba 3, an independent path tracer (not the library's renderer, whose image
 formation is the transform's own model). The same scenes and labels are rendered under one
@@ -58,8 +58,8 @@ SEG_CLASSES = 1 + len(SHAPES)
 
 @dataclass(frozen=True)
 class Config:
-    epochs: int = 10
-    short_epochs: int = 3
+    epochs: int = 30
+    short_epochs: int = 5
     """The models after this many epochs are the 'short training' models of the correlation."""
     short_seeds: int = 1
     """Runs of the first this many seeds are also evaluated after ``short_epochs`` (every test
