@@ -13,7 +13,7 @@ residual. A 256 x 256 image costs 57 KB (14 bytes per grid cell on a 64 x 64 gri
 
 One safetensors file per image, with JSON metadata: the format version
 (:data:`CACHE_FORMAT`) and the SHA-256 of the stored tensors' bytes. An entry of another format
-(the full maps of earlier releases) or whose bytes do not match their checksum is recomputed
+(format 1: full-resolution maps) or whose bytes do not match their checksum is recomputed
 with a warning naming it. The key is the SHA-256 of the image content (bytes, shape, dtype)
 together with the estimator identity, the library version and the format, so a new estimator,
 new weights or a new release never reads stale entries. Writes are atomic (a temporary file in
@@ -251,7 +251,7 @@ class SceneCache:
             return None
         found = metadata.get("format", "1")
         if found != str(CACHE_FORMAT):
-            self._recompute(path, f"has format {found}, this release reads format "
+            self._recompute(path, f"has format {found}, this library reads format "
                                   f"{CACHE_FORMAT} (depth, normals and shading on a coarse grid)")
             return None
         if metadata.get("sha256") != tensors_checksum(tensors):

@@ -227,7 +227,7 @@ class PhysicsRelight(nn.Module):
             auto_expose`); False: an added lamp or sun also brightens the whole image.
         fit_smoothness: weight of the smoothness prior in the fit of each image's own lighting
             (:data:`~physlit_aug.relighting.FIT_SMOOTHNESS`, :func:`~physlit_aug.relighting.
-            fit_lighting`); 0 is the plain ridge fit of earlier releases.
+            fit_lighting`); 0 is the plain ridge fit.
         mode: ``"physics"`` (relight any image through its estimated scene) or ``"latent"``
             (move W+ latents of a generator along a trained direction bank; see ``forward``).
         directions: a direction bank or its file (``training/train_directions.py``). In physics

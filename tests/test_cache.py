@@ -107,7 +107,7 @@ def test_old_format_is_named_and_recomputed(tmp_path: Path) -> None:
            for name, value in scene.tensors().items()}
     old["lighting_sh"] = _lighting().sh
     save_file(old, str(cache.path("old")), metadata={"format": "1"})
-    with pytest.warns(RuntimeWarning, match=f"has format 1, this release reads format "
+    with pytest.warns(RuntimeWarning, match=f"has format 1, this library reads format "
                                             f"{CACHE_FORMAT}"):
         assert cache.load("old", image) is None
     with pytest.warns(RuntimeWarning, match="unreadable"):
