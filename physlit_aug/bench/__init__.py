@@ -4,11 +4,14 @@
   (``physlit-aug bench build``); :func:`relight_corrupt` relights one image, in the spirit of
   ``imagecorruptions.corrupt``.
 * :func:`evaluate`: accuracy per severity and the relative error increase against the clean set
-  (``physlit-aug bench eval``).
+  (``physlit-aug bench eval``), and on a true-shift set when given one;
+* :func:`rank_agreement`: Spearman over models between the relit benchmark and the true shift
+  (``physlit-aug bench agree``).
 
 Importing this package does not import matplotlib (only :func:`plot_report` does).
 """
 
+from physlit_aug.bench.agreement import rank_agreement
 from physlit_aug.bench.build import (
     SEVERITIES,
     BuildStep,
@@ -41,6 +44,7 @@ __all__ = [
     "iter_relit_set",
     "load_model",
     "plot_report",
+    "rank_agreement",
     "read_manifests",
     "relight_corrupt",
     "replay_record",

@@ -1,9 +1,10 @@
-"""The ``physlit-aug bench`` sub-commands (``build`` and ``eval``), added to the main parser by
-:func:`add_bench_parser`. Each parses its arguments and calls one library function."""
+"""The ``physlit-aug bench`` sub-commands (``build``, ``eval`` and ``agree``), added to the main
+parser by :func:`add_bench_parser`. Each parses its arguments and calls one library function."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -96,7 +97,8 @@ def _cmd_bench_eval(args: argparse.Namespace) -> int:
         report = evaluate(model, args.data, clean=args.clean, severities=args.severities,
                           classes=classes, batch_size=args.batch_size, device=args.device,
                           preprocess=preprocess, num_workers=args.workers,
-                          progress=not args.quiet, info=model_info(args.model, args.weights))
+                          progress=not args.quiet, info=model_info(args.model, args.weights),
+                          true_shift=args.true_shift)
         json_path = save_report_json(report, args.out)
         print(f"report written to {json_path}")
         if not args.no_plot:
@@ -116,6 +118,31 @@ def _cmd_bench_eval(args: argparse.Namespace) -> int:
     mean = report.mean_relative_error_increase
     if mean is not None:
         print(f"mean relative error increase (relative mCE style): {mean:+.4f}")
+    if report.true_shift is not None:
+        print(f"true shift: accuracy {report.true_shift.accuracy:.4f} "
+              f"({report.true_shift.total} images)")
+    return 0
+
+
+def _cmd_bench_agree(args: argparse.Namespace) -> int:
+    from physlit_aug.bench.agreement import rank_agreement, read_report
+    from physlit_aug.io import atomic_write_bytes
+
+    try:
+        result = rank_agreement([read_report(path) for path in args.reports])
+        if args.out is not None:
+            atomic_write_bytes(args.out, (json.dumps(result, indent=1) + "\n").encode())
+    except _user_errors() as error:
+        report_error("bench agree", error)
+        return EXIT_USAGE
+
+    def show(value: float | None) -> str:
+        return "undefined (a side is constant)" if value is None else f"{value:+.3f}"
+
+    print(f"{result['models']} models: Spearman of mean relit accuracy with the true shift "
+          f"{show(result['spearman_accuracy'])}")
+    if all(row["clean"] is not None for row in result["rows"]):
+        print(f"Spearman of the drops from clean {show(result['spearman_drop'])}")
     return 0
 
 
@@ -125,7 +152,7 @@ def add_bench_parser(commands: Any) -> argparse.ArgumentParser:
     parser."""
     severities = _argument_type(parse_severities)
     bench = commands.add_parser("bench", formatter_class=HelpFormatter,
-                                help="relit robustness benchmarks (build, eval)")
+                                help="relit robustness benchmarks (build, eval, agree)")
     bench_commands = bench.add_subparsers(dest="bench_command", required=True)
 
     build = bench_commands.add_parser(
@@ -153,6 +180,8 @@ def add_bench_parser(commands: Any) -> argparse.ArgumentParser:
                           help="local state dict (torch.load weights_only=True; never downloads)")
     evaluate.add_argument("--data", required=True, help="the benchmark folder (bench build OUT)")
     evaluate.add_argument("--clean", default=None, help="the clean source folder")
+    evaluate.add_argument("--true-shift", default=None,
+                          help="the same classes under a real lighting change (for bench agree)")
     evaluate.add_argument("--out", default="report.json", help="JSON report (default report.json)")
     evaluate.add_argument("--plot", default=None, help="plot file (default: --out with .png)")
     evaluate.add_argument("--no-plot", action="store_true", help="JSON only (no matplotlib)")
@@ -172,4 +201,15 @@ def add_bench_parser(commands: Any) -> argparse.ArgumentParser:
                           metavar=("R", "G", "B"), help="normalisation std (ImageNet)")
     evaluate.add_argument("--quiet", action="store_true", help="no progress bars")
     evaluate.set_defaults(run=_cmd_bench_eval)
+
+    agree = bench_commands.add_parser(
+        "agree", formatter_class=HelpFormatter,
+        help="does the relit benchmark rank models as the true shift does (Spearman)",
+        description="Spearman's rank correlation, over the models of the given bench eval "
+                    "reports (each made with --true-shift), between the mean relit accuracy and "
+                    "the accuracy under the true lighting shift, and between the drops from "
+                    "clean when every report has a clean set.")
+    agree.add_argument("reports", nargs="+", help="bench eval JSON reports, one per model")
+    agree.add_argument("--out", default=None, help="also write the result as JSON")
+    agree.set_defaults(run=_cmd_bench_agree)
     return bench

@@ -174,6 +174,8 @@ class BenchReport:
         classes: class names in index order.
         severities: ``{severity: SetResult}``.
         clean: result on the clean set, or None.
+        true_shift: result on a set under a real lighting change (same images or scenes, not
+            relit by this library), or None; see :mod:`physlit_aug.bench.agreement`.
         info: free-form description (model, paths, preprocessing).
     """
 
@@ -181,6 +183,7 @@ class BenchReport:
     severities: dict[int, SetResult]
     clean: SetResult | None = None
     info: dict[str, Any] = field(default_factory=dict)
+    true_shift: SetResult | None = None
 
     def relative_error_increase(self, severity: int) -> float | None:
         """``(err_s - err_clean) / err_clean``; None without a clean set or when it is 0."""
@@ -214,6 +217,11 @@ class BenchReport:
                 else self.clean.accuracy - result.accuracy,
                 "relative_error_increase": self.relative_error_increase(severity),
             }
+        true_shift = None if self.true_shift is None else {
+            "accuracy": self.true_shift.accuracy, "error": self.true_shift.error,
+            "correct": self.true_shift.correct, "n": self.true_shift.total,
+            "accuracy_drop": None if self.clean is None
+            else self.clean.accuracy - self.true_shift.accuracy}
         return {
             "format": REPORT_FORMAT,
             "version": __version__,
@@ -223,6 +231,7 @@ class BenchReport:
             "severities": per_severity,
             "mean_accuracy": self.mean_accuracy,
             "mean_relative_error_increase": self.mean_relative_error_increase,
+            "true_shift": true_shift,
             "note": "relative_error_increase = (err_s - err_clean) / err_clean, None when "
                     "err_clean is 0 or no clean set was given",
         }
@@ -265,7 +274,8 @@ def evaluate(model: nn.Module | Callable[[Tensor], Tensor], data_root: str | Pat
              classes: Sequence[str] | None = None, batch_size: int = 32,
              device: torch.device | str | None = None, preprocess: Preprocess | None = None,
              num_workers: int = 0, progress: bool = True,
-             info: dict[str, Any] | None = None) -> BenchReport:
+             info: dict[str, Any] | None = None,
+             true_shift: str | Path | None = None) -> BenchReport:
     """Accuracy of ``model`` per severity of a relit benchmark (and on the clean set).
 
     Args:
@@ -281,6 +291,9 @@ def evaluate(model: nn.Module | Callable[[Tensor], Tensor], data_root: str | Pat
         num_workers: DataLoader workers.
         progress: show tqdm progress bars.
         info: extra fields for the report (model name, weights).
+        true_shift: an ImageFolder tree of the same classes under a real lighting change (a
+            re-render or re-photograph), evaluated too, for :func:`~physlit_aug.bench.
+            agreement.rank_agreement` over several models.
 
     Returns:
         A :class:`BenchReport`.
@@ -314,14 +327,17 @@ def evaluate(model: nn.Module | Callable[[Tensor], Tensor], data_root: str | Pat
     try:
         clean_result = None if clean is None else run(Path(clean), "clean")
         results = {s: run(found[s], f"severity {s}") for s in sorted(severities)}
+        shift_result = None if true_shift is None else run(Path(true_shift), "true shift")
     finally:
         if isinstance(model, nn.Module):
             model.train(training)
     details = {"data": str(data_root), "clean_data": None if clean is None else str(clean),
+               "true_shift_data": None if true_shift is None else str(true_shift),
                "preprocess": {"size": preprocess.size, "resize": preprocess.resize_to,
                               "mean": list(preprocess.mean), "std": list(preprocess.std)},
                **(info or {})}
-    return BenchReport(classes=classes, severities=results, clean=clean_result, info=details)
+    return BenchReport(classes=classes, severities=results, clean=clean_result, info=details,
+                       true_shift=shift_result)
 
 
 def save_report_json(report: BenchReport, path: str | Path) -> Path:
