@@ -6,7 +6,12 @@ Same scene, same materials, new light that a real light source could have made.
 from __future__ import annotations
 
 import importlib
+import os
 from typing import TYPE_CHECKING, Any
+
+# albumentations asks PyPI for a newer release when it is first imported; this library never
+# touches the network, so that check is off unless the user has set the variable themselves.
+os.environ.setdefault("NO_ALBUMENTATIONS_UPDATE", "1")
 
 from physlit_aug._version import __version__
 from physlit_aug.datasets import RelitDataset

@@ -2,6 +2,7 @@
 license the metadata names."""
 
 import importlib.metadata
+import os
 import subprocess
 import sys
 import tomllib
@@ -19,6 +20,19 @@ def test_import_does_not_pull_heavy_or_optional_modules() -> None:
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                             check=False)
     assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_albumentations_update_check_is_off_unless_the_user_chose() -> None:
+    code = ("import os, physlit_aug.adapters.albumentations; "
+            "print(os.environ.get('NO_ALBUMENTATIONS_UPDATE'))")
+    env = {k: v for k, v in os.environ.items() if k != "NO_ALBUMENTATIONS_UPDATE"}
+    for preset, expected in ((None, "1"), ("0", "0")):
+        if preset is not None:
+            env["NO_ALBUMENTATIONS_UPDATE"] = preset
+        result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                                check=False, env=env)
+        assert result.returncode == 0, result.stderr
+        assert result.stdout.strip() == expected
 
 
 def test_public_names() -> None:
