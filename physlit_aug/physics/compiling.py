@@ -1,8 +1,9 @@
 """Whether ``torch.compile`` is tracing (code that picks a form inductor fuses better asks this),
 and small constant tensors that stay constants there.
 
-``torch.compiler.is_compiling`` came with torch 2.3; on 2.1 and 2.2 the same answer comes from
-``torch._dynamo``. Under tracing the answer is a constant, so the branch costs nothing.
+Under tracing :func:`is_compiling` is a constant, so the branch costs nothing. ``torch._dynamo``
+is imported only where a size is marked dynamic (it takes about 1.5 s to import, which
+``import physlit_aug`` and the CLI's ``--help`` should not pay).
 """
 
 from __future__ import annotations
@@ -13,18 +14,10 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
-import torch._dynamo
 from torch import Tensor
 
-if hasattr(torch.compiler, "is_compiling"):
-    is_compiling = torch.compiler.is_compiling
-else:  # torch 2.1 and 2.2
-
-    def is_compiling() -> bool:
-        """Whether ``torch.compile`` is tracing the caller."""
-        import torch._dynamo
-
-        return bool(torch._dynamo.is_compiling())
+is_compiling = torch.compiler.is_compiling
+"""Whether ``torch.compile`` is tracing the caller."""
 
 
 def constant(values: tuple[float, ...], dtype: torch.dtype, device: torch.device) -> Tensor:
@@ -48,6 +41,8 @@ def mark_dynamic_dims(tensor: Tensor | None, dims: Sequence[int]) -> None:
     all their sizes instead of a recompile per size); sizes 0 and 1 keep their own graph."""
     if tensor is None:
         return
+    import torch._dynamo
+
     for dim in dims:
         torch._dynamo.maybe_mark_dynamic(tensor, dim)
 
