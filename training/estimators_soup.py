@@ -1,11 +1,11 @@
-"""Weight-space interpolation of two bundled-estimator releases (WiSE-FT, Wortsman et al. 2022).
+"""Weight-space interpolation of two estimator weight sets (WiSE-FT, Wortsman et al. 2022).
 
     python -m training.estimators_soup --base physlit_aug/assets \\
         --tuned runs/estimators_v2/assets --config training/configs/estimators_v2.yaml \\
         --pool-dir runs/estimators_v2/pool --alphas 0.3 0.5 0.7 1.0 \\
         --max-normals-increase-deg 0.5 --out runs/estimators_v2/soup
 
-A net fine-tuned on wider data (``--tuned``, e.g. phase 3) from another (``--base``, the release
+A net fine-tuned on wider data (``--tuned``, e.g. phase 3) from another (``--base``, the weights
 it started from) forgets some of the base's domain. Interpolating their weights, ``(1 - a) base +
 a tuned`` (parameters and BatchNorm statistics; both come from one lineage, so they lie in one
 basin), trades the two: Wortsman et al., "Robust fine-tuning of zero-shot models", CVPR 2022,

@@ -451,7 +451,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--no-retinex", action="store_true", help="skip the Retinex baseline")
     parser.add_argument("--assets", default=None,
                         help="folder with the bundled weights to evaluate (default: the "
-                             "released ones); sets --depth and --intrinsics to bundled:DIR")
+                             "bundled ones); sets --depth and --intrinsics to bundled:DIR")
     parser.add_argument("--mitsuba", default=None, metavar="DIR",
                         help="also evaluate on the path-traced eval shards in DIR "
                              "(training/render_mitsuba.py --split eval)")
@@ -461,7 +461,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                         help="skip the held-out procedural rooms (and photos, timing)")
     parser.add_argument("--record", action="store_true",
                         help="write the headline metrics into the manifest of --assets "
-                             "(default: the released nets' physlit_aug/assets)")
+                             "(default: the bundled nets in physlit_aug/assets)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.assets is not None:

@@ -1,4 +1,4 @@
-"""training.estimators_soup: weight-space interpolation of two estimator releases."""
+"""training.estimators_soup: weight-space interpolation of two estimator weight sets."""
 
 from __future__ import annotations
 
