@@ -48,6 +48,7 @@ from benchmarks.value_study.data import (
     load_data,
 )
 from benchmarks.value_study.scenes import ALBEDO_CLASSES, SHAPES, TEST_FAMILIES, TRAIN_FAMILY
+from physlit_aug.bench.agreement import spearman as agreement_spearman
 
 ROOT = Path(__file__).resolve().parents[2]
 RESULTS_DIR = ROOT / "benchmarks" / "results"
@@ -184,12 +185,10 @@ def summarise(runs: list[dict[str, float]]) -> dict[str, dict[str, float]]:
 
 
 def spearman(x: Sequence[float], y: Sequence[float]) -> float:
-    """Spearman's rank correlation (NaN when either side is constant: no ranking to compare)."""
-    from scipy.stats import spearmanr
-
-    if np.ptp(np.asarray(x)) == 0 or np.ptp(np.asarray(y)) == 0:
-        return float("nan")
-    return float(spearmanr(x, y).statistic)
+    """Spearman's rank correlation (:func:`physlit_aug.bench.agreement.spearman`); NaN when
+    either side is constant (no ranking to compare), as the results' JSON records it."""
+    value = agreement_spearman(x, y)
+    return float("nan") if value is None else value
 
 
 BENCHMARKS = {"relit mean": "physlit-aug bench build copies (severities 1-5, mean)",

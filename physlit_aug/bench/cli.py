@@ -19,6 +19,7 @@ from physlit_aug.cli_common import (
     add_estimator_arguments,
     add_file_job_arguments,
     argument_type,
+    positive_int,
     report_error,
     report_failure,
     user_errors,
@@ -27,13 +28,6 @@ from physlit_aug.cli_common import (
 __all__ = ["EXIT_INTERRUPTED", "EXIT_USAGE", "add_bench_parser"]
 
 _argument_type = argument_type
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value <= 0:
-        raise ValueError(f"expected a positive integer, got {text}")
-    return value
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
@@ -187,13 +181,13 @@ def add_bench_parser(commands: Any) -> argparse.ArgumentParser:
     evaluate.add_argument("--no-plot", action="store_true", help="JSON only (no matplotlib)")
     evaluate.add_argument("--severities", type=severities, default=None,
                           help="subset to evaluate (default: every severity_<s> folder)")
-    evaluate.add_argument("--batch-size", type=_argument_type(_positive_int), default=32,
+    evaluate.add_argument("--batch-size", type=positive_int, default=32,
                           help="images per batch")
     evaluate.add_argument("--device", default="cpu", help="torch device (default cpu)")
     evaluate.add_argument("--workers", type=int, default=0, help="DataLoader workers")
-    evaluate.add_argument("--size", type=_argument_type(_positive_int), default=224,
+    evaluate.add_argument("--size", type=positive_int, default=224,
                           help="center-crop side (default 224)")
-    evaluate.add_argument("--resize", type=_argument_type(_positive_int), default=None,
+    evaluate.add_argument("--resize", type=positive_int, default=None,
                           help="shorter side before the crop (default size / 0.875)")
     evaluate.add_argument("--mean", type=float, nargs=3, default=list(IMAGENET_MEAN),
                           metavar=("R", "G", "B"), help="normalisation mean (ImageNet)")
