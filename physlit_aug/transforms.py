@@ -290,7 +290,6 @@ class PhysicsRelight(nn.Module):
                                fit_smoothness=fit_smoothness, compiled=compiled)
         if config.seed is None:
             config = config.replace(seed=int(torch.randint(0, 2**62, (1,)).item()))
-        self.config = config
         self.severity = config.severity
         self.p = config.p
         self.seed: int = config.seed  # type: ignore[assignment]  # drawn above when None
@@ -324,6 +323,16 @@ class PhysicsRelight(nn.Module):
         """The transform of a :class:`~physlit_aug.config.RelightConfig` (what the adapters
         build theirs from); ``kwargs``: the core-only arguments (``mode``, ``directions``, ...)."""
         return cls(**config.transform_kwargs(), **kwargs)
+
+    @property
+    def config(self) -> RelightConfig:
+        """The settings as one validated :class:`~physlit_aug.config.RelightConfig`, read from
+        the attributes (so an attribute set after construction shows here)."""
+        return RelightConfig(severity=self.severity, p=self.p, seed=self.seed, depth=self.depth,
+                             intrinsics=self.intrinsics, fov_deg=self.fov_deg,
+                             shadows=self.shadows, max_side=self.max_side,
+                             auto_exposure=self.auto_exposure,
+                             fit_smoothness=self.fit_smoothness, compiled=self.compiled)
 
     def extra_repr(self) -> str:
         return (f"severity={self.severity}, p={self.p}, seed={self.seed}, shadows={self.shadows}, "

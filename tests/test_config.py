@@ -73,3 +73,6 @@ def test_a_seed_of_none_is_drawn_once() -> None:
     torch.manual_seed(0)
     t = PhysicsRelight(seed=None)
     assert isinstance(t.seed, int) and t.config.seed == t.seed
+    flipped = not t.auto_exposure
+    t.auto_exposure = flipped  # the config is read from the attributes, never a stale copy
+    assert t.config.auto_exposure is flipped
