@@ -20,7 +20,10 @@ pixel at the same fraction of that scene's depth there, its intensity scaled by 
 scene's depth scale at the anchor (so that it delivers the same irradiance there; estimated
 depth has no metric scale). Compared, on the same scenes:
 
-(a) ``estimated scene``: the default (or ``--weights``) estimators;
+(a) ``estimated scene``: the default (or ``--weights``) estimators, with their mirror
+    confidence (the relight keeps only the smooth part of its change where the estimate of the
+    image and of its mirror disagree, :mod:`physlit_aug.physics.fallback`); also the same scene
+    without that fallback (its confidence dropped);
 (b) ``true scene``: depth, normals and albedo from the renderer's AOVs (shading = image / albedo),
     the sky (no surface) left unchanged;
 (c) ``oracle: best global gain``: one gain per channel fitted to the target by least squares in
@@ -30,8 +33,9 @@ depth has no metric scale). Compared, on the same scenes:
     and normals (the true geometry);
 (e) ``pa.relight``: the public function with ``fit_lighting(image, scene)`` plus the added
     light, on the estimated scene (no shadows, the estimate's own shading as the denominator);
-(f) the estimated scene's relight with its change (in linear RGB) blurred like the high-pass
-    below: what falling back to the smooth part of the change everywhere would give.
+(f) the estimated scene's relight without the fallback, its change (in linear RGB) blurred
+    like the high-pass below: what falling back to the smooth part of the change everywhere, and
+    in the additive domain, would give.
 
 Reported: PSNR (sRGB) and SSIM against the exact render, the **recovered share**
 ``(a - c) / (b - c)`` of mean PSNR, by scene group (indoor lamp / outdoor sun); the estimators'
@@ -83,8 +87,9 @@ BATCH = 16
 ESTIMATED, TRUE = "estimated scene", "true scene"
 GAIN = "oracle: best global gain"
 SMOOTHED = "estimated scene, its change low-passed"
+NO_FALLBACK = "estimated scene without the fallback (confidence dropped)"
 PUBLIC = "pa.relight, estimated scene (fit + added light, no shadows)"
-METHODS = (ESTIMATED, TRUE, "estimated scene with the true normals",
+METHODS = (ESTIMATED, NO_FALLBACK, TRUE, "estimated scene with the true normals",
            "estimated scene with the true albedo and shading",
            "estimated scene with the true depth and normals",
            PUBLIC, SMOOTHED, "unchanged", GAIN, "oracle: best quadratic gain field")
@@ -259,7 +264,8 @@ def relight_all(data: dict[str, Tensor], estimated: pa.SceneEstimate,
     """Every method's sRGB output for one batch of scenes."""
     image, exact = data["image_srgb"], data["target_srgb"]
     truth = true_scene(data)
-    scenes = {ESTIMATED: estimated, TRUE: truth}
+    scenes = {ESTIMATED: estimated, NO_FALLBACK: dataclasses.replace(estimated, confidence=None),
+              TRUE: truth}
     scenes.update({name: with_true(estimated, truth, fields) for name, fields in SWAPS.items()})
     outputs = {}
     for name, scene in scenes.items():
@@ -271,7 +277,7 @@ def relight_all(data: dict[str, Tensor], estimated: pa.SceneEstimate,
     outputs[PUBLIC] = public_relight(image, estimated, relight_params(data, estimated))
     source, target = srgb_to_linear(image), srgb_to_linear(exact)
     # The graceful-failure reference: only the smooth part of the estimated relight's change.
-    change = srgb_to_linear(outputs[ESTIMATED]) - source
+    change = srgb_to_linear(outputs[NO_FALLBACK]) - source
     outputs[SMOOTHED] = linear_to_srgb_clipped(source + change - high_pass(change))
     outputs["unchanged"] = image
     outputs[GAIN] = linear_to_srgb_clipped(fit_gain_field(source, target, 0))

@@ -4,12 +4,13 @@ An entry stores only what cannot be recomputed cheaply from the image: the estim
 normals and shading on a coarse grid (:class:`CompactScene`, float16, short side
 :data:`CACHE_SHORT_SIDE`: the resolution the bundled networks predict at for images of 128
 pixels and more, so little is lost), the camera, the valid-depth mask where it is not all valid,
-and the image's fitted SH lighting. The full-resolution scene is rebuilt from the image by
-:func:`expand_scene`, the same way :func:`~physlit_aug.estimators.api.estimate` brings
-working-resolution estimates to full resolution: depth, normals and shading upsampled, the
-albedo ``I / S`` from the image (paint edges stay sharp), then the least-squares shading and the
-residual. A 256 x 256 image costs 57 KB (14 bytes per grid cell on a 64 x 64 grid), against
-1.7 MB for the full float16 maps.
+the estimate's confidence and the image's fitted SH lighting. The full-resolution scene is
+rebuilt from the image by :func:`expand_scene`, the same way
+:func:`~physlit_aug.estimators.api.estimate` brings working-resolution estimates to full
+resolution: depth, normals and shading upsampled, the albedo ``I / S`` from the image (paint
+edges stay sharp), then the least-squares shading and the residual. A 256 x 256 image costs
+61 KB (15 bytes per grid cell on a 64 x 64 grid: the maps in float16, the confidence in one
+byte), against 1.7 MB for the full float16 maps.
 
 One safetensors file per image, with JSON metadata: the format version
 (:data:`CACHE_FORMAT`) and the SHA-256 of the stored tensors' bytes. An entry of another format
@@ -48,6 +49,9 @@ CACHE_FORMAT = 2
 
 CACHE_SHORT_SIDE = 64
 """Short side of the grid an entry's maps are stored on (never above the image's own)."""
+
+CONFIDENCE_LEVELS = 255
+"""The stored confidence is ``round(c * 255)`` in one byte."""
 
 SHADING_RIDGE = 1e-4
 """Weight of the stored shading in the rebuilt least-squares shading (as in ``estimate``)."""
@@ -105,7 +109,9 @@ class CompactScene:
 
     ``depth`` ``(B,1,h,w)``, ``normals`` ``(B,3,h,w)``, ``shading`` ``(B,1|3,h,w)`` (the
     estimators' shading, ``E / pi``), ``K`` ``(B,3,3)`` for the grid, ``mask`` ``(B,1,h,w)`` bool
-    or None (all valid). Float maps are float16 when stored, any float dtype in memory.
+    or None (all valid), ``confidence`` ``(B,1,h,w)`` in ``[0, 1]`` or None (the scene's
+    :attr:`~physlit_aug.physics.scene.SceneEstimate.confidence`). Float maps are float16 when
+    stored (the confidence in 256 levels, one byte), any float dtype in memory.
     """
 
     depth: Tensor
@@ -113,6 +119,7 @@ class CompactScene:
     shading: Tensor
     K: Tensor
     mask: Tensor | None = None
+    confidence: Tensor | None = None
 
     @property
     def grid(self) -> tuple[int, int]:
@@ -160,7 +167,9 @@ def compact_scene(scene: SceneEstimate, short_side: int = CACHE_SHORT_SIDE,
         depth=_resample(scene.depth.float(), grid).to(dtype),
         normals=_unit(_resample(scene.normals.float(), grid)).to(dtype),
         shading=_resample(scene.shading.float(), grid).to(dtype),
-        K=resize_intrinsics(scene.K.float(), (height, width), grid), mask=mask)
+        K=resize_intrinsics(scene.K.float(), (height, width), grid), mask=mask,
+        confidence=None if scene.confidence is None
+        else _resample(scene.confidence.float(), grid).clamp(0.0, 1.0).to(dtype))
 
 
 def expand_scene(image: Tensor, compact: CompactScene,
@@ -195,9 +204,12 @@ def expand_scene(image: Tensor, compact: CompactScene,
     if maps.mask is not None:
         mask = F.interpolate(maps.mask.float(), size=full, mode="nearest") > 0.5
     K = resize_intrinsics(maps.K.to(image.dtype), maps.grid, full)
+    confidence = (None if maps.confidence is None
+                  else _resample(maps.confidence, full).clamp(0.0, 1.0))
     return SceneEstimate(depth=_resample(maps.depth, full).clamp_min(1e-6),
                          normals=_unit(_resample(maps.normals, full)), albedo=albedo,
-                         shading=shading, K=K, residual=linear - albedo * shading, mask=mask)
+                         shading=shading, K=K, residual=linear - albedo * shading, mask=mask,
+                         confidence=confidence)
 
 
 def tensors_checksum(tensors: dict[str, Tensor]) -> str:
@@ -259,6 +271,8 @@ class SceneCache:
             return None
         try:
             lighting = Lighting(sh=tensors.pop("lighting_sh").float())
+            if "confidence" in tensors:
+                tensors["confidence"] = tensors["confidence"].float() / CONFIDENCE_LEVELS
             compact = CompactScene(**tensors)
             if compact.depth.ndim != 4 or compact.normals.shape[1] != 3:
                 raise ValueError(f"unexpected map shapes {compact.depth.shape}")
@@ -291,6 +305,9 @@ class SceneCache:
         tensors = {f.name: getattr(compact, f.name).contiguous() for f in fields(compact)
                    if getattr(compact, f.name) is not None}
         tensors["K"] = tensors["K"].float()
+        if "confidence" in tensors:
+            tensors["confidence"] = (tensors["confidence"].float().clamp(0.0, 1.0)
+                                     * CONFIDENCE_LEVELS).round().to(torch.uint8)
         tensors["lighting_sh"] = lighting.sh.detach().float().cpu().contiguous()
         info = {**(metadata or {}), "format": str(CACHE_FORMAT),
                 "sha256": tensors_checksum(tensors)}

@@ -19,6 +19,7 @@ from physlit_aug.estimators.api import estimate
 from physlit_aug.image_types import batch_to_image, image_to_batch
 from physlit_aug.physics import shading
 from physlit_aug.physics.color import srgb_to_linear
+from physlit_aug.physics.fallback import smooth_change
 from physlit_aug.physics.fitting import ALBEDO_FIT_FLOOR, FIT_SMOOTHNESS, fit_linear_lighting
 from physlit_aug.physics.lights import Lighting, match_lighting
 from physlit_aug.physics.scene import SceneEstimate, match_scene
@@ -91,6 +92,9 @@ def relight(image: Tensor, lighting: Lighting, scene: SceneEstimate | None = Non
             (:func:`physlit_aug.estimate`) when not given.
         visibility: optional per-light visibility ``(B,N+M,H,W)`` (shadows).
 
+    Where ``scene.confidence`` is low, only the smooth part of the change is kept
+    (:mod:`physlit_aug.physics.fallback`).
+
     Returns:
         The relit image, same shape, dtype and device as ``image``.
     """
@@ -103,6 +107,8 @@ def relight(image: Tensor, lighting: Lighting, scene: SceneEstimate | None = Non
     lighting = match_lighting(lighting, b, batch.device, work_dtype)
     _check_visibility(visibility, lighting, b, height, width)
     out = shading.relight(batch, lighting, scene, visibility)
+    if scene.confidence is not None:
+        out = smooth_change(batch, out, scene.confidence)
     return batch_to_image(out, unbatched, dtype)
 
 

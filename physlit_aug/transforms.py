@@ -69,6 +69,7 @@ from physlit_aug.physics.cached import (
 )
 from physlit_aug.physics.color import linear_to_srgb_clipped, srgb_to_linear
 from physlit_aug.physics.compiling import is_compiling
+from physlit_aug.physics.fallback import smooth_change
 from physlit_aug.physics.fitting import (
     FIT_SMOOTHNESS,
     fit_linear_lighting,
@@ -169,6 +170,13 @@ def shade_srgb(prepared: PreparedRelight, lighting: Lighting,
     else:
         relit = relight_prepared(prepared, lighting, visibility)
     return linear_to_srgb_clipped(relit)
+
+
+def fall_back(context: RelightContext, out: Tensor) -> Tensor:
+    """``out`` with its change kept only in its smooth part where the scene's confidence is
+    low (:func:`~physlit_aug.physics.fallback.smooth_change`); as it is without a confidence."""
+    confidence = context.scene.confidence
+    return out if confidence is None else smooth_change(context.image, out, confidence)
 
 
 def compiled_visibility(scene: SceneEstimate, params: RelightParams,
@@ -372,7 +380,7 @@ class PhysicsRelight(nn.Module):
         """Identity of everything scene estimation depends on (a cache key component)."""
         depth = "given" if given_depth else self.depth_estimator.identity
         return (f"depth={depth};intrinsics={self.decomposer.identity};"
-                f"fov={self.fov_deg};max_side={self.max_side}")
+                f"fov={self.fov_deg};max_side={self.max_side};mirror={not given_depth}")
 
     def estimate_scene(self, image: Tensor,
                        depth: Tensor | DepthEstimator | None = None) -> SceneEstimate:
@@ -547,6 +555,7 @@ class PhysicsRelight(nn.Module):
             out = self._relight_strips(context, lighting, visibility)
         else:
             out = shade_srgb(context.prepared, lighting, visibility)
+        out = fall_back(context, out)
         if bool(params.applied.all()):
             return out
         return torch.where(params.applied.view(-1, 1, 1, 1), out, image)
@@ -584,7 +593,8 @@ class PhysicsRelight(nn.Module):
         if self.shadows:
             visibility = compiled_visibility(context.scene, params, context.shadow)
             channels = (0, 1)
-        out = compiled_shade_srgb(context.prepared, lighting, visibility, channels)
+        out = fall_back(context, compiled_shade_srgb(context.prepared, lighting, visibility,
+                                                     channels))
         return torch.where(params.applied.view(-1, 1, 1, 1), out, image)
 
     @torch.no_grad()

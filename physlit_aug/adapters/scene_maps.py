@@ -6,6 +6,7 @@ SceneCache`) and travels with the sample as per-pixel maps, channel-first::
     channel 0      depth (> 0; 0 marks a hole, e.g. uncovered by padding)
     channels 1-3   unit normals, OpenCV camera frame (x right, y down, toward the camera)
     channels 4..   the estimators' shading E / pi (1 or 3 channels)
+    last           the estimate's confidence in [0, 1], when the scene has one (6 or 8 channels)
 
 It is a subclass of ``tv_tensors.Mask``, so torchvision v2 transforms move it with the image:
 crops and padding cut or extend it (padding makes holes whatever the ``fill``), resizes and
@@ -53,9 +54,13 @@ NORMAL_CHANNELS = slice(1, 4)
 SHADING_START = 4
 
 
+CHANNELS = {5: (1, False), 6: (1, True), 7: (3, False), 8: (3, True)}
+"""Channel count -> (shading channels, whether the last channel is the confidence)."""
+
+
 class SceneMaps(tv_tensors.Mask):
-    """Depth, normals and shading of an image, ``(5|7,H,W)`` or ``(B,5|7,H,W)`` float (see the
-    module docstring for the channels)."""
+    """Depth, normals, shading and confidence of an image, ``(C,H,W)`` or ``(B,C,H,W)`` float
+    with ``C`` in 5..8 (see the module docstring for the channels)."""
 
 
 def scene_maps(scene: SceneEstimate | CompactScene, size: tuple[int, int] | None = None
@@ -71,19 +76,20 @@ def scene_maps(scene: SceneEstimate | CompactScene, size: tuple[int, int] | None
         >>> scene_maps(scene).shape
         torch.Size([1, 5, 32, 32])
     """
-    depth, normals, shading = scene.depth.float(), scene.normals.float(), scene.shading.float()
-    target = size if size is not None else (int(depth.shape[-2]), int(depth.shape[-1]))
-    if tuple(depth.shape[-2:]) != tuple(target):
-        depth, normals, shading = (
-            torch.nn.functional.interpolate(x, size=target, mode="bilinear",
-                                            align_corners=False) for x in (depth, normals,
-                                                                           shading))
+    maps = [scene.depth.float(), scene.normals.float(), scene.shading.float()]
+    if scene.confidence is not None:
+        maps.append(scene.confidence.float())
+    target = size if size is not None else (int(maps[0].shape[-2]), int(maps[0].shape[-1]))
+    if tuple(maps[0].shape[-2:]) != tuple(target):
+        maps = [torch.nn.functional.interpolate(x, size=target, mode="bilinear",
+                                                align_corners=False) for x in maps]
+    depth = maps[0]
     if scene.mask is not None:
         mask = scene.mask
         if tuple(mask.shape[-2:]) != tuple(target):
             mask = torch.nn.functional.interpolate(mask.float(), size=target) > 0.5
         depth = torch.where(mask, depth, torch.zeros_like(depth))
-    return SceneMaps(torch.cat([depth, normals, shading], dim=1))
+    return SceneMaps(torch.cat([depth, *maps[1:]], dim=1))
 
 
 def maps_to_scene(image: Tensor, maps: Tensor, fov_deg: float | None = None) -> SceneEstimate:
@@ -96,9 +102,11 @@ def maps_to_scene(image: Tensor, maps: Tensor, fov_deg: float | None = None) -> 
     if plain.ndim == 3:
         plain = plain[None]
     batch, _, height, width = image.shape
-    if plain.ndim != 4 or plain.shape[1] not in (SHADING_START + 1, SHADING_START + 3):
-        raise ValueError(f"SceneMaps must have shape (5|7,H,W) or (B,5|7,H,W), got "
-                         f"{tuple(maps.shape)}")
+    if plain.ndim != 4 or plain.shape[1] not in CHANNELS:
+        raise ValueError(f"SceneMaps must have shape (C,H,W) or (B,C,H,W) with C in 5..8 "
+                         f"(depth, normals, 1 or 3 shading channels, optionally the confidence), "
+                         f"got {tuple(maps.shape)}")
+    shading_channels, has_confidence = CHANNELS[int(plain.shape[1])]
     if tuple(plain.shape[-2:]) != (height, width):
         raise ValueError(f"SceneMaps are {tuple(plain.shape[-2:])}, the image is "
                          f"{(height, width)}: move them with the same transforms")
@@ -115,8 +123,11 @@ def maps_to_scene(image: Tensor, maps: Tensor, fov_deg: float | None = None) -> 
         mask = valid
     K = intrinsics_from_fov(DEFAULT_FOV_DEG if fov_deg is None else float(fov_deg), height,
                             width, batch_size=batch, device=image.device, dtype=image.dtype)
+    shading_end = SHADING_START + shading_channels
+    confidence = plain[:, shading_end:].clamp(0.0, 1.0) if has_confidence else None
     compact = CompactScene(depth=depth, normals=plain[:, NORMAL_CHANNELS],
-                           shading=plain[:, SHADING_START:].clamp_min(0.0), K=K, mask=mask)
+                           shading=plain[:, SHADING_START:shading_end].clamp_min(0.0), K=K,
+                           mask=mask, confidence=confidence)
     return expand_scene(image, compact)
 
 

@@ -34,6 +34,7 @@ from torch import Tensor
 
 from physlit_aug.estimators.base import (
     DepthEstimator,
+    DepthPrediction,
     IntrinsicDecomposer,
     check_decomposition,
     check_depth_prediction,
@@ -46,6 +47,7 @@ from physlit_aug.estimators.depth import GivenDepth
 from physlit_aug.estimators.retinex import least_squares_shading
 from physlit_aug.image_types import image_to_batch
 from physlit_aug.physics.color import srgb_to_linear
+from physlit_aug.physics.fallback import mirror_back, mirror_confidence
 from physlit_aug.physics.geometry import DEFAULT_FOV_DEG, depth_to_normals, intrinsics_from_fov
 from physlit_aug.physics.scene import SceneEstimate
 
@@ -131,6 +133,14 @@ def _camera(K: Tensor | None, fov_deg: float | Tensor | None, batch: int, height
     return None
 
 
+def _normals(prediction: DepthPrediction, depth: Tensor, K: Tensor,
+             discontinuity_threshold: float | None) -> Tensor:
+    """The estimator's unit normals, or those of its depth."""
+    if prediction.normals is not None:
+        return _unit(prediction.normals.to(device=depth.device, dtype=depth.dtype))
+    return depth_to_normals(depth, K, discontinuity_threshold)
+
+
 def _depth_estimator(depth: object) -> DepthEstimator:
     if depth is None:
         return get_depth_estimator(DEFAULT_DEPTH_ESTIMATOR)
@@ -152,6 +162,7 @@ def estimate(
     *,
     max_side: int = DEFAULT_MAX_SIDE,
     discontinuity_threshold: float | None = DEFAULT_DISCONTINUITY_THRESHOLD,
+    mirror: bool = True,
 ) -> SceneEstimate:
     """Estimate depth, normals, albedo and shading of sRGB images (see the module docstring).
 
@@ -175,12 +186,18 @@ def estimate(
         max_side: longer side of the working resolution.
         discontinuity_threshold: relative depth jump treated as a boundary when computing
             normals from depth (``None``: plain central differences).
+        mirror: also run the depth estimator on the left-right mirrored image: the normals are
+            the mean of the two estimates and ``confidence`` their agreement
+            (:func:`~physlit_aug.physics.fallback.mirror_confidence`), so that a relight keeps
+            only the smooth part of its change where they disagree. Not for depth given at full
+            resolution (a :class:`~physlit_aug.estimators.depth.GivenDepth` scene has no
+            confidence: it is trusted).
 
     Returns:
         A batched :class:`SceneEstimate` (batch 1 for a single image) at the image's
         resolution with ``depth``, ``normals``, ``albedo``, ``shading`` (``I = A S`` in linear
-        RGB where the albedo is not clipped), ``K``, ``residual = I - A S`` and ``mask`` (valid
-        depth).
+        RGB where the albedo is not clipped), ``K``, ``residual = I - A S``, ``mask`` (valid
+        depth) and, with ``mirror``, ``confidence``.
 
     Raises:
         ValueError / TypeError: invalid arguments (named in the message), an image below 16
@@ -233,10 +250,20 @@ def estimate(
     K_pred = K_full if at_full else K_work
     mask_pred = (torch.ones_like(pred_depth, dtype=torch.bool) if prediction.mask is None
                  else prediction.mask.to(target))
-    if prediction.normals is not None:
-        normals_pred = _unit(prediction.normals.to(device=target, dtype=dtype))
-    else:
-        normals_pred = depth_to_normals(pred_depth, K_pred, discontinuity_threshold)
+    normals_pred = _normals(prediction, pred_depth, K_pred, discontinuity_threshold)
+    confidence_full = None
+    if mirror and not at_full:
+        # Test-time mirroring: the mean normal is more accurate than either, and where the two
+        # disagree the estimate is not to be trusted (physlit_aug.physics.fallback).
+        mirrored = check_depth_prediction("depth estimator output (mirrored image)",
+                                          estimator(work_image.flip(-1)), batch, *pred_size)
+        K_mirrored = K_pred.clone()
+        K_mirrored[:, 0, 2] = (pred_size[1] - 1) - K_pred[:, 0, 2]
+        normals_back = mirror_back(_normals(mirrored, mirrored.depth.to(device=target, dtype=dtype),
+                                            K_mirrored, discontinuity_threshold))
+        confidence_full = _resize(mirror_confidence(normals_pred, normals_back),
+                                  full).clamp(0.0, 1.0)
+        normals_pred = _unit(normals_pred + normals_back)
 
     depth_full = _resize(pred_depth, full)
     normals_full = _unit(_resize(normals_pred, full))
@@ -261,7 +288,8 @@ def estimate(
     shading = least_squares_shading(image_linear, albedo, prior, ridge=SHADING_RIDGE)
     residual = image_linear - albedo * shading
     scene = SceneEstimate(depth=depth_full, normals=normals_full, albedo=albedo,
-                          shading=shading, K=K_full, residual=residual, mask=mask_full)
+                          shading=shading, K=K_full, residual=residual, mask=mask_full,
+                          confidence=confidence_full)
     if storage_dtype is not None and storage_dtype != dtype:
         scene = scene.to(dtype=storage_dtype)
     return scene

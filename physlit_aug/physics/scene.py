@@ -15,6 +15,9 @@ specular       (B,3,H,W)     optional: specular radiance present in the image
 roughness      (B,1,H,W)     optional: perceptual roughness in [0, 1] (GGX ``alpha = r^2``)
 f0             (B,3,H,W)     optional: Fresnel reflectance at normal incidence in [0, 1]
 mask           (B,1,H,W)     optional: bool, pixels with valid geometry (False: sky, void)
+confidence     (B,1,H,W)     optional: trust in the estimate per pixel, in [0, 1]; a relight
+                             keeps only the smooth part of its change where it is low
+                             (:mod:`physlit_aug.physics.fallback`)
 =============  ============  ===============================================================
 
 A scene without ``roughness`` and ``f0`` renders diffuse only.
@@ -31,7 +34,8 @@ from torch import Tensor
 from physlit_aug import checks
 from physlit_aug.physics.vectors import normalize
 
-_OPTIONAL_CHANNELS = {"residual": 3, "specular": 3, "roughness": 1, "f0": 3, "mask": 1}
+_OPTIONAL_CHANNELS = {"residual": 3, "specular": 3, "roughness": 1, "f0": 3, "mask": 1,
+                      "confidence": 1}
 
 
 @dataclass(frozen=True)
@@ -58,6 +62,7 @@ class SceneEstimate:
     roughness: Tensor | None = None
     f0: Tensor | None = None
     mask: Tensor | None = None
+    confidence: Tensor | None = None
 
     def __post_init__(self) -> None:
         for name in ("depth", "normals", "albedo", "shading", "K"):
@@ -85,7 +90,7 @@ class SceneEstimate:
                     raise TypeError(f"SceneEstimate.mask must be bool, got {value.dtype}")
                 continue
             checks.check_floating(f"SceneEstimate.{name}", value)
-            if name in ("roughness", "f0"):
+            if name in ("roughness", "f0", "confidence"):
                 checks.check_finite_in_range(f"SceneEstimate.{name}", value, 0.0, 1.0)
             else:
                 checks.check_finite_in_range(f"SceneEstimate.{name}", value)

@@ -186,7 +186,8 @@ def test_large_images_run_at_a_bounded_resolution_and_keep_sharp_albedo() -> Non
     image = linear_to_srgb(albedo_true * y)
     spy, decomposer = SpyDepth(with_K=True), SpyDecomposer()
     scene = estimate(image, depth=spy, intrinsics=decomposer, max_side=128)
-    assert spy.sizes == [(1, 3, 64, 128)] and decomposer.sizes == [(1, 3, 64, 128)]
+    # Twice (the image and its mirror), both at the working resolution.
+    assert spy.sizes == [(1, 3, 64, 128)] * 2 and decomposer.sizes == [(1, 3, 64, 128)]
     assert scene.size == (height, width) and scene.albedo.shape == (1, 3, height, width)
     # The estimator's K (75 degrees at 64x128) is carried to full resolution.
     assert float(fov_from_intrinsics(scene.K, width)) == pytest.approx(75.0, abs=1e-3)

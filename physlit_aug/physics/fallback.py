@@ -1,0 +1,94 @@
+"""Graceful failure: where the scene estimate is unreliable, keep only the smooth part of a relight.
+
+A relight multiplies each pixel by the change of its shading. Where the estimated normals or
+depth are wrong, that change carries the estimate's errors (blotches, false edges) into the
+image. :func:`smooth_change` keeps the change as computed where the scene's ``confidence`` is 1
+and replaces it by its low-passed version where the confidence is 0, in the log domain of the
+sRGB ratio ``relit / image``, so a uniform gain passes unchanged and the image's own texture
+is never blurred (only the change is).
+
+The confidence comes from the estimators' agreement with themselves
+(:func:`mirror_confidence`): the scene is estimated from the image and from its mirror image,
+and pixels whose two normals disagree are not trusted. On the path-traced evaluation scenes the
+disagreement ranks the normals' true error (Spearman 0.41; the quarter of pixels that disagree
+most have a median error of 34 deg against 13 deg elsewhere,
+``benchmarks/results/transfer_eval.md``).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+CONFIDENCE_DEG = 10.0
+"""Angle between the two normal estimates at which the confidence is ``exp(-1)``."""
+
+SMOOTH_CELLS = 20
+"""The smooth part of a change is its average over cells of ``1 / SMOOTH_CELLS`` of the image's
+longer side (8 pixels at 160), bilinearly interpolated: shading from lights, not from surface
+detail."""
+
+RATIO_EPS = 1.0 / 64.0
+"""Offset of the sRGB values in the log ratio (dark pixels' ratios stay finite and tame)."""
+
+
+def mirror_confidence(normals: Tensor, mirrored: Tensor) -> Tensor:
+    """Per-pixel confidence ``exp(-(angle / CONFIDENCE_DEG)^2)`` in ``[0, 1]``, ``(B,1,H,W)``.
+
+    Args:
+        normals: unit normals ``(B,3,H,W)`` estimated from the image.
+        mirrored: unit normals estimated from the left-right mirrored image, mirrored back
+            (pixels and the x component), ``(B,3,H,W)``.
+    """
+    cosine = (normals * mirrored).sum(dim=1, keepdim=True).clamp(-1.0, 1.0)
+    angle = torch.rad2deg(torch.arccos(cosine))
+    return torch.exp(-(angle / CONFIDENCE_DEG).square())
+
+
+def mirror_back(normals: Tensor) -> Tensor:
+    """Normals of a left-right mirrored image brought back to the original: pixels flipped,
+    the x component negated."""
+    back = normals.flip(-1)
+    return torch.cat([-back[:, :1], back[:, 1:]], dim=1)
+
+
+def low_pass(x: Tensor) -> Tensor:
+    """The smooth part of ``x`` ``(B,C,H,W)``: cell averages (:data:`SMOOTH_CELLS` over the
+    longer side), bilinearly interpolated back to ``(H, W)``."""
+    height, width = x.shape[-2:]
+    cell = max(1, round(max(height, width) / SMOOTH_CELLS))
+    if cell == 1:
+        return x
+    small = F.avg_pool2d(x, cell, cell, ceil_mode=True, count_include_pad=False)
+    return F.interpolate(small, size=(height, width), mode="bilinear", align_corners=False)
+
+
+def smooth_change(image: Tensor, relit: Tensor, confidence: Tensor) -> Tensor:
+    """``relit`` with its change from ``image`` falling back to the smooth part where
+    ``confidence`` is low.
+
+    ``out = (image + e) * exp(c * r + (1 - c) * low_pass(r)) - e`` with
+    ``r = log((relit + e) / (image + e))`` (sRGB, ``e`` = :data:`RATIO_EPS`), clipped to
+    ``[0, 1]``.
+
+    Args:
+        image: the input sRGB batch ``(B,3,H,W)`` in ``[0, 1]``.
+        relit: its relight, same shape.
+        confidence: ``(B,1,H,W)`` in ``[0, 1]`` (1: the relight as computed).
+
+    Returns:
+        sRGB ``(B,3,H,W)`` in ``[0, 1]``, the dtype of ``relit``.
+
+    Example:
+        >>> image = torch.rand(1, 3, 16, 16)
+        >>> relit = (image + RATIO_EPS) * 0.7 - RATIO_EPS  # one gain of the offset values
+        >>> out = smooth_change(image, relit, torch.zeros(1, 1, 16, 16))
+        >>> bool(torch.allclose(out, relit.clamp(0, 1), atol=1e-6))  # its own smooth part
+        True
+    """
+    base = image.to(relit.dtype) + RATIO_EPS
+    ratio = torch.log((relit + RATIO_EPS) / base)
+    distrust = 1.0 - confidence.to(relit.dtype)
+    blended = torch.addcmul(ratio, distrust, low_pass(ratio) - ratio)
+    return (base * torch.exp(blended) - RATIO_EPS).clamp(0.0, 1.0)
