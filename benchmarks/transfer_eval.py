@@ -69,6 +69,7 @@ from torch import Tensor
 
 import physlit_aug as pa
 from benchmarks.relight_accuracy import fit_gain_field, ssim
+from physlit_aug.bench.agreement import spearman
 from physlit_aug.estimators.bundled import BundledDepth, BundledIntrinsics
 from physlit_aug.lighting import RelightParams
 from physlit_aug.metrics import aligned_absrel, angular_error_deg, psnr, si_mse
@@ -255,8 +256,23 @@ def estimator_errors(estimated: pa.SceneEstimate, data: dict[str, Tensor]
                                            data["depth"][i, 0][keep][None])))
         a = estimated.albedo[i][:, keep].reshape(1, -1).float()
         albedo.append(float(si_mse(a, data["albedo"][i][:, keep].reshape(1, -1))))
-    return {"angles": angles[mask], "absrel": absrel, "albedo_si_mse": albedo,
-            "wrong": (angles > WRONG_DEG) & mask}
+    confidence = (torch.full_like(angles, float("nan")) if estimated.confidence is None
+                  else estimated.confidence[:, 0].float())
+    return {"angles": angles[mask], "confidence": confidence[mask], "absrel": absrel,
+            "albedo_si_mse": albedo, "wrong": (angles > WRONG_DEG) & mask}
+
+
+def confidence_ranking(angles: Tensor, confidence: Tensor) -> dict[str, float]:
+    """How well the estimate's confidence flags its normals' errors, over pooled valid pixels:
+    the Spearman correlation of the normals' error with ``1 - confidence``, and the error's
+    median over the quarter of pixels with the lowest confidence and over the rest."""
+    if not bool(torch.isfinite(confidence).all()):
+        return {}
+    low = confidence <= torch.quantile(confidence, 0.25)
+    rho = spearman(angles.tolist(), (1.0 - confidence).tolist())
+    return {"spearman_error_vs_distrust": float("nan") if rho is None else rho,
+            "normals_median_least_confident_quarter": float(angles[low].median()),
+            "normals_median_rest": float(angles[~low].median())}
 
 
 def relight_all(data: dict[str, Tensor], estimated: pa.SceneEstimate,
@@ -304,7 +320,7 @@ def measure(folder: str | Path, weights: str | None = None,
     transform = pa.PhysicsRelight(auto_exposure=False)
     per_image: dict[str, dict[str, list[float]]] = {
         m: {"psnr": [], "ssim": [], "hf_all": [], "hf_wrong": []} for m in METHODS}
-    angles, absrel, albedo, seconds = [], [], [], 0.0
+    angles, confidences, absrel, albedo, seconds = [], [], [], [], 0.0
     for start in range(0, count, BATCH):
         data = {key: value[start:start + BATCH] for key, value in data_all.items()}
         with torch.no_grad():
@@ -322,6 +338,7 @@ def measure(folder: str | Path, weights: str | None = None,
             per_image[method]["hf_all"] += hf_all.tolist()
             per_image[method]["hf_wrong"] += hf_wrong.tolist()
         angles.append(errors["angles"])
+        confidences.append(errors["confidence"])
         absrel += errors["absrel"]
         albedo += errors["albedo_si_mse"]
         log(f"scenes {start}..{start + len(data['image']) - 1}: " + ", ".join(
@@ -339,7 +356,8 @@ def measure(folder: str | Path, weights: str | None = None,
             "depth_absrel_aligned": statistics.fmean(absrel),
             "albedo_si_mse": statistics.fmean(albedo),
             "wrong_normals_share": float((pooled > WRONG_DEG).float().mean()),
-            "estimate_ms_per_image": 1000.0 * seconds / count},
+            "estimate_ms_per_image": 1000.0 * seconds / count,
+            **confidence_ranking(pooled, torch.cat(confidences))},
     }
 
 
@@ -433,6 +451,12 @@ def markdown(summary: dict[str, Any], raw: dict[str, Any], setup: dict[str, Any]
               f"{est['normals_within_11_25']:.3f}, depth AbsRel after scale and shift "
               f"{est['depth_absrel_aligned']:.3f}, albedo si-MSE {est['albedo_si_mse']:.4f}; "
               f"estimation {est['estimate_ms_per_image']:.0f} ms/image at this size."]
+    if "spearman_error_vs_distrust" in est:
+        lines += ["", "The mirror confidence flags the normals' errors: Spearman "
+                  f"{est['spearman_error_vs_distrust']:.2f} between the error and 1 - "
+                  "confidence; normals median "
+                  f"{est['normals_median_least_confident_quarter']:.1f} deg on the least "
+                  f"confident quarter of pixels, {est['normals_median_rest']:.1f} deg on the rest."]
     return "\n".join(lines) + "\n"
 
 

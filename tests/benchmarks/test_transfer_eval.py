@@ -144,3 +144,15 @@ def test_needs_relight_targets(tmp_path: Path) -> None:
     (tmp_path / "manifest.json").write_text("{}")
     with pytest.raises(ValueError, match="--relight"):
         te.load_scenes(tmp_path)
+
+
+def test_confidence_ranking_reads_a_confidence_that_tracks_the_error() -> None:
+    angles = torch.linspace(0.0, 40.0, 400)
+    ranked = te.confidence_ranking(angles, 1.0 - angles / 40.0)  # perfectly informative
+    assert ranked["spearman_error_vs_distrust"] == pytest.approx(1.0)
+    assert ranked["normals_median_least_confident_quarter"] > 30.0 > 20.0 > ranked[
+        "normals_median_rest"]
+    shuffled = te.confidence_ranking(angles, torch.rand(400, generator=torch.Generator()
+                                                        .manual_seed(0)))
+    assert abs(shuffled["spearman_error_vs_distrust"]) < 0.2
+    assert te.confidence_ranking(angles, torch.full((400,), float("nan"))) == {}
