@@ -69,7 +69,7 @@ from physlit_aug.physics.cached import (
 )
 from physlit_aug.physics.color import linear_to_srgb_clipped, srgb_to_linear
 from physlit_aug.physics.compiling import is_compiling
-from physlit_aug.physics.fallback import smooth_change
+from physlit_aug.physics.fallback import Fallback
 from physlit_aug.physics.fitting import (
     FIT_SMOOTHNESS,
     fit_linear_lighting,
@@ -127,6 +127,7 @@ class RelightContext:
     meter: MeterGrid | None = None
     base_luminance: Tensor | None = None  # meter_luminance(base, meter): no draw changes it
     reference: Tensor | None = None  # reference_irradiance(scene): what new lights are sized by
+    fallback: Fallback | None = None  # the scene's confidence at work (None: trusted)
 
 
 @dataclass(frozen=True)
@@ -172,11 +173,15 @@ def shade_srgb(prepared: PreparedRelight, lighting: Lighting,
     return linear_to_srgb_clipped(relit)
 
 
+def fallback_of(image: Tensor, scene: SceneEstimate) -> Fallback | None:
+    """The :class:`~physlit_aug.physics.fallback.Fallback` of a scene with a confidence."""
+    return None if scene.confidence is None else Fallback.of(image, scene.confidence)
+
+
 def fall_back(context: RelightContext, out: Tensor) -> Tensor:
     """``out`` with its change kept only in its smooth part where the scene's confidence is
     low (:func:`~physlit_aug.physics.fallback.smooth_change`); as it is without a confidence."""
-    confidence = context.scene.confidence
-    return out if confidence is None else smooth_change(context.image, out, confidence)
+    return out if context.fallback is None else context.fallback(out)
 
 
 def compiled_visibility(scene: SceneEstimate, params: RelightParams,
@@ -475,7 +480,8 @@ class PhysicsRelight(nn.Module):
             return RelightContext(image=batch_image, scene=scene, base=base,
                                   mean_basis=mean_basis, prepared=None, shadow=shadow,
                                   meter=meter, base_luminance=self._base_luminance(base, meter),
-                                  reference=reference_irradiance(scene))
+                                  reference=reference_irradiance(scene),
+                                  fallback=fallback_of(batch_image, scene))
         linear = srgb_to_linear(batch_image)
         # One SH basis serves the fit, the metering and the ratio shading.
         basis = sh_basis_maps(scene.normals)
@@ -496,7 +502,8 @@ class PhysicsRelight(nn.Module):
                               mean_basis=mean_basis, prepared=prepared,
                               points=prepared.points.view(b, 3, height, width), shadow=shadow,
                               meter=meter, base_luminance=self._base_luminance(base, meter),
-                              reference=reference_irradiance(scene))
+                              reference=reference_irradiance(scene),
+                              fallback=fallback_of(batch_image, scene))
 
     @staticmethod
     def _base_luminance(base: Lighting, meter: MeterGrid | None) -> Tensor | None:

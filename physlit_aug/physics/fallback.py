@@ -3,9 +3,9 @@
 A relight multiplies each pixel by the change of its shading. Where the estimated normals or
 depth are wrong, that change carries the estimate's errors (blotches, false edges) into the
 image. :func:`smooth_change` keeps the change as computed where the scene's ``confidence`` is 1
-and replaces it by its low-passed version where the confidence is 0, in the log domain of the
-sRGB ratio ``relit / image``, so a uniform gain passes unchanged and the image's own texture
-is never blurred (only the change is).
+and replaces it by its low-passed version where the confidence is 0, on the sRGB ratio
+``relit / image``, so a uniform gain passes unchanged and the image's own texture is never
+blurred (only the change is).
 
 The confidence comes from the estimators' agreement with themselves
 (:func:`mirror_confidence`): the scene is estimated from the image and from its mirror image,
@@ -16,6 +16,9 @@ most have a median error of 34 deg against 13 deg elsewhere,
 """
 
 from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -53,24 +56,69 @@ def mirror_back(normals: Tensor) -> Tensor:
     return torch.cat([-back[:, :1], back[:, 1:]], dim=1)
 
 
+@functools.lru_cache(maxsize=32)
+def _interpolation(size: int, cell: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``(size, cells)`` matrix interpolating cell values linearly between the cells' centres
+    (constant beyond the first and last centre); the last cell may be partial."""
+    cells = -(-size // cell)
+    if cells == 1:
+        return torch.ones(size, 1, dtype=dtype, device=device)
+    starts = torch.arange(cells, dtype=torch.float64) * cell
+    centres = (starts + (starts + cell).clamp(max=size) - 1.0) / 2.0
+    x = torch.arange(size, dtype=torch.float64)
+    k = (torch.searchsorted(centres, x, right=True) - 1).clamp(0, cells - 2)
+    w = ((x - centres[k]) / (centres[k + 1] - centres[k])).clamp(0.0, 1.0)
+    matrix = torch.zeros(size, cells, dtype=torch.float64)
+    rows = torch.arange(size)
+    matrix[rows, k] = 1.0 - w
+    matrix[rows, k + 1] += w
+    return matrix.to(dtype=dtype, device=device)
+
+
 def low_pass(x: Tensor) -> Tensor:
     """The smooth part of ``x`` ``(B,C,H,W)``: cell averages (:data:`SMOOTH_CELLS` over the
-    longer side), bilinearly interpolated back to ``(H, W)``."""
+    longer side), interpolated linearly between the cells' centres back to ``(H, W)`` (two small
+    matrix products: a quarter of the cost of ``F.interpolate`` on the CPU)."""
     height, width = x.shape[-2:]
     cell = max(1, round(max(height, width) / SMOOTH_CELLS))
     if cell == 1:
         return x
     small = F.avg_pool2d(x, cell, cell, ceil_mode=True, count_include_pad=False)
-    return F.interpolate(small, size=(height, width), mode="bilinear", align_corners=False)
+    rows = _interpolation(height, cell, x.dtype, x.device)
+    columns = _interpolation(width, cell, x.dtype, x.device)
+    return (rows @ small) @ columns.T  # the large product last: one matrix product over rows
+
+
+@dataclass(frozen=True)
+class Fallback:
+    """What :func:`smooth_change` needs of an image and its confidence, computed once per
+    scene (a transform keeps it in its context): ``base`` the offset image ``image + e`` and
+    ``distrust`` ``1 - confidence`` spread over the three channels (dense, so the blend does
+    not broadcast)."""
+
+    base: Tensor
+    distrust: Tensor
+
+    @classmethod
+    def of(cls, image: Tensor, confidence: Tensor) -> Fallback:
+        distrust = (1.0 - confidence.to(image.dtype)).expand_as(image).contiguous()
+        return cls(base=image + RATIO_EPS, distrust=distrust)
+
+    def __call__(self, relit: Tensor) -> Tensor:
+        """:func:`smooth_change` of ``relit`` (the relight of this image)."""
+        ratio = (relit + RATIO_EPS).div_(self.base.to(relit.dtype))
+        smooth = low_pass(ratio) - ratio  # not in place: low_pass may return ratio itself
+        blended = ratio.addcmul_(self.distrust.to(relit.dtype), smooth)
+        return blended.mul_(self.base.to(relit.dtype)).sub_(RATIO_EPS).clamp_(0.0, 1.0)
 
 
 def smooth_change(image: Tensor, relit: Tensor, confidence: Tensor) -> Tensor:
     """``relit`` with its change from ``image`` falling back to the smooth part where
     ``confidence`` is low.
 
-    ``out = (image + e) * exp(c * r + (1 - c) * low_pass(r)) - e`` with
-    ``r = log((relit + e) / (image + e))`` (sRGB, ``e`` = :data:`RATIO_EPS`), clipped to
-    ``[0, 1]``.
+    ``out = (image + e) * (c * r + (1 - c) * low_pass(r)) - e`` with the ratio
+    ``r = (relit + e) / (image + e)`` (sRGB, ``e`` = :data:`RATIO_EPS`), clipped to ``[0, 1]``:
+    no transcendental function, so it costs a few passes over the image.
 
     Args:
         image: the input sRGB batch ``(B,3,H,W)`` in ``[0, 1]``.
@@ -87,8 +135,4 @@ def smooth_change(image: Tensor, relit: Tensor, confidence: Tensor) -> Tensor:
         >>> bool(torch.allclose(out, relit.clamp(0, 1), atol=1e-6))  # its own smooth part
         True
     """
-    base = image.to(relit.dtype) + RATIO_EPS
-    ratio = torch.log((relit + RATIO_EPS) / base)
-    distrust = 1.0 - confidence.to(relit.dtype)
-    blended = torch.addcmul(ratio, distrust, low_pass(ratio) - ratio)
-    return (base * torch.exp(blended) - RATIO_EPS).clamp(0.0, 1.0)
+    return Fallback.of(image.to(relit.dtype), confidence)(relit)

@@ -64,9 +64,9 @@ def test_smooth_change_removes_a_blotchy_change_but_not_the_image_texture() -> N
     blotches = 1.0 + 0.3 * torch.randn(1, 1, 64, 64, generator=gen)  # the estimate's errors
     relit = (texture * smooth * blotches).clamp(0, 1)
     out = smooth_change(texture, relit, torch.zeros(1, 1, 64, 64))
-    ratio = torch.log((out + RATIO_EPS) / (texture + RATIO_EPS))
-    wanted = torch.log((texture * smooth + RATIO_EPS) / (texture + RATIO_EPS))
-    before = torch.log((relit + RATIO_EPS) / (texture + RATIO_EPS))
+    ratio = (out + RATIO_EPS) / (texture + RATIO_EPS)
+    wanted = (texture * smooth + RATIO_EPS) / (texture + RATIO_EPS)
+    before = (relit + RATIO_EPS) / (texture + RATIO_EPS)
     # The change's fine structure is (nearly: the cells' interpolation and clipping remain)
     # gone, its smooth part kept ...
     fine_after = float((ratio - low_pass(ratio)).square().mean())
@@ -162,3 +162,20 @@ def test_cache_and_scene_maps_carry_the_confidence(tmp_path) -> None:
     from_maps = maps_to_scene(image, maps)
     assert torch.allclose(from_maps.confidence, scene.confidence, atol=1e-5)
     assert torch.allclose(expanded.confidence, scene.confidence, atol=1e-2)
+
+
+@pytest.mark.parametrize("size", [(40, 60), (37, 23), (256, 256), (5, 9)])
+def test_low_pass_keeps_planes_and_averages_cells(size) -> None:
+    height, width = size
+    y = torch.linspace(-1, 1, height).view(1, 1, height, 1)
+    x = torch.linspace(-1, 1, width).view(1, 1, 1, width)
+    plane = (0.5 + 0.2 * x + 0.1 * y).expand(2, 3, height, width)
+    smooth = low_pass(plane)
+    assert smooth.shape == plane.shape
+    # Linear between cell centres: a plane is kept inside the outer half-cells.
+    cell = max(1, round(max(height, width) / 20))
+    inner = (slice(None), slice(None), slice(cell, height - cell), slice(cell, width - cell))
+    if height > 2 * cell and width > 2 * cell:
+        assert torch.allclose(smooth[inner], plane[inner], atol=1e-5)
+    noise = torch.randn(2, 3, height, width, generator=torch.Generator().manual_seed(0))
+    assert float(low_pass(noise).std()) < 0.5 * float(noise.std()) or cell == 1
