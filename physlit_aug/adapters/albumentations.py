@@ -41,7 +41,7 @@ from physlit_aug.lighting import RelightParams, sample_relight_params
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.relighting import FIT_SMOOTHNESS
 
-__all__ = ["PhysicsRelight", "params_from_dict"]
+__all__ = ["PhysicsRelight", "params_from_dict", "robust_lighting"]
 
 SEED_BOUND = 2**63 - 1
 """Exclusive upper bound of the integer seed drawn per call (a torch generator seed)."""
@@ -199,3 +199,34 @@ class PhysicsRelight(ImageOnlyTransform):
         scene = cache[1] if cache is not None and cache[0] is img else self._scene(img, depth)
         relight = params_from_dict(relight_params, dtype=scene.depth.dtype, device=scene.device)
         return self._relight(img, params=relight, scene=scene)
+
+
+def robust_lighting(severity: int = 5, physics_p: float = 0.8, p_2d: float = 0.5,
+                    **relight_kwargs: Any) -> Any:
+    """The lighting augmentation that held best against real lighting shifts, as one
+    ``A.Compose``: :class:`PhysicsRelight` (severity 5, applied with probability 0.8) followed
+    by albumentations' own lighting transforms (``Illumination``, ``RandomShadow``,
+    ``PlanckianJitter``, ``RandomBrightnessContrast``, library defaults, each with ``p_2d``).
+
+    In the value study (``docs/value_study.md``: Mitsuba 3 path traces, trained under lamps,
+    tested under sun and sky, coloured light, night and a side lamp) this is the best arm on
+    both tasks, on both scene sets: colour-class accuracy 0.812 / 0.811 (the 2D transforms alone
+    0.660, no augmentation 0.394) and segmentation mIoU 0.424 / 0.422 (0.387, 0.145). Use it
+    inside a larger ``A.Compose`` like any transform; ``relight_kwargs`` go to
+    :class:`PhysicsRelight` (``depth=``, ``intrinsics=``, ``shadows=``...).
+
+    Example:
+        >>> import albumentations as A
+        >>> from physlit_aug.estimators.retinex import RetinexDecomposer
+        >>> pipeline = A.Compose([A.HorizontalFlip(p=0.5), robust_lighting(
+        ...     intrinsics=RetinexDecomposer(iterations=3, levels=1))], seed=0)
+        >>> pipeline(image=np.full((32, 32, 3), 128, dtype=np.uint8))["image"].shape
+        (32, 32, 3)
+    """
+    import albumentations as A
+
+    if not 0.0 <= p_2d <= 1.0:
+        raise ValueError(f"p_2d must be in [0, 1], got {p_2d!r}")
+    return A.Compose([PhysicsRelight(severity=severity, p=physics_p, **relight_kwargs),
+                      A.Illumination(p=p_2d), A.RandomShadow(p=p_2d),
+                      A.PlanckianJitter(p=p_2d), A.RandomBrightnessContrast(p=p_2d)])

@@ -258,3 +258,26 @@ def test_params_from_dict_round_trips_and_checks_keys() -> None:
     del values["stops"]
     with pytest.raises(ValueError, match="missing \\['stops'\\]"):
         params_from_dict(values)
+
+
+def test_robust_lighting_is_the_value_study_arm_and_behaves_like_a_compose() -> None:
+    from benchmarks.value_study.arms import PHYSICS_P, albumentations_pipeline
+    from physlit_aug.adapters.albumentations import robust_lighting
+
+    fast = RetinexDecomposer(iterations=3, levels=1)
+    preset = robust_lighting(intrinsics=fast)
+    first, *rest = preset.transforms
+    assert isinstance(first, PhysicsRelight) and first.severity == 5 and first.p == PHYSICS_P
+    study = albumentations_pipeline(seed=0).transforms
+    assert [type(t) for t in rest] == [type(t) for t in study]
+    assert [t.p for t in rest] == [t.p for t in study]
+    image = np.random.default_rng(0).integers(0, 256, (32, 40, 3), dtype=np.uint8)
+    mask = np.arange(32 * 40, dtype=np.uint8).reshape(32, 40)
+    outputs = [A.Compose([robust_lighting(intrinsics=fast)], seed=3)(image=image, mask=mask)
+               for _ in range(2)]
+    assert np.array_equal(outputs[0]["image"], outputs[1]["image"])
+    assert np.array_equal(outputs[0]["mask"], mask)
+    with pytest.raises(ValueError, match="p_2d"):
+        robust_lighting(p_2d=1.5)
+    with pytest.raises(ValueError, match="severity"):
+        robust_lighting(severity=9)
