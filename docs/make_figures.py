@@ -11,6 +11,8 @@ Outputs:
   ray-traced shadows; a sun only enters through the window);
 * ``docs/figures/photos_severities.png``: ``skimage.data`` photos (astronaut, coffee, chelsea)
   at severities 1..5 with ``PhysicsRelight``'s default estimators;
+* ``docs/figures/photos_lights.png``: the same photos and ``stereo_motorcycle`` with one lamp or
+  one sun added (left or right), with the estimated normals and the mirror confidence;
 * ``docs/severity_table.md``: the severity levels (:data:`physlit_aug.lighting.SEVERITY_LEVELS`)
   as a markdown table (also printed);
 * ``docs/figures/imagenet_c_vs_physics.png``, ``docs/imagenet_c_comparison.md`` and ``.json``:
@@ -27,6 +29,7 @@ import io
 import json
 import sys
 from collections.abc import Callable, Sequence
+import dataclasses
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -47,6 +50,7 @@ from physlit_aug.lighting import (
     RelightParams,
     sample_relight_params,
 )
+from physlit_aug.lighting.sampling import DRAWS
 from physlit_aug.physics.color import luminance, srgb_to_linear
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.scenes import lighting_preset, render_room, sample_rooms
@@ -280,6 +284,78 @@ def photos_figure(path: Path) -> None:
         rows.append([image[0], *relit_severities(transform, image, seed=index)])
     image_grid(rows, list(PHOTOS), ["original", *[f"severity {s}" for s in SEVERITIES]], path,
                cell_inches=1.4, title="PhysicsRelight (default estimators) on skimage.data photos")
+
+
+LIGHT_PHOTOS = ("astronaut", "coffee", "chelsea", "stereo_motorcycle")
+LIGHTS = {"lamp, left": dict(lamp=0.12), "lamp, right": dict(lamp=0.88),
+          "sun from the left": dict(sun=0.25), "sun from the right": dict(sun=0.75)}
+"""The figure's added lights: a lamp at 12% or 88% of the width (a third of the way down, in
+front of the surface seen there), a sun 40 deg high from the left or right (azimuth -90 / +90
+deg), each with the severity-5 share of the view's light and nothing else changed."""
+
+
+def load_light_photo(name: str) -> Tensor:
+    """:func:`load_photo`, and the left view of ``stereo_motorcycle`` (a real RGB-D photo)."""
+    if name != "stereo_motorcycle":
+        return load_photo(name)
+    import skimage.data
+
+    left = skimage.data.stereo_motorcycle()[0]
+    image = torch.from_numpy(np.ascontiguousarray(left[..., :3])).permute(2, 0, 1)[None]
+    image = image.float() / 255.0
+    scale = PHOTO_MAX_SIDE / max(image.shape[-2:])
+    size = (round(image.shape[-2] * scale), round(image.shape[-1] * scale))
+    return F.interpolate(image, size=size, mode="area").clamp(0.0, 1.0)
+
+
+def added_light(scene: pa.SceneEstimate, lamp: float | None = None,
+                sun: float | None = None) -> RelightParams:
+    """One added lamp (at ``lamp`` of the width) or sun (azimuth ``sun`` of the full circle),
+    placed and sized by the library's sampler at severity 5 (:func:`sample_relight_params`
+    with fixed numbers) and nothing else changed: no rotation, exposure, colour or ambient."""
+    numbers = torch.full((1, DRAWS), 0.5)
+    numbers[0, 0] = 0.0  # applied
+    numbers[0, 11] = 0.0 if lamp is not None else 1.0  # lamp on / off
+    numbers[0, 12] = lamp if lamp is not None else 0.5  # its pixel column
+    numbers[0, 13] = 0.45  # its row: a third of the way down
+    numbers[0, 16] = numbers[0, 21] = 1.0  # the full share of the view's light
+    numbers[0, 17] = 0.0 if sun is not None else 1.0  # sun on / off
+    numbers[0, 19] = sun if sun is not None else 0.5
+    params = sample_relight_params(scene, 5, None, uniforms=numbers)
+    zero = torch.zeros_like(params.stops)
+    return dataclasses.replace(params, azimuth_deg=zero, elevation_deg=zero, stops=zero,
+                               mired_shift=zero, ambient_stops=zero)
+
+
+def normals_rgb(normals: Tensor) -> Tensor:
+    """Camera-frame normals as colours: x to red, up (-y) to green, toward the camera (-z)
+    to blue."""
+    x, y, z = normals.unbind(0)
+    return torch.stack([0.5 + 0.5 * x, 0.5 - 0.5 * y, 0.5 - 0.5 * z]).clamp(0.0, 1.0)
+
+
+@torch.no_grad()
+def photos_lights_figure(path: Path) -> None:
+    """Real photos with one lamp or one sun added, from the estimated scene, next to the
+    estimated normals and the estimate's mirror confidence: the light follows the geometry
+    (lit faces turn toward it, shadows fall away from it) where the relight trusts it."""
+    transform = pa.PhysicsRelight()
+    rows, labels = [], []
+    for name in LIGHT_PHOTOS:
+        image = load_light_photo(name)
+        scene = transform.estimate_scene(image)
+        context = transform.prepare(image, scene)
+        confidence = (torch.ones_like(scene.depth[0]) if scene.confidence is None
+                      else scene.confidence[0]).expand(3, -1, -1)
+        row = [image[0], normals_rgb(scene.normals[0]), confidence]
+        for light in LIGHTS.values():
+            params = added_light(scene, **light)
+            row.append(transform.transform(image, scene, params, context=context)[0])
+        rows.append(row)
+        labels.append(name.replace("_", "\n"))
+    image_grid(rows, labels, ["original", "estimated\nnormals", "confidence", *LIGHTS], path,
+               cell_inches=1.4, title="One added light, from the estimated scene: it follows "
+               "the geometry (default estimators, skimage.data photos)")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -531,6 +607,7 @@ def make_outputs() -> dict[str, Callable[[], object]]:
         "table": lambda: write_severity_table(DOCS / "severity_table.md"),
         "rooms": lambda: rooms_figure(FIGURES / "rooms_severities.png"),
         "photos": lambda: photos_figure(FIGURES / "photos_severities.png"),
+        "lights": lambda: photos_lights_figure(FIGURES / "photos_lights.png"),
         "imagenet_c": lambda: write_comparison(
             DOCS / "imagenet_c_comparison.md", imagenet_c_measurements(),
             imagenet_c_figure(FIGURES / "imagenet_c_vs_physics.png")),
