@@ -25,11 +25,11 @@ Outputs:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import io
 import json
 import sys
 from collections.abc import Callable, Sequence
-import dataclasses
 from dataclasses import dataclass, fields
 from pathlib import Path
 
