@@ -39,6 +39,23 @@ def _severity(text: str) -> int:
     return value
 
 
+def _device(text: str) -> str:
+    """A ``--device`` that torch knows and this machine has (checked before any file)."""
+    import torch
+
+    try:
+        device = torch.device(text)
+    except (RuntimeError, ValueError) as error:
+        raise argparse.ArgumentTypeError(f"not a torch device: {text!r} ({error})") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise argparse.ArgumentTypeError(f"{text!r}: CUDA is not available on this machine")
+    if device.type == "cuda" and device.index is not None and (
+            device.index >= torch.cuda.device_count()):
+        raise argparse.ArgumentTypeError(f"{text!r}: this machine has "
+                                         f"{torch.cuda.device_count()} CUDA device(s)")
+    return text
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from physlit_aug.demo import run_demo, run_estimated_demo
 
@@ -74,7 +91,8 @@ def _cmd_relight(args: argparse.Namespace) -> int:
     try:
         for step in iter_relight(args.inputs, args.out, variants=args.variants,
                                  seed=args.seed, transform=transform, shard=shard,
-                                 strict=args.strict, progress=not args.quiet):
+                                 strict=args.strict, progress=not args.quiet,
+                                 device=args.device):
             summary.written += len(step.written)
             if step.error is not None:
                 summary.failed.append((step.source, step.error))
@@ -129,6 +147,8 @@ def build_parser() -> argparse.ArgumentParser:
     relight.add_argument("--variants", type=positive_int, default=4, help="copies per image")
     relight.add_argument("--severity", type=_severity, default=3, help="1..5")
     relight.add_argument("--seed", type=int, default=0, help="base seed of the draws")
+    relight.add_argument("--device", type=_device, default="cpu",
+                         help="torch device to estimate and relight on (cpu, cuda, cuda:1, ...)")
     add_estimator_arguments(relight)
     add_file_job_arguments(relight)
     relight.set_defaults(run=_cmd_relight)

@@ -327,11 +327,12 @@ def relight_jobs(inputs: Sequence[str | Path], out: str | Path,
 
 
 def _relight_one(job: Job, out: Path, todo: Sequence[int], seed: int,
-                 transform: PhysicsRelight) -> Iterator[Path]:
+                 transform: PhysicsRelight, device: torch.device) -> Iterator[Path]:
     from physlit_aug.lighting import sample_relight_params
     from physlit_aug.relighting import fit_lighting
 
     image, alpha, fmt = read_image(job.source)
+    image = image.to(device)
     with torch.no_grad():
         scene = transform.estimate_scene(image)
         context = transform.prepare(image, scene, fit_lighting(image, scene))
@@ -339,7 +340,7 @@ def _relight_one(job: Job, out: Path, todo: Sequence[int], seed: int,
             generator = torch.Generator().manual_seed(variant_seed(seed, job.relative, k))
             params = sample_relight_params(scene, transform.severity, generator, p=1.0)
             relit = keep_grayscale(transform.transform(image, scene, params, context=context),
-                                   fmt.grayscale)
+                                   fmt.grayscale).cpu()
             if fmt.channels in (1, 2):
                 relit = relit[:, :1]
             if alpha is not None:
@@ -350,8 +351,10 @@ def _relight_one(job: Job, out: Path, todo: Sequence[int], seed: int,
 def iter_relight(inputs: Sequence[str | Path], out: str | Path, variants: int = 4,
                  severity: int = 3, seed: int = 0, transform: PhysicsRelight | None = None,
                  shard: Sequence[int] = (0, 1), strict: bool = False,
-                 progress: bool = True) -> Iterator[RelightStep]:
-    """The work of :func:`relight_files`, one :class:`RelightStep` per input of this shard.
+                 progress: bool = True,
+                 device: torch.device | str = "cpu") -> Iterator[RelightStep]:
+    """The work of :func:`relight_files`, one :class:`RelightStep` per input of this shard,
+    computed on ``device`` (files are read and written on the host).
 
     A file that cannot be read or relit gives a step with its ``error`` and the work goes on;
     with ``strict`` it raises :class:`FileFailedError` instead. Problems of the whole job (a
@@ -374,7 +377,7 @@ def iter_relight(inputs: Sequence[str | Path], out: str | Path, variants: int = 
             continue
         written: list[Path] = []
         try:
-            for path in _relight_one(job, out, todo, seed, transform):
+            for path in _relight_one(job, out, todo, seed, transform, torch.device(device)):
                 written.append(path)
         except Exception as error:  # one bad file never stops the batch
             if strict:
@@ -387,7 +390,7 @@ def iter_relight(inputs: Sequence[str | Path], out: str | Path, variants: int = 
 def relight_files(inputs: Sequence[str | Path], out: str | Path, variants: int = 4,
                   severity: int = 3, seed: int = 0, transform: PhysicsRelight | None = None,
                   progress: bool = True, shard: Sequence[int] = (0, 1),
-                  strict: bool = False) -> Iterator[Path]:
+                  strict: bool = False, device: torch.device | str = "cpu") -> Iterator[Path]:
     """Relight every input image ``variants`` times; yields each output path as it is written.
 
     A file that fails is reported with a ``UserWarning`` naming it and why, and the others go
@@ -404,9 +407,10 @@ def relight_files(inputs: Sequence[str | Path], out: str | Path, variants: int =
         progress: show a tqdm progress bar.
         shard: ``(index, count)``: handle the inputs with :func:`shard_of` ``== index``.
         strict: stop at the first file that fails.
+        device: where to estimate and relight (``"cuda"``...); files stay on the host.
     """
     for step in iter_relight(inputs, out, variants, severity, seed, transform, shard, strict,
-                             progress):
+                             progress, device):
         if step.error is not None:
             warnings.warn(f"{step.source}: {step.error}", stacklevel=2)
         yield from step.written

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from physlit_aug.cli import build_parser, main
@@ -214,6 +215,7 @@ def test_user_errors_are_one_line_and_exit_2(tmp_path: Path, capsys: pytest.Capt
     (["relight", "x", "--out", "o", "--shard", "2/2"], "0 <= index < count"),
     (["relight", "x", "--out", "o", "--shard", "half"], "shard must look like 'i/n'"),
     (["relight", "x"], "the following arguments are required: --out"),
+    (["relight", "x", "--out", "o", "--device", "gpu0"], "not a torch device: 'gpu0'"),
     (["bench", "build", "x", "o", "--severities", "0-9"], "severity"),
 ])
 def test_bad_options_are_usage_errors(capsys: pytest.CaptureFixture[str], argv: list[str],
@@ -340,3 +342,24 @@ def test_a_rerun_with_other_settings_is_refused_and_special_names_work(
     (tmp_path / "file").write_text("x")
     assert main(["relight", str(folder), "--out", str(tmp_path / "file"), *FAST]) == 2
     assert "exists and is not a folder" in capsys.readouterr().err
+
+
+def test_device_option_relights_on_that_device(tmp_path: Path) -> None:
+    folder = tmp_path / "in"
+    folder.mkdir()
+    Image.fromarray(_photo(3)).save(folder / "a.png")
+    assert main(["relight", str(folder), "--out", str(tmp_path / "default"), "--variants", "1",
+                 *FAST]) == 0
+    assert main(["relight", str(folder), "--out", str(tmp_path / "cpu"), "--variants", "1",
+                 "--device", "cpu", *FAST]) == 0
+    assert _outputs(tmp_path / "cpu") == _outputs(tmp_path / "default")
+    if not torch.cuda.is_available():
+        with pytest.raises(SystemExit):  # refused before any file is read
+            main(["relight", str(folder), "--out", str(tmp_path / "cuda"), "--device", "cuda",
+                  *FAST])
+        return
+    assert main(["relight", str(folder), "--out", str(tmp_path / "cuda"), "--variants", "1",
+                 "--device", "cuda", *FAST]) == 0
+    cuda = np.asarray(Image.open(next((tmp_path / "cuda").glob("*.png"))), dtype=np.int16)
+    cpu = np.asarray(Image.open(next((tmp_path / "cpu").glob("*.png"))), dtype=np.int16)
+    assert np.abs(cuda - cpu).max() <= 2  # the same draws; float rounding differs by device
