@@ -67,3 +67,20 @@ def test_severity_table_has_one_row_per_level_with_its_bounds() -> None:
         assert cells[0] == str(severity)
         assert float(cells[1]) == level.rotation_deg and float(cells[4]) == level.mireds
         assert float(cells[3]) == pytest.approx(level.stops)
+
+
+def test_added_light_adds_one_lamp_or_sun_and_changes_nothing_else() -> None:
+    import physlit_aug as pa
+
+    scene = pa.estimate(torch.rand(1, 3, 32, 40, generator=torch.Generator().manual_seed(0)),
+                        depth=torch.full((1, 32, 40), 2.0), intrinsics="retinex")
+    left, right = (figures.added_light(scene, lamp=u) for u in (0.12, 0.88))
+    assert bool(left.lamp_on) and not bool(left.sun_on)
+    assert float(left.lamp_position[0, 0]) < 0.0 < float(right.lamp_position[0, 0])
+    sun = figures.added_light(scene, sun=0.25)
+    assert bool(sun.sun_on) and not bool(sun.lamp_on)
+    assert float(sun.sun_direction[0, 0]) < 0.0  # toward the left (x is right)
+    for params in (left, sun):
+        for name in ("azimuth_deg", "elevation_deg", "stops", "mired_shift", "ambient_stops"):
+            assert float(getattr(params, name).abs().max()) == 0.0
+    assert figures.normals_rgb(scene.normals[0]).shape == (3, 32, 40)
