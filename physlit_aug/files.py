@@ -258,6 +258,43 @@ class FileFailedError(RuntimeError):
     """A file failed with ``strict=True``."""
 
 
+class ImageTooLargeError(MemoryError):
+    """An image needs more memory to relight than the device has available."""
+
+
+RELIGHT_BYTES_PER_PIXEL = 200
+"""Peak memory of relighting one image, per pixel, beyond the fixed part (measured on the CPU:
+185 bytes per pixel at 2048 x 2048 with the bundled estimators; the estimators work at a bounded
+resolution, the scene and the relight at the image's own)."""
+
+
+def available_memory(device: torch.device) -> int | None:
+    """Bytes that can be allocated on ``device`` now: ``MemAvailable`` of ``/proc/meminfo`` on
+    the CPU, ``torch.cuda.mem_get_info`` on CUDA; None where that is unknown."""
+    if device.type == "cuda":
+        return int(torch.cuda.mem_get_info(device)[0])
+    try:
+        with open("/proc/meminfo") as handle:
+            for line in handle:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def check_memory(source: Path, height: int, width: int, device: torch.device) -> None:
+    """Refuse an image that would not fit (:data:`RELIGHT_BYTES_PER_PIXEL`): the file fails with
+    a message instead of the process being killed for memory (which a rerun would repeat)."""
+    need = height * width * RELIGHT_BYTES_PER_PIXEL
+    available = available_memory(device)
+    if available is not None and need > available:
+        raise ImageTooLargeError(
+            f"{height}x{width} pixels ({height * width / 1e6:.0f} MP) need about "
+            f"{need / 2**30:.1f} GiB to relight on {device}, {available / 2**30:.1f} GiB is "
+            "available; downscale the image (it is relit at its own resolution) or free memory")
+
+
 STALE_TEMPORARY_S = 600.0
 """Age (seconds) past which a temporary file of :func:`~physlit_aug.io.atomic_write` can only
 have been left by a writer that was killed: writing one image takes a fraction of a second."""
@@ -332,6 +369,7 @@ def _relight_one(job: Job, out: Path, todo: Sequence[int], seed: int,
     from physlit_aug.relighting import fit_lighting
 
     image, alpha, fmt = read_image(job.source)
+    check_memory(job.source, int(image.shape[-2]), int(image.shape[-1]), device)
     image = image.to(device)
     with torch.no_grad():
         scene = transform.estimate_scene(image)

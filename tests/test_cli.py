@@ -363,3 +363,32 @@ def test_device_option_relights_on_that_device(tmp_path: Path) -> None:
     cuda = np.asarray(Image.open(next((tmp_path / "cuda").glob("*.png"))), dtype=np.int16)
     cpu = np.asarray(Image.open(next((tmp_path / "cpu").glob("*.png"))), dtype=np.int16)
     assert np.abs(cuda - cpu).max() <= 2  # the same draws; float rounding differs by device
+
+
+def test_an_image_too_large_for_memory_fails_alone_with_a_message(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import physlit_aug.files as files
+
+    folder = tmp_path / "in"
+    folder.mkdir()
+    Image.fromarray(_photo(1, 24, 28)).save(folder / "small.png")
+    Image.fromarray(_photo(2, 96, 96)).save(folder / "large.png")
+    # Room for the small image, not for the large one.
+    monkeypatch.setattr(files, "available_memory",
+                        lambda device: 50 * 50 * files.RELIGHT_BYTES_PER_PIXEL)
+    out = tmp_path / "out"
+    assert main(["relight", str(folder), "--out", str(out), "--variants", "1", *FAST]) == 1
+    err = capsys.readouterr().err
+    assert "large.png" in err and "96x96 pixels" in err and "downscale" in err
+    assert "Traceback" not in err
+    assert sorted(p.name for p in out.glob("*.png")) == ["small_v0.png"]
+    monkeypatch.setattr(files, "available_memory", lambda device: None)  # unknown: no guard
+    assert main(["relight", str(folder), "--out", str(out), "--variants", "1", *FAST]) == 0
+
+
+def test_available_memory_reads_this_machine() -> None:
+    import physlit_aug.files as files
+
+    available = files.available_memory(torch.device("cpu"))
+    assert available is None or available > 2**20
