@@ -283,16 +283,22 @@ def available_memory(device: torch.device) -> int | None:
     return None
 
 
+MEMORY_SHARE = 0.8
+"""Share of the available memory one image may take (the rest: the process, other jobs)."""
+
+
 def check_memory(source: Path, height: int, width: int, device: torch.device) -> None:
-    """Refuse an image that would not fit (:data:`RELIGHT_BYTES_PER_PIXEL`): the file fails with
-    a message instead of the process being killed for memory (which a rerun would repeat)."""
+    """Refuse an image that would not fit (:data:`RELIGHT_BYTES_PER_PIXEL`, within
+    :data:`MEMORY_SHARE` of what is available): the file fails with a message instead of the
+    process being killed for memory (which a rerun would repeat)."""
     need = height * width * RELIGHT_BYTES_PER_PIXEL
     available = available_memory(device)
-    if available is not None and need > available:
+    if available is not None and need > MEMORY_SHARE * available:
         raise ImageTooLargeError(
             f"{height}x{width} pixels ({height * width / 1e6:.0f} MP) need about "
-            f"{need / 2**30:.1f} GiB to relight on {device}, {available / 2**30:.1f} GiB is "
-            "available; downscale the image (it is relit at its own resolution) or free memory")
+            f"{need / 2**30:.1f} GiB to relight on {device}, more than "
+            f"{MEMORY_SHARE:.0%} of the {available / 2**30:.1f} GiB available; downscale the "
+            "image (it is relit at its own resolution) or free memory")
 
 
 STALE_TEMPORARY_S = 600.0

@@ -376,7 +376,7 @@ def test_an_image_too_large_for_memory_fails_alone_with_a_message(
     Image.fromarray(_photo(2, 96, 96)).save(folder / "large.png")
     # Room for the small image, not for the large one.
     monkeypatch.setattr(files, "available_memory",
-                        lambda device: 50 * 50 * files.RELIGHT_BYTES_PER_PIXEL)
+                        lambda device: 60 * 60 * files.RELIGHT_BYTES_PER_PIXEL)
     out = tmp_path / "out"
     assert main(["relight", str(folder), "--out", str(out), "--variants", "1", *FAST]) == 1
     err = capsys.readouterr().err
