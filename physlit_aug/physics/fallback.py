@@ -10,9 +10,8 @@ blurred (only the change is).
 The confidence comes from the estimators' agreement with themselves
 (:func:`mirror_confidence`): the scene is estimated from the image and from its mirror image,
 and pixels whose two normals disagree are not trusted. On the path-traced evaluation scenes the
-disagreement ranks the normals' true error (Spearman 0.41; the quarter of pixels that disagree
-most have a median error of 34 deg against 13 deg elsewhere,
-``benchmarks/results/transfer_eval.md``).
+disagreement ranks the normals' true error (Spearman 0.48; the quarter of pixels trusted least
+have a median error of 26 deg against 9 deg elsewhere, ``benchmarks/results/transfer_eval.md``).
 """
 
 from __future__ import annotations
