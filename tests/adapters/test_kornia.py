@@ -73,7 +73,9 @@ def test_a_sample_of_a_batch_is_its_one_image_call_with_the_same_numbers() -> No
         single = aug(images[i : i + 1], params={**aug._params,
                                                  "relight_uniforms": uniforms[i : i + 1],
                                                  "batch_prob": aug._params["batch_prob"][i:i + 1]})
-        torch.testing.assert_close(single, out[i : i + 1], rtol=0, atol=2e-6)
+        # Equal up to float rounding, which depends on the batch size (batched matrix products
+        # in the fitting and in the fallback's low-pass): far below one 8-bit step.
+        torch.testing.assert_close(single, out[i : i + 1], rtol=0, atol=1e-5)
 
 
 def test_kornias_gate_same_on_batch_and_keepdim() -> None:
