@@ -25,12 +25,11 @@ Outputs:
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import io
 import json
 import sys
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import matplotlib
@@ -143,10 +142,13 @@ def change_stats(before: Tensor, after: Tensor) -> ChangeStats:
 
 
 def load_photo(name: str, max_side: int = PHOTO_MAX_SIDE) -> Tensor:
-    """A ``skimage.data`` photo as sRGB ``(1,3,H,W)`` float, longer side at most ``max_side``."""
+    """A ``skimage.data`` photo as sRGB ``(1,3,H,W)`` float, longer side at most ``max_side``
+    (of a stereo pair such as ``stereo_motorcycle``, the left view)."""
     import skimage.data
 
     array = getattr(skimage.data, name)()
+    if isinstance(array, tuple):
+        array = array[0]
     image = torch.from_numpy(np.ascontiguousarray(array[..., :3])).permute(2, 0, 1)[None]
     image = image.float() / 255.0
     scale = max_side / max(image.shape[-2:])
@@ -294,20 +296,6 @@ front of the surface seen there), a sun 40 deg high from the left or right (azim
 deg), each with the severity-5 share of the view's light and nothing else changed."""
 
 
-def load_light_photo(name: str) -> Tensor:
-    """:func:`load_photo`, and the left view of ``stereo_motorcycle`` (a real RGB-D photo)."""
-    if name != "stereo_motorcycle":
-        return load_photo(name)
-    import skimage.data
-
-    left = skimage.data.stereo_motorcycle()[0]
-    image = torch.from_numpy(np.ascontiguousarray(left[..., :3])).permute(2, 0, 1)[None]
-    image = image.float() / 255.0
-    scale = PHOTO_MAX_SIDE / max(image.shape[-2:])
-    size = (round(image.shape[-2] * scale), round(image.shape[-1] * scale))
-    return F.interpolate(image, size=size, mode="area").clamp(0.0, 1.0)
-
-
 def added_light(scene: pa.SceneEstimate, lamp: float | None = None,
                 sun: float | None = None) -> RelightParams:
     """One added lamp (at ``lamp`` of the width) or sun (azimuth ``sun`` of the full circle),
@@ -323,8 +311,8 @@ def added_light(scene: pa.SceneEstimate, lamp: float | None = None,
     numbers[0, 19] = sun if sun is not None else 0.5
     params = sample_relight_params(scene, 5, None, uniforms=numbers)
     zero = torch.zeros_like(params.stops)
-    return dataclasses.replace(params, azimuth_deg=zero, elevation_deg=zero, stops=zero,
-                               mired_shift=zero, ambient_stops=zero)
+    return replace(params, azimuth_deg=zero, elevation_deg=zero, stops=zero,
+                   mired_shift=zero, ambient_stops=zero)
 
 
 def normals_rgb(normals: Tensor) -> Tensor:
@@ -342,7 +330,7 @@ def photos_lights_figure(path: Path) -> None:
     transform = pa.PhysicsRelight()
     rows, labels = [], []
     for name in LIGHT_PHOTOS:
-        image = load_light_photo(name)
+        image = load_photo(name)
         scene = transform.estimate_scene(image)
         context = transform.prepare(image, scene)
         confidence = (torch.ones_like(scene.depth[0]) if scene.confidence is None

@@ -25,6 +25,7 @@ from physlit_aug.cli_common import (
     positive_int,
     report_error,
     report_failure,
+    torch_device,
     user_errors,
 )
 
@@ -37,23 +38,6 @@ def _severity(text: str) -> int:
     if not 1 <= value <= 5:
         raise argparse.ArgumentTypeError(f"severity must be in 1..5, got {text}")
     return value
-
-
-def _device(text: str) -> str:
-    """A ``--device`` that torch knows and this machine has (checked before any file)."""
-    import torch
-
-    try:
-        device = torch.device(text)
-    except (RuntimeError, ValueError) as error:
-        raise argparse.ArgumentTypeError(f"not a torch device: {text!r} ({error})") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise argparse.ArgumentTypeError(f"{text!r}: CUDA is not available on this machine")
-    if device.type == "cuda" and device.index is not None and (
-            device.index >= torch.cuda.device_count()):
-        raise argparse.ArgumentTypeError(f"{text!r}: this machine has "
-                                         f"{torch.cuda.device_count()} CUDA device(s)")
-    return text
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -147,7 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     relight.add_argument("--variants", type=positive_int, default=4, help="copies per image")
     relight.add_argument("--severity", type=_severity, default=3, help="1..5")
     relight.add_argument("--seed", type=int, default=0, help="base seed of the draws")
-    relight.add_argument("--device", type=_device, default="cpu",
+    relight.add_argument("--device", type=torch_device, default="cpu",
                          help="torch device to estimate and relight on (cpu, cuda, cuda:1, ...)")
     add_estimator_arguments(relight)
     add_file_job_arguments(relight)

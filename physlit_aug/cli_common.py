@@ -68,6 +68,23 @@ def fov_deg(text: str) -> float:
     return value
 
 
+def torch_device(text: str) -> str:
+    """A ``--device`` that torch knows and this machine has (checked before any file)."""
+    import torch
+
+    try:
+        device = torch.device(text)
+    except (RuntimeError, ValueError) as error:
+        raise argparse.ArgumentTypeError(f"not a torch device: {text!r} ({error})") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise argparse.ArgumentTypeError(f"{text!r}: CUDA is not available on this machine")
+    if device.type == "cuda" and device.index is not None and (
+            device.index >= torch.cuda.device_count()):
+        raise argparse.ArgumentTypeError(f"{text!r}: this machine has "
+                                         f"{torch.cuda.device_count()} CUDA device(s)")
+    return text
+
+
 def user_errors() -> tuple[type[BaseException], ...]:
     """Exceptions that mean a user error (reported as one ``error:`` line, exit 2)."""
     from physlit_aug.estimators.base import EstimatorNotAvailableError

@@ -410,6 +410,7 @@ def iter_relight(inputs: Sequence[str | Path], out: str | Path, variants: int = 
     from physlit_aug.transforms import PhysicsRelight
 
     out = Path(out)
+    device = torch.device(device)
     transform = transform or PhysicsRelight(severity=severity, seed=seed)
     jobs = relight_jobs(inputs, out, shard)
     check_settings(out, relight_settings(transform, seed))  # resolves the estimators too
@@ -421,7 +422,7 @@ def iter_relight(inputs: Sequence[str | Path], out: str | Path, variants: int = 
             continue
         written: list[Path] = []
         try:
-            for path in _relight_one(job, out, todo, seed, transform, torch.device(device)):
+            for path in _relight_one(job, out, todo, seed, transform, device):
                 written.append(path)
         except Exception as error:  # one bad file never stops the batch
             if strict:

@@ -384,8 +384,10 @@ class PhysicsRelight(nn.Module):
     def estimator_identity(self, given_depth: bool = False) -> str:
         """Identity of everything scene estimation depends on (a cache key component)."""
         depth = "given" if given_depth else self.depth_estimator.identity
+        # estimate() mirrors the image for estimators at the working resolution only.
+        mirror = not given_depth and not getattr(self.depth_estimator, "resolution_free", False)
         return (f"depth={depth};intrinsics={self.decomposer.identity};"
-                f"fov={self.fov_deg};max_side={self.max_side};mirror={not given_depth}")
+                f"fov={self.fov_deg};max_side={self.max_side};mirror={mirror}")
 
     def estimate_scene(self, image: Tensor,
                        depth: Tensor | DepthEstimator | None = None) -> SceneEstimate:

@@ -216,6 +216,8 @@ def test_user_errors_are_one_line_and_exit_2(tmp_path: Path, capsys: pytest.Capt
     (["relight", "x", "--out", "o", "--shard", "half"], "shard must look like 'i/n'"),
     (["relight", "x"], "the following arguments are required: --out"),
     (["relight", "x", "--out", "o", "--device", "gpu0"], "not a torch device: 'gpu0'"),
+    (["bench", "eval", "--model", "m", "--data", "d", "--device", "gpu0"],
+     "not a torch device: 'gpu0'"),
     (["bench", "build", "x", "o", "--severities", "0-9"], "severity"),
 ])
 def test_bad_options_are_usage_errors(capsys: pytest.CaptureFixture[str], argv: list[str],

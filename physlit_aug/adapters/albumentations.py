@@ -210,8 +210,9 @@ def robust_lighting(severity: int = 5, physics_p: float = 0.8, p_2d: float = 0.5
 
     In the value study (``docs/value_study.md``: Mitsuba 3 path traces, trained under lamps,
     tested under sun and sky, coloured light, night and a side lamp) this is the best arm on
-    both tasks, on both scene sets: colour-class accuracy 0.812 / 0.811 (the 2D transforms alone
-    0.660, no augmentation 0.394) and segmentation mIoU 0.424 / 0.422 (0.387, 0.145). Use it
+    both tasks, on both scene sets: colour-class accuracy 0.821 / 0.826 (the 2D transforms alone
+    0.660 / 0.674, no augmentation 0.394 / 0.447) and segmentation mIoU 0.431 / 0.424 (0.387 /
+    0.386, 0.145 / 0.151; ``benchmarks/results/value_study_phase4_*.md``). Use it
     inside a larger ``A.Compose`` like any transform; ``relight_kwargs`` go to
     :class:`PhysicsRelight` (``depth=``, ``intrinsics=``, ``shadows=``...).
 

@@ -22,6 +22,7 @@ from physlit_aug.cli_common import (
     positive_int,
     report_error,
     report_failure,
+    torch_device,
     user_errors,
 )
 
@@ -183,7 +184,7 @@ def add_bench_parser(commands: Any) -> argparse.ArgumentParser:
                           help="subset to evaluate (default: every severity_<s> folder)")
     evaluate.add_argument("--batch-size", type=positive_int, default=32,
                           help="images per batch")
-    evaluate.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    evaluate.add_argument("--device", type=torch_device, default="cpu", help="torch device")
     evaluate.add_argument("--workers", type=int, default=0, help="DataLoader workers")
     evaluate.add_argument("--size", type=positive_int, default=224,
                           help="center-crop side (default 224)")
