@@ -22,10 +22,11 @@ depth has no metric scale). Compared, on the same scenes:
 
 (a) ``estimated scene``: the default (or ``--weights``) estimators, with their mirror
     confidence (the relight keeps only the smooth part of its change where the estimate of the
-    image and of its mirror disagree, :mod:`physlit_aug.physics.fallback`); also the same scene
-    without that fallback (its confidence dropped);
+    image and of its mirror disagree, :mod:`physlit_aug.physics.fallback`) and, with a depth net
+    that has the sky head, its sky (kept as it is); also the same scene without the confidence
+    fallback (its confidence dropped);
 (b) ``true scene``: depth, normals and albedo from the renderer's AOVs (shading = image / albedo),
-    the sky (no surface) left unchanged;
+    its mask the pixels with a surface (the relight leaves the sky as it is);
 (c) ``oracle: best global gain``: one gain per channel fitted to the target by least squares in
     linear RGB (the ceiling of every exposure / white-balance jitter); also the quadratic gain
     field and the unchanged input;
@@ -258,8 +259,12 @@ def estimator_errors(estimated: pa.SceneEstimate, data: dict[str, Tensor]
         albedo.append(float(si_mse(a, data["albedo"][i][:, keep].reshape(1, -1))))
     confidence = (torch.full_like(angles, float("nan")) if estimated.confidence is None
                   else estimated.confidence[:, 0].float())
+    # Pixels without a surface (sky, void): what the estimate marks against the renderer's.
+    marked = (torch.zeros_like(mask) if estimated.mask is None else ~estimated.mask[:, 0])
+    sky = {"true_sky": int((~mask).sum()), "marked_sky": int(marked.sum()),
+           "marked_true_sky": int((marked & ~mask).sum())}
     return {"angles": angles[mask], "confidence": confidence[mask], "absrel": absrel,
-            "albedo_si_mse": albedo, "wrong": (angles > WRONG_DEG) & mask}
+            "albedo_si_mse": albedo, "wrong": (angles > WRONG_DEG) & mask, "sky": sky}
 
 
 def confidence_ranking(angles: Tensor, confidence: Tensor) -> dict[str, float]:
@@ -288,8 +293,6 @@ def relight_all(data: dict[str, Tensor], estimated: pa.SceneEstimate,
         params = relight_params(data, scene)
         outputs[name] = transform.transform(image, scene, params,
                                             context=transform.prepare(image, scene))
-    sky = ~data["mask"]
-    outputs[TRUE] = torch.where(sky, image, outputs[TRUE])
     outputs[PUBLIC] = public_relight(image, estimated, relight_params(data, estimated))
     source, target = srgb_to_linear(image), srgb_to_linear(exact)
     # The graceful-failure reference: only the smooth part of the estimated relight's change.
@@ -321,6 +324,7 @@ def measure(folder: str | Path, weights: str | None = None,
     per_image: dict[str, dict[str, list[float]]] = {
         m: {"psnr": [], "ssim": [], "hf_all": [], "hf_wrong": []} for m in METHODS}
     angles, confidences, absrel, albedo, seconds = [], [], [], [], 0.0
+    sky = {"true_sky": 0, "marked_sky": 0, "marked_true_sky": 0}
     for start in range(0, count, BATCH):
         data = {key: value[start:start + BATCH] for key, value in data_all.items()}
         with torch.no_grad():
@@ -341,6 +345,7 @@ def measure(folder: str | Path, weights: str | None = None,
         confidences.append(errors["confidence"])
         absrel += errors["absrel"]
         albedo += errors["albedo_si_mse"]
+        sky = {key: sky[key] + errors["sky"][key] for key in sky}
         log(f"scenes {start}..{start + len(data['image']) - 1}: " + ", ".join(
             f"{m} {statistics.fmean(per_image[m]['psnr'][-len(data['image']):]):.1f} dB"
             for m in (ESTIMATED, TRUE, GAIN)))
@@ -357,6 +362,10 @@ def measure(folder: str | Path, weights: str | None = None,
             "albedo_si_mse": statistics.fmean(albedo),
             "wrong_normals_share": float((pooled > WRONG_DEG).float().mean()),
             "estimate_ms_per_image": 1000.0 * seconds / count,
+            "sky_recall": sky["marked_true_sky"] / max(sky["true_sky"], 1),
+            "sky_precision": (sky["marked_true_sky"] / sky["marked_sky"]
+                              if sky["marked_sky"] else float("nan")),
+            "true_sky_share": sky["true_sky"] / data_all["mask"].numel(),
             **confidence_ranking(pooled, torch.cat(confidences))},
     }
 
@@ -451,6 +460,12 @@ def markdown(summary: dict[str, Any], raw: dict[str, Any], setup: dict[str, Any]
               f"{est['normals_within_11_25']:.3f}, depth AbsRel after scale and shift "
               f"{est['depth_absrel_aligned']:.3f}, albedo si-MSE {est['albedo_si_mse']:.4f}; "
               f"estimation {est['estimate_ms_per_image']:.0f} ms/image at this size."]
+    if "sky_recall" in est:
+        lines += ["", "Pixels without a surface (sky, void; "
+                  f"{100 * est['true_sky_share']:.1f}% of all pixels): the estimate marks "
+                  f"{100 * est['sky_recall']:.0f}% of them (recall), and "
+                  f"{100 * est['sky_precision']:.0f}% of what it marks is sky (precision); "
+                  "relights keep the marked pixels as they are."]
     if "spearman_error_vs_distrust" in est:
         lines += ["", "The mirror confidence flags the normals' errors: Spearman "
                   f"{est['spearman_error_vs_distrust']:.2f} between the error and 1 - "

@@ -3,14 +3,14 @@
 An entry stores only what cannot be recomputed cheaply from the image: the estimators' depth,
 normals and shading on a coarse grid (:class:`CompactScene`, float16, short side
 :data:`CACHE_SHORT_SIDE`: the resolution the bundled networks predict at for images of 128
-pixels and more, so little is lost), the camera, the valid-depth mask where it is not all valid,
-the estimate's confidence and the image's fitted SH lighting. The full-resolution scene is
-rebuilt from the image by :func:`expand_scene`, the same way
+pixels and more, so little is lost), the camera, the surface mask where it is not all surface
+(8 cells to a byte), the estimate's confidence and the image's fitted SH lighting. The
+full-resolution scene is rebuilt from the image by :func:`expand_scene`, the same way
 :func:`~physlit_aug.estimators.api.estimate` brings working-resolution estimates to full
 resolution: depth, normals and shading upsampled, the albedo ``I / S`` from the image (paint
 edges stay sharp), then the least-squares shading and the residual. A 256 x 256 image costs
 61 KB (15 bytes per grid cell on a 64 x 64 grid: the maps in float16, the confidence in one
-byte), against 1.7 MB for the full float16 maps.
+byte; a mask adds an eighth of a byte), against 1.7 MB for the full float16 maps.
 
 One safetensors file per image, with JSON metadata: the format version
 (:data:`CACHE_FORMAT`) and the SHA-256 of the stored tensors' bytes. An entry of another format
@@ -44,8 +44,9 @@ from physlit_aug.physics.color import srgb_to_linear
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
 
-CACHE_FORMAT = 2
-"""Version of the entry layout: 2 is :class:`CompactScene` (1 held the full-resolution maps)."""
+CACHE_FORMAT = 3
+"""Version of the entry layout: :class:`CompactScene` with the mask packed 8 pixels to a byte
+(2 stored it one byte per cell, 1 held the full-resolution maps)."""
 
 CACHE_SHORT_SIDE = 64
 """Short side of the grid an entry's maps are stored on (never above the image's own)."""
@@ -162,7 +163,7 @@ def compact_scene(scene: SceneEstimate, short_side: int = CACHE_SHORT_SIDE,
     grid = grid_size(height, width, short_side)
     mask = None
     if scene.mask is not None and not bool(scene.mask.all()):
-        mask = F.interpolate(scene.mask.float(), size=grid, mode="area") > 1.0 - 1e-6
+        mask = F.interpolate(scene.mask.float(), size=grid, mode="area") > 0.5  # the majority
     return CompactScene(
         depth=_resample(scene.depth.float(), grid).to(dtype),
         normals=_unit(_resample(scene.normals.float(), grid)).to(dtype),
@@ -177,10 +178,10 @@ def expand_scene(image: Tensor, compact: CompactScene,
     """The full-resolution :class:`SceneEstimate` of ``image`` from its :class:`CompactScene`.
 
     Depth and shading are upsampled bilinearly, normals upsampled and renormalised, the mask
-    (nearest) marks pixels whose whole footprint was valid; the albedo is the linear image over
-    the shading, clamped to ``[0, 1]``; the shading is then the least-squares shading given that
-    albedo (:func:`~physlit_aug.estimators.retinex.least_squares_shading`, ``ridge`` toward the
-    stored one) and the residual ``I - A S``: the full-resolution stage of ``estimate``.
+    upsampled bilinearly and thresholded at 1/2 (a smooth boundary); the albedo is the linear
+    image over the shading, clamped to ``[0, 1]``; the shading is then the least-squares shading
+    given that albedo (:func:`~physlit_aug.estimators.retinex.least_squares_shading`, ``ridge``
+    toward the stored one) and the residual ``I - A S``: the full-resolution stage of ``estimate``.
 
     Args:
         image: the image the compact scene was made from, or a crop, flip or resize of it with
@@ -202,7 +203,7 @@ def expand_scene(image: Tensor, compact: CompactScene,
     shading = least_squares_shading(linear, albedo, prior, ridge=ridge)
     mask = None
     if maps.mask is not None:
-        mask = F.interpolate(maps.mask.float(), size=full, mode="nearest") > 0.5
+        mask = _resample(maps.mask.to(image.dtype), full) > 0.5
     K = resize_intrinsics(maps.K.to(image.dtype), maps.grid, full)
     confidence = (None if maps.confidence is None
                   else _resample(maps.confidence, full).clamp(0.0, 1.0))
@@ -210,6 +211,29 @@ def expand_scene(image: Tensor, compact: CompactScene,
                          normals=_unit(_resample(maps.normals, full)), albedo=albedo,
                          shading=shading, K=K, residual=linear - albedo * shading, mask=mask,
                          confidence=confidence)
+
+
+def pack_mask(mask: Tensor) -> Tensor:
+    """A bool ``(..., w)`` mask as uint8 ``(..., ceil(w / 8))``, 8 pixels to a byte.
+
+    Example:
+        >>> mask = torch.tensor([[True, False, True, True, False, False, False, False, True]])
+        >>> packed = pack_mask(mask)
+        >>> packed.tolist(), torch.equal(unpack_mask(packed, 9), mask)
+        ([[13, 1]], True)
+    """
+    width = int(mask.shape[-1])
+    padded = F.pad(mask.to(torch.uint8), (0, -width % 8))
+    bits = padded.unflatten(-1, (-1, 8)).to(torch.int32)
+    weights = 2 ** torch.arange(8, dtype=torch.int32)
+    return (bits * weights).sum(-1).to(torch.uint8)
+
+
+def unpack_mask(packed: Tensor, width: int) -> Tensor:
+    """The bool mask of :func:`pack_mask` (``width``: its last dimension)."""
+    weights = 2 ** torch.arange(8, dtype=torch.int32)
+    bits = (packed.to(torch.int32)[..., None] & weights) > 0
+    return bits.flatten(-2)[..., :width]
 
 
 def tensors_checksum(tensors: dict[str, Tensor]) -> str:
@@ -273,6 +297,8 @@ class SceneCache:
             lighting = Lighting(sh=tensors.pop("lighting_sh").float())
             if "confidence" in tensors:
                 tensors["confidence"] = tensors["confidence"].float() / CONFIDENCE_LEVELS
+            if "mask" in tensors:
+                tensors["mask"] = unpack_mask(tensors["mask"], int(tensors["depth"].shape[-1]))
             compact = CompactScene(**tensors)
             if compact.depth.ndim != 4 or compact.normals.shape[1] != 3:
                 raise ValueError(f"unexpected map shapes {compact.depth.shape}")
@@ -308,6 +334,8 @@ class SceneCache:
         if "confidence" in tensors:
             tensors["confidence"] = (tensors["confidence"].float().clamp(0.0, 1.0)
                                      * CONFIDENCE_LEVELS).round().to(torch.uint8)
+        if "mask" in tensors:
+            tensors["mask"] = pack_mask(tensors["mask"])
         tensors["lighting_sh"] = lighting.sh.detach().float().cpu().contiguous()
         info = {**(metadata or {}), "format": str(CACHE_FORMAT),
                 "sha256": tensors_checksum(tensors)}

@@ -92,8 +92,8 @@ def relight(image: Tensor, lighting: Lighting, scene: SceneEstimate | None = Non
             (:func:`physlit_aug.estimate`) when not given.
         visibility: optional per-light visibility ``(B,N+M,H,W)`` (shadows).
 
-    Where ``scene.confidence`` is low, only the smooth part of the change is kept
-    (:mod:`physlit_aug.physics.fallback`).
+    Where ``scene.confidence`` is low, only the smooth part of the change is kept; pixels
+    outside ``scene.mask`` (sky, void) keep their values (:mod:`physlit_aug.physics.fallback`).
 
     Returns:
         The relit image, same shape, dtype and device as ``image``.
@@ -107,8 +107,9 @@ def relight(image: Tensor, lighting: Lighting, scene: SceneEstimate | None = Non
     lighting = match_lighting(lighting, b, batch.device, work_dtype)
     _check_visibility(visibility, lighting, b, height, width)
     out = shading.relight(batch, lighting, scene, visibility)
-    if scene.confidence is not None:
-        out = smooth_change(batch, out, scene.confidence)
+    surface = None if scene.mask is None or bool(scene.mask.all()) else scene.mask
+    if scene.confidence is not None or surface is not None:
+        out = smooth_change(batch, out, scene.confidence, surface)
     return batch_to_image(out, unbatched, dtype)
 
 

@@ -127,7 +127,7 @@ class RelightContext:
     meter: MeterGrid | None = None
     base_luminance: Tensor | None = None  # meter_luminance(base, meter): no draw changes it
     reference: Tensor | None = None  # reference_irradiance(scene): what new lights are sized by
-    fallback: Fallback | None = None  # the scene's confidence at work (None: trusted)
+    fallback: Fallback | None = None  # confidence and surface at work (None: trusted, all surface)
 
 
 @dataclass(frozen=True)
@@ -174,13 +174,18 @@ def shade_srgb(prepared: PreparedRelight, lighting: Lighting,
 
 
 def fallback_of(image: Tensor, scene: SceneEstimate) -> Fallback | None:
-    """The :class:`~physlit_aug.physics.fallback.Fallback` of a scene with a confidence."""
-    return None if scene.confidence is None else Fallback.of(image, scene.confidence)
+    """The :class:`~physlit_aug.physics.fallback.Fallback` of a scene with a confidence or
+    with pixels that show no surface (a host synchronisation, once per scene)."""
+    surface = None if scene.mask is None or bool(scene.mask.all()) else scene.mask
+    if scene.confidence is None and surface is None:
+        return None
+    return Fallback.of(image, scene.confidence, surface)
 
 
 def fall_back(context: RelightContext, out: Tensor) -> Tensor:
     """``out`` with its change kept only in its smooth part where the scene's confidence is
-    low (:func:`~physlit_aug.physics.fallback.smooth_change`); as it is without a confidence."""
+    low (:func:`~physlit_aug.physics.fallback.smooth_change`) and the input put back where the
+    scene has no surface; as it is without either."""
     return out if context.fallback is None else context.fallback(out)
 
 

@@ -22,8 +22,10 @@ from training.config import ConfigError, require
 from training.eval_estimators import EVAL_SEEDS
 
 TRAINABLE = {"both": ("depth", "intrinsics"), "depth": ("depth",),
-             "intrinsics": ("intrinsics",)}
-"""``train.nets``: which nets a run trains (the others are frozen, in eval mode)."""
+             "intrinsics": ("intrinsics",), "sky": ("sky",)}
+"""``train.nets``: which nets a run trains (the others are frozen, in eval mode); ``sky`` trains
+only the depth net's sky head (the rest of the depth net frozen: its depth and normals stay
+exactly those of the weights it started from)."""
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,7 @@ class DataConfig:
 class ModelConfig:
     depth_channels: tuple[int, ...] = (16, 32, 64, 96, 128)
     intrinsic_channels: tuple[int, ...] = (16, 32, 64, 96)
+    sky_head: bool = False        # the depth net also predicts where no surface is (sky, void)
 
 
 @dataclass(frozen=True)
@@ -84,6 +87,7 @@ class LossConfig:
     depth_ssi_gradient_weight: float = 0.0
     depth_normal_weight: float = 0.0
     albedo_gradient_weight: float = 0.0
+    sky_weight: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -105,6 +109,7 @@ class AugmentConfig:
     vignetting_prob: float = 0.0
     vignetting_strength: tuple[float, float] = (0.1, 0.5)
     photo_texture_prob: float = 0.0
+    sky_prob: float = 0.0         # replace a crop's sky by a random one (randomise_sky)
 
 
 @dataclass(frozen=True)
@@ -156,6 +161,8 @@ def validate_config(config: Config) -> None:
             f"augment.vignetting_strength must be within [0, 1): {a.vignetting_strength}")
     require(t.time_budget_minutes >= 0.0, "train.time_budget_minutes must be >= 0")
     require(t.nets in TRAINABLE, f"train.nets must be one of {sorted(TRAINABLE)}, got {t.nets!r}")
+    require(config.model.sky_head or (t.nets != "sky" and config.loss.sky_weight == 0.0),
+            "train.nets: sky and loss.sky_weight > 0 need model.sky_head: true")
     for name in ("depth_channels", "intrinsic_channels"):
         channels = getattr(config.model, name)
         require(2 <= len(channels) <= 5 and min(channels) >= 1,

@@ -58,8 +58,9 @@ TEXTURE_PERIOD_M = (0.4, 2.5)
 class Pool:
     """Pre-rendered scenes (float16 on the CPU): geometry per scene, radiance per lighting.
 
-    ``mask`` marks the pixels with ground truth (``None``: all of them); ``recolorable`` says
-    whether per-object albedo changes re-render exactly (it needs the specular part apart)."""
+    ``mask`` marks the pixels with ground truth (``None``: all of them), ``sky`` those that
+    show no surface (``None``: none; the sky head's target); ``recolorable`` says whether
+    per-object albedo changes re-render exactly (it needs the specular part apart)."""
 
     depth: Tensor       # (N,1,H,W)
     normals: Tensor     # (N,3,H,W)
@@ -71,6 +72,7 @@ class Pool:
     K: Tensor           # (N,3,3) float32 intrinsics at (H, W)
     mask: Tensor | None = None  # (N,1,H,W) bool
     recolorable: bool = True
+    sky: Tensor | None = None   # (N,1,H,W) bool
 
     @property
     def rooms(self) -> int:
@@ -300,7 +302,7 @@ def pool_samples(pool: Pool, count: int, config: Config, generator: torch.Genera
             partner.append(index)
     fields: dict[str, list[Tensor]] = {k: [] for k in ("depth", "normals", "albedo", "object_id",
                                                        "radiance", "shading", "exposure",
-                                                       "rays", "true_rays", "mask")}
+                                                       "rays", "true_rays", "mask", "sky")}
     for room, light, side, top, left, use_true in crops:
         maps = {"depth": pool.depth[room:room + 1], "normals": pool.normals[room:room + 1],
                 "albedo": pool.albedo[room:room + 1],
@@ -313,6 +315,9 @@ def pool_samples(pool: Pool, count: int, config: Config, generator: torch.Genera
         mask = (pool.mask[room:room + 1].float() if pool.mask is not None
                 else torch.ones(1, 1, height, width))
         fields["mask"].append(_crop_resize(mask, top, left, side, size, "nearest") > 0.5)
+        sky = (pool.sky[room:room + 1].float() if pool.sky is not None
+               else torch.zeros(1, 1, height, width))
+        fields["sky"].append(_crop_resize(sky, top, left, side, size, "nearest") > 0.5)
         fields["exposure"].append(pool.exposure[room:room + 1, light])
         true_rays = ray_channels(pool.K[room:room + 1].float(), height, width)
         rays = true_rays if use_true else ray_channels(assumed, height, width)
@@ -426,7 +431,8 @@ def compose_batch(raw: dict[str, Tensor], config: Config, generator: torch.Gener
 
     Returns ``image`` (sRGB, what the nets see), ``normals``, ``log_depth``, ``albedo``,
     ``shading`` (image units, 3 channels), ``diffuse`` (``albedo * shading``), ``unclipped``,
-    ``valid`` (pixels with ground truth, float), ``rays``, ``true_rays`` and ``partner`` (from
+    ``valid`` (pixels with ground truth, float), ``sky`` (pixels without a surface, float),
+    ``rays``, ``true_rays`` and ``partner`` (from
     ``raw`` when given, else all -1). A crop with a partner takes the partner's flip, photo
     textures and recolouring (the same surfaces); its exposure, white balance, vignetting and
     camera tone are its own. Vignetting darkens the shading target with the image (the shading
@@ -443,6 +449,7 @@ def compose_batch(raw: dict[str, Tensor], config: Config, generator: torch.Gener
         raw["K"].float(), height, width)
     true_rays = raw["true_rays"].float() if "true_rays" in raw else rays
     valid = raw["mask"].float() if "mask" in raw else torch.ones_like(depth)
+    sky = raw["sky"].float() if "sky" in raw else torch.zeros_like(depth)
     recolorable = raw.get("recolorable", torch.ones(count, dtype=torch.bool))
     flip = (torch.rand(count, generator=generator) < aug.flip_prob)[source]
     if bool(flip.any()):
@@ -452,6 +459,7 @@ def compose_batch(raw: dict[str, Tensor], config: Config, generator: torch.Gener
         normals, depth, albedo = flipped(normals), flipped(depth), flipped(albedo)
         shading, radiance, object_id = flipped(shading), flipped(radiance), flipped(object_id)
         rays, true_rays, valid = flipped(rays), flipped(true_rays), flipped(valid)
+        sky = flipped(sky)
 
         def mirror_x(x: Tensor) -> Tensor:  # a mirrored image: the view of a mirrored camera
             return torch.cat([torch.where(flip[:, None, None, None], -x[:, :1], x[:, :1]),
@@ -485,6 +493,8 @@ def compose_batch(raw: dict[str, Tensor], config: Config, generator: torch.Gener
     shading_image = shading * scale
     diffuse = albedo * shading_image
     linear = diffuse + specular * scale
+    if aug.sky_prob > 0.0:
+        linear = randomise_sky(linear, sky, valid, generator, aug.sky_prob)
     unclipped = ((linear.amax(dim=1, keepdim=True) < 1.0)
                  & (specular.amax(1, keepdim=True) * exposure[:, None, None, None] < 0.05)
                  & (valid > 0.5))
@@ -514,8 +524,50 @@ def compose_batch(raw: dict[str, Tensor], config: Config, generator: torch.Gener
     return {"image": torch.cat(rows), "normals": normals,
             "log_depth": depth.clamp(DEPTH_RANGE[0], DEPTH_RANGE[1]).log(),
             "albedo": albedo, "shading": shading_image, "diffuse": diffuse,
-            "unclipped": unclipped, "valid": valid, "rays": rays, "true_rays": true_rays,
-            "partner": partner}
+            "unclipped": unclipped, "valid": valid, "sky": sky, "rays": rays,
+            "true_rays": true_rays, "partner": partner}
+
+
+SKY_PALETTES = torch.tensor([
+    [0.35, 0.55, 1.00],   # clear blue
+    [0.60, 0.75, 1.00],   # hazy blue
+    [1.00, 1.00, 1.00],   # overcast white / grey
+    [1.00, 0.70, 0.45],   # dusk near the horizon
+    [0.15, 0.20, 0.45],   # night blue
+])
+"""Linear RGB directions of the sky colours :func:`randomise_sky` mixes."""
+
+
+def randomise_sky(linear: Tensor, sky: Tensor, valid: Tensor, generator: torch.Generator,
+                  prob: float) -> Tensor:
+    """``linear`` ``(B,3,H,W)`` with the sky of each crop that has one replaced, with
+    probability ``prob``, by a random sky: a vertical gradient between two palette colours
+    (:data:`SKY_PALETTES`), brighter or darker than the crop's surfaces (0.1 to 4 times their
+    mean, a fifth of the time 0.02 to 0.2: night), with low-frequency clouds. The path-traced
+    scenes' sky is one constant colour; real skies are not, and the sky head must know them.
+    Pixels with a surface are unchanged."""
+    count, _, height, width = linear.shape
+    has_sky = sky.flatten(1).amax(1) > 0.5
+    apply = has_sky & (torch.rand(count, generator=generator) < prob)
+    if not bool(apply.any()):
+        return linear
+    pick = torch.randint(len(SKY_PALETTES), (count, 2), generator=generator)
+    top, bottom = SKY_PALETTES[pick[:, 0]], SKY_PALETTES[pick[:, 1]]
+    rows = torch.linspace(0.0, 1.0, height).view(1, 1, height, 1)
+    rows = rows ** uniform(generator, 0.5, 2.0, count).view(count, 1, 1, 1)
+    gradient = torch.lerp(top[:, :, None, None], bottom[:, :, None, None], rows)
+    surface_mean = ((linear * valid).sum((1, 2, 3)) / (3 * valid.sum((1, 2, 3))).clamp_min(1.0))
+    level = torch.exp(uniform(generator, math.log(0.1), math.log(4.0), count))
+    night = torch.rand(count, generator=generator) < 0.2
+    level = torch.where(night, uniform(generator, 0.02, 0.2, count), level)
+    brightness = (level * surface_mean.clamp_min(0.05)).view(count, 1, 1, 1)
+    clouds = F.interpolate(torch.rand(count, 1, 4, 6, generator=generator), size=(height, width),
+                           mode="bicubic", align_corners=False).clamp(0.0, 1.0)
+    cover = uniform(generator, 0.0, 0.8, count).view(count, 1, 1, 1)
+    new_sky = brightness * torch.lerp(gradient / gradient.amax(1, keepdim=True),
+                                      torch.ones_like(gradient), cover * clouds)
+    replace = (sky > 0.5) & apply.view(count, 1, 1, 1)
+    return torch.where(replace, new_sky, linear)
 
 
 def batch_counts(config: Config, mitsuba_available: bool) -> tuple[int, int, int]:

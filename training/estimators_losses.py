@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from physlit_aug.estimators.nets import (
+    SKY_HEAD,
     UNet,
     decode_geometry,
     decode_intrinsics,
@@ -181,18 +182,42 @@ def depth_normal_loss(predicted_log_depth: Tensor, target_log_depth: Tensor,
 
 @dataclass
 class Nets:
+    """The two nets and what is trained of them: ``depth``, ``intrinsics`` and ``sky`` (the
+    depth net's sky head alone: the rest of the depth net is frozen, gradients stop at the
+    head)."""
+
     depth: UNet
     intrinsics: UNet
     trainable: tuple[str, ...] = ("depth", "intrinsics")
 
+    def __post_init__(self) -> None:
+        if "sky" in self.trainable and SKY_HEAD not in self.depth.config.heads:
+            raise ValueError("training the sky head needs a depth net with one")
+        if "sky" in self.trainable and "depth" not in self.trainable:
+            self.depth.requires_grad_(False)
+            for module in self.sky_modules():
+                module.requires_grad_(True)
+
+    def sky_modules(self) -> list[torch.nn.Module]:
+        return [self.depth.decoders[SKY_HEAD], self.depth.outputs[SKY_HEAD]]
+
+    def part_parameters(self, name: str) -> list[torch.nn.Parameter]:
+        """The parameters of one trainable part."""
+        if name == "sky":
+            return [p for module in self.sky_modules() for p in module.parameters()]
+        return list(getattr(self, name).parameters())
+
     def parameters(self) -> list[torch.nn.Parameter]:
         """The parameters being trained."""
-        return [p for name in self.trainable for p in getattr(self, name).parameters()]
+        return [p for name in self.trainable for p in self.part_parameters(name)]
 
     def train(self, mode: bool = True) -> None:
         """Train mode for the trained nets (frozen ones always stay in eval mode)."""
         for name in ("depth", "intrinsics"):
             getattr(self, name).train(mode and name in self.trainable)
+        if "sky" in self.trainable and "depth" not in self.trainable:
+            for module in self.sky_modules():
+                module.train(mode)
 
 
 def _upsample(x: Tensor, size: Sequence[int]) -> Tensor:
@@ -209,9 +234,13 @@ def compute_losses(nets: Nets, batch: dict[str, Tensor], config: Config,
     size = image.shape[-2:]
     zero = image.new_zeros(())
     valid = batch.get("valid")
-    with torch.set_grad_enabled("depth" in nets.trainable):
-        log_depth, normals = decode_geometry(_upsample(
-            nets.depth(depth_net_input(nets.depth, image, batch["rays"]))["geometry"], size))
+    with torch.set_grad_enabled("depth" in nets.trainable or "sky" in nets.trainable):
+        heads = nets.depth(depth_net_input(nets.depth, image, batch["rays"]))
+    log_depth, normals = decode_geometry(_upsample(heads["geometry"], size))
+    loss_sky = zero
+    if SKY_HEAD in heads and lo.sky_weight > 0.0:
+        loss_sky = F.binary_cross_entropy_with_logits(_upsample(heads[SKY_HEAD], size),
+                                                      batch["sky"])
     target_log = batch["log_depth"]
     loss_normals = angular_loss(normals, batch["normals"], valid)
     loss_depth = scale_invariant_log_loss(log_depth, target_log, lo.depth_si_lambda, valid)
@@ -228,13 +257,17 @@ def compute_losses(nets: Nets, batch: dict[str, Tensor], config: Config,
                    + lo.gradient_weight * loss_gradient + lo.depth_ssi_weight * loss_ssi
                    + lo.depth_ssi_gradient_weight * loss_ssi_gradient
                    + lo.depth_normal_weight * loss_depth_normals)
+    if "depth" not in nets.trainable:  # frozen: only the sky head learns
+        depth_total = zero
+    depth_total = depth_total + lo.sky_weight * loss_sky
     with torch.no_grad():
         degrees = torch.rad2deg(torch.acos((normals * batch["normals"]).sum(1, keepdim=True)
                                            .clamp(-1, 1)))
         degrees = degrees[mask > 0.5] if bool((mask > 0.5).any()) else degrees
     losses = {"normals": loss_normals, "depth": loss_depth, "gradient": loss_gradient,
               "ssi": loss_ssi, "ssi_gradient": loss_ssi_gradient,
-              "depth_normals": loss_depth_normals, "normals_median_deg": degrees.median()}
+              "depth_normals": loss_depth_normals, "sky": loss_sky,
+              "normals_median_deg": degrees.median()}
     if "intrinsics" not in nets.trainable:
         return {"loss": depth_total, **losses, "albedo": zero, "albedo_gradient": zero,
                 "shading": zero, "tint": zero, "recon": zero, "albedo_pair": zero}
@@ -275,8 +308,7 @@ def compute_losses(nets: Nets, batch: dict[str, Tensor], config: Config,
              + lo.tint_weight * loss_tint + lo.recon_weight * loss_recon
              + lo.albedo_pair_weight * loss_pair
              + lo.albedo_gradient_weight * loss_albedo_gradient)
-    if "depth" in nets.trainable:
-        total = total + depth_total
+    total = total + depth_total
     return {"loss": total, **losses, "albedo": loss_albedo,
             "albedo_gradient": loss_albedo_gradient, "shading": loss_shading,
             "tint": loss_tint, "recon": loss_recon, "albedo_pair": loss_pair}

@@ -63,7 +63,8 @@ def shards_to_pool(parts: list[dict[str, Tensor]]) -> Pool:
     depth = torch.nan_to_num(data["depth"].float(), nan=0.0, posinf=0.0)
     normals = torch.nan_to_num(data["normals"].float(), nan=0.0)
     length = normals.norm(dim=1, keepdim=True)
-    mask = (data["mask"].float() > 0.5) & (depth > MIN_DEPTH) & (length > 0.5)
+    surface = data["mask"].float() > 0.5
+    mask = surface & (depth > MIN_DEPTH) & (length > 0.5)
     normals = torch.where(mask, normals / length.clamp_min(1e-6),
                           torch.tensor([0.0, 0.0, -1.0]).view(1, 3, 1, 1))
     depth = torch.where(mask, depth, torch.ones_like(depth))
@@ -75,7 +76,7 @@ def shards_to_pool(parts: list[dict[str, Tensor]]) -> Pool:
                 exposure=auto_exposure(image, mask).float()[:, None],
                 K=intrinsics_from_fov(data["fov_deg"].float(), height, width,
                                       batch_size=count).float(),
-                mask=mask, recolorable=False)
+                mask=mask, recolorable=False, sky=~surface)
 
 
 class MitsubaSource:

@@ -23,6 +23,7 @@ metrics of every ``a`` tried) go to ``--out``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -44,19 +45,23 @@ FILES = (DEPTH_WEIGHTS_FILE, INTRINSICS_WEIGHTS_FILE)
 
 def interpolate(base: UNet, tuned: UNet, alpha: float) -> UNet:
     """A copy of ``tuned`` with every floating tensor ``(1 - alpha) base + alpha tuned`` (integer
-    buffers such as BatchNorm's batch count from ``tuned``).
+    buffers such as BatchNorm's batch count from ``tuned``). A head only ``tuned`` has (one
+    added by the fine-tuning, such as the sky head) is taken from ``tuned`` as it is.
 
     Raises:
         ValueError: ``alpha`` outside [0, 1], or the nets differ in architecture.
     """
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"alpha must be in [0, 1], got {alpha}")
-    if base.config != tuned.config:
+    shared = {name: head for name, head in tuned.config.heads.items()
+              if name in base.config.heads}
+    if dataclasses.replace(tuned.config, heads=shared) != base.config:
         raise ValueError(f"the nets differ in architecture: {base.config} vs {tuned.config}")
     out = UNet(tuned.config)
     base_state, tuned_state = base.state_dict(), tuned.state_dict()
     out.load_state_dict({key: (torch.lerp(base_state[key].float(), value.float(), alpha)
-                               .to(value.dtype) if value.is_floating_point() else value)
+                               .to(value.dtype) if value.is_floating_point()
+                               and key in base_state else value)
                          for key, value in tuned_state.items()})
     return out.train(False)
 

@@ -93,7 +93,7 @@ from physlit_aug.estimators.bundled import (
     save_net,
     sha256_file,
 )
-from physlit_aug.estimators.nets import UNet, depth_net_config, intrinsic_net_config
+from physlit_aug.estimators.nets import SKY_HEAD, UNet, depth_net_config, intrinsic_net_config
 from physlit_aug.physics.color import linear_to_srgb
 from training.common import RunLog, pick_device, save_checkpoint
 from training.config import ConfigError
@@ -326,7 +326,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         f" rooms, {0 if textures is None else len(textures)} photo textures, "
         f"{0 if mitsuba is None else mitsuba.scenes} path-traced scenes ({pool_seconds:.0f} s)")
 
-    nets = Nets(UNet(depth_net_config(config.model.depth_channels)).to(device),
+    nets = Nets(UNet(depth_net_config(config.model.depth_channels,
+                                      sky=config.model.sky_head)).to(device),
                 UNet(intrinsic_net_config(config.model.intrinsic_channels)).to(device),
                 TRAINABLE[config.train.nets])
     # Earlier runs whose weights this one starts from (--init-from), oldest first.
@@ -340,11 +341,17 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                                       ("intrinsics", "intrinsic_net", "intrinsic_channels")):
             net = getattr(nets, name)
             expected = {k: tuple(v.shape) for k, v in net.state_dict().items()}
-            if {k: tuple(v.shape) for k, v in source[key].items()} != expected or \
+            # A sky head the source lacks starts fresh on the source's trunk.
+            new_head = {k for k in expected if k.split(".")[1:2] == [SKY_HEAD]
+                        and k not in source[key]}
+            if {k: tuple(v.shape) for k, v in source[key].items()} != {
+                    k: v for k, v in expected.items() if k not in new_head} or \
                     source["model"][field_name] != model[field_name]:
                 log(f"--init-from: the {name} net differs in architecture: starts fresh")
                 continue
-            net.load_state_dict(source[key])
+            net.load_state_dict(source[key], strict=not new_head)
+            if new_head:
+                log(f"--init-from: the {name} net's sky head starts fresh")
             loaded.append(name)
         if not loaded:
             raise ConfigError("--init-from: no net of the checkpoint matches the config")
@@ -420,7 +427,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()
         # Each net clipped on its own: one net's large gradient does not shrink the other's step.
-        gradient_norms = [torch.nn.utils.clip_grad_norm_(getattr(nets, name).parameters(), 5.0)
+        gradient_norms = [torch.nn.utils.clip_grad_norm_(nets.part_parameters(name), 5.0)
                           for name in nets.trainable]
         if not (torch.isfinite(losses["loss"]) and all(map(torch.isfinite, gradient_norms))):
             bad_steps += 1

@@ -46,6 +46,7 @@ References:
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +69,7 @@ from physlit_aug.estimators.nets import (
     LOG_DEPTH_RANGE,
     LOG_SHADING_RANGE,
     RAY_CHANNELS,
+    SKY_HEAD,
     UNet,
     UNetConfig,
     _dot,
@@ -108,6 +110,9 @@ MIN_INPUT_SIZE = 8
 """Images with a side below this many pixels are refused (too little to estimate from)."""
 DEFAULT_BATCH_SIZE = 16
 """Images per network call (bounds memory for large batches)."""
+
+SKY_THRESHOLD = 0.5
+"""A pixel shows no surface (sky, void) where the sky head's probability exceeds this."""
 
 FACING_MARGIN = 0.05
 """Facing margin at the net's resolution: larger than the ray change across a bilinear
@@ -423,7 +428,29 @@ class BundledDepth(_BundledNet):
             self._ray_cache = (key, camera_rays(K, height, width))
         return self._ray_cache[1]
 
+    @property
+    def predicts_sky(self) -> bool:
+        """Whether the net has the sky head (the prediction then has a ``mask``)."""
+        return SKY_HEAD in self.net.config.heads
+
     @torch.no_grad()
+    def _predict(self, image: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Log depth, camera-facing normals (half the working resolution) and the sky logit
+        (a quarter of it; None without a sky head), float32."""
+        net = self._net_on(image.device)
+        size = working_size(image.shape[-2], image.shape[-1], self.short_side)
+        x = resize(image.float(), size).to(next(net.parameters()).device)
+        K = intrinsics_from_fov(self.fov_deg, *size, device=x.device, dtype=torch.float32)
+        rays = ray_channels(K, *size)
+        heads = net(depth_net_input(net, x, rays))
+        log_depth, normals = decode_geometry(heads["geometry"])
+        out_height, out_width = normals.shape[-2:]
+        normals = face_camera(normals, self._rays(out_height, out_width, normals.device),
+                              FACING_MARGIN)
+        sky = heads.get(SKY_HEAD)
+        return (log_depth.to(image.device), normals.to(image.device),
+                None if sky is None else sky.to(image.device))
+
     def predict_working(self, image: Tensor) -> tuple[Tensor, Tensor]:
         """Log depth and camera-facing normals at the net's output resolution (half the working
         resolution), float32.
@@ -432,24 +459,18 @@ class BundledDepth(_BundledNet):
         upsampling keeps them facing: each upsampled normal is a convex combination of net
         normals whose rays differ from its own by less than the margin.
         """
-        net = self._net_on(image.device)
-        size = working_size(image.shape[-2], image.shape[-1], self.short_side)
-        x = resize(image.float(), size).to(next(net.parameters()).device)
-        K = intrinsics_from_fov(self.fov_deg, *size, device=x.device, dtype=torch.float32)
-        rays = ray_channels(K, *size)
-        log_depth, normals = decode_geometry(net(depth_net_input(net, x, rays))["geometry"])
-        out_height, out_width = normals.shape[-2:]
-        normals = face_camera(normals, self._rays(out_height, out_width, normals.device),
-                              FACING_MARGIN)
-        return log_depth.to(image.device), normals.to(image.device)
+        log_depth, normals, _ = self._predict(image)
+        return log_depth, normals
 
     def __call__(self, image: Tensor) -> DepthPrediction:
-        """``image`` ``(B,3,H,W)`` sRGB in [0, 1] -> :class:`DepthPrediction` at ``(H, W)``."""
+        """``image`` ``(B,3,H,W)`` sRGB in [0, 1] -> :class:`DepthPrediction` at ``(H, W)``;
+        with a sky head its ``mask`` is ``False`` where the image shows no surface (sky or
+        void: probability above :data:`SKY_THRESHOLD`), which relights leave as they are."""
         image = _check_image("image", image)
         height, width = image.shape[-2:]
-        depths, normals_out = [], []
+        depths, normals_out, masks = [], [], []
         for chunk in image.split(self.batch_size):
-            log_depth, normals = self.predict_working(chunk.clamp(0.0, 1.0))
+            log_depth, normals, sky = self._predict(chunk.clamp(0.0, 1.0))
             shrinking = height < normals.shape[-2] or width < normals.shape[-1]
             both = resize(torch.cat([log_depth, normals], dim=1), (height, width))
             depths.append(both[:, :1].exp())
@@ -457,9 +478,12 @@ class BundledDepth(_BundledNet):
             if shrinking:  # a wide antialiasing filter: check facing at the output rays
                 normals = face_camera(normals, self._rays(height, width, image.device))
             normals_out.append(normals)
+            if sky is not None:  # logits are upsampled: the boundary is where they cross
+                threshold = math.log(SKY_THRESHOLD / (1.0 - SKY_THRESHOLD))
+                masks.append(resize(sky, (height, width)) <= threshold)
         return DepthPrediction(depth=torch.cat(depths).to(image.dtype),
                                normals=torch.cat(normals_out).to(image.dtype), K=None,
-                               is_metric=False)
+                               is_metric=False, mask=torch.cat(masks) if masks else None)
 
 
 class BundledIntrinsics(_BundledNet):
@@ -589,6 +613,7 @@ __all__ = [
     "LOG_SHADING_RANGE",
     "MANIFEST_FILE",
     "RAY_CHANNELS",
+    "SKY_THRESHOLD",
     "BundledDepth",
     "BundledIntrinsics",
     "BundledWeightsError",

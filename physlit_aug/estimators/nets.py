@@ -39,6 +39,10 @@ FACING_COSINE = 1e-3
 """Normals are made to satisfy ``dot(n, ray) <= -FACING_COSINE`` (strictly facing)."""
 INPUT_STD_FLOOR = 0.05
 """Floor of the per-image standard deviation used to normalise the network input."""
+SKY_HEAD = "sky"
+"""Name of the depth net's optional head: the logit that a pixel shows no surface (sky, void)."""
+SKY_LEVEL = 1
+"""The sky head predicts at the stride of this level (1/4 of the input: the sky is smooth)."""
 
 
 @dataclass(frozen=True)
@@ -131,11 +135,15 @@ class UNet(nn.Module):
         return out
 
 
-def depth_net_config(channels: Sequence[int] = (16, 32, 64, 96, 128)) -> UNetConfig:
+def depth_net_config(channels: Sequence[int] = (16, 32, 64, 96, 128),
+                     sky: bool = False) -> UNetConfig:
     """Depth + normals: sRGB and the 2 ray channels in (:func:`ray_channels`), one head of 4
-    channels (log depth, normal xyz) at 1/2 res."""
-    return UNetConfig(in_channels=3 + RAY_CHANNELS, channels=tuple(channels),
-                      heads={"geometry": (4, 0)})
+    channels (log depth, normal xyz) at 1/2 res; with ``sky`` also the :data:`SKY_HEAD` (one
+    logit at 1/4 res: the pixel shows no surface, sky or void)."""
+    heads = {"geometry": (4, 0)}
+    if sky:
+        heads[SKY_HEAD] = (1, SKY_LEVEL)
+    return UNetConfig(in_channels=3 + RAY_CHANNELS, channels=tuple(channels), heads=heads)
 
 
 def ray_channels(K: Tensor, height: int, width: int) -> Tensor:

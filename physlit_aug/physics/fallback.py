@@ -12,6 +12,10 @@ The confidence comes from the estimators' agreement with themselves
 and pixels whose two normals disagree are not trusted. On the path-traced evaluation scenes the
 disagreement ranks the normals' true error (Spearman 0.48; the quarter of pixels trusted least
 have a median error of 26 deg against 9 deg elsewhere, ``benchmarks/results/transfer_eval.md``).
+
+Pixels that show no surface (the scene's ``mask`` is ``False``: sky, void, holes in a given
+depth) keep their values: they emit or are unknown, and no light added to the scene changes
+them (:class:`Fallback` with ``surface``).
 """
 
 from __future__ import annotations
@@ -90,30 +94,45 @@ def low_pass(x: Tensor) -> Tensor:
 
 @dataclass(frozen=True)
 class Fallback:
-    """What :func:`smooth_change` needs of an image and its confidence, computed once per
-    scene (a transform keeps it in its context): ``base`` the offset image ``image + e`` and
-    ``distrust`` ``1 - confidence`` spread over the three channels (dense, so the blend does
-    not broadcast)."""
+    """What a relight's last step needs of an image and its scene, computed once per scene (a
+    transform keeps it in its context): ``base`` the offset image ``image + e``, ``distrust``
+    ``1 - confidence`` spread over the three channels (dense, so the blend does not broadcast;
+    None: the scene is trusted) and ``surface`` the bool ``(B,1,H,W)`` pixels with a surface
+    (None: all; the others keep their values, those of ``image``)."""
 
     base: Tensor
-    distrust: Tensor
+    distrust: Tensor | None
+    surface: Tensor | None = None
+    image: Tensor | None = None
 
     @classmethod
-    def of(cls, image: Tensor, confidence: Tensor) -> Fallback:
-        distrust = (1.0 - confidence.to(image.dtype)).expand_as(image).contiguous()
-        return cls(base=image + RATIO_EPS, distrust=distrust)
+    def of(cls, image: Tensor, confidence: Tensor | None,
+           surface: Tensor | None = None) -> Fallback:
+        distrust = (None if confidence is None
+                    else (1.0 - confidence.to(image.dtype)).expand_as(image).contiguous())
+        return cls(base=image + RATIO_EPS, distrust=distrust, surface=surface,
+                   image=None if surface is None else image)
 
     def __call__(self, relit: Tensor) -> Tensor:
-        """:func:`smooth_change` of ``relit`` (the relight of this image)."""
-        ratio = (relit + RATIO_EPS).div_(self.base.to(relit.dtype))
-        smooth = low_pass(ratio) - ratio  # not in place: low_pass may return ratio itself
-        blended = ratio.addcmul_(self.distrust.to(relit.dtype), smooth)
-        return blended.mul_(self.base.to(relit.dtype)).sub_(RATIO_EPS).clamp_(0.0, 1.0)
+        """:func:`smooth_change` of ``relit`` (the relight of this image), with the pixels
+        without a surface put back."""
+        base = self.base.to(relit.dtype)
+        if self.distrust is not None:
+            ratio = (relit + RATIO_EPS).div_(base)
+            if self.surface is not None:  # no change comes from the sky into the smooth part
+                ratio = torch.where(self.surface, ratio, torch.ones_like(ratio))
+            smooth = low_pass(ratio) - ratio  # not in place: low_pass may return ratio itself
+            blended = ratio.addcmul_(self.distrust.to(relit.dtype), smooth)
+            relit = blended.mul_(base).sub_(RATIO_EPS).clamp_(0.0, 1.0)
+        if self.surface is not None and self.image is not None:
+            relit = torch.where(self.surface, relit, self.image.to(relit.dtype))
+        return relit
 
 
-def smooth_change(image: Tensor, relit: Tensor, confidence: Tensor) -> Tensor:
+def smooth_change(image: Tensor, relit: Tensor, confidence: Tensor | None,
+                  surface: Tensor | None = None) -> Tensor:
     """``relit`` with its change from ``image`` falling back to the smooth part where
-    ``confidence`` is low.
+    ``confidence`` is low, and ``image`` itself where ``surface`` is ``False``.
 
     ``out = (image + e) * (c * r + (1 - c) * low_pass(r)) - e`` with the ratio
     ``r = (relit + e) / (image + e)`` (sRGB, ``e`` = :data:`RATIO_EPS`), clipped to ``[0, 1]``:
@@ -122,7 +141,8 @@ def smooth_change(image: Tensor, relit: Tensor, confidence: Tensor) -> Tensor:
     Args:
         image: the input sRGB batch ``(B,3,H,W)`` in ``[0, 1]``.
         relit: its relight, same shape.
-        confidence: ``(B,1,H,W)`` in ``[0, 1]`` (1: the relight as computed).
+        confidence: ``(B,1,H,W)`` in ``[0, 1]`` (1: the relight as computed), or None.
+        surface: bool ``(B,1,H,W)``, ``False`` where the image shows no surface, or None.
 
     Returns:
         sRGB ``(B,3,H,W)`` in ``[0, 1]``, the dtype of ``relit``.
@@ -134,4 +154,4 @@ def smooth_change(image: Tensor, relit: Tensor, confidence: Tensor) -> Tensor:
         >>> bool(torch.allclose(out, relit.clamp(0, 1), atol=1e-6))  # its own smooth part
         True
     """
-    return Fallback.of(image.to(relit.dtype), confidence)(relit)
+    return Fallback.of(image.to(relit.dtype), confidence, surface)(relit)

@@ -210,3 +210,48 @@ def test_new_config_keys_are_checked(tmp_path: Path) -> None:
         te.load_config(path)
     assert math.isclose(te.load_config("training/configs/estimators_v2.yaml").data
                         .mitsuba_fraction, 0.4)
+
+
+def test_the_sky_head_learns_the_shards_void_and_only_it_trains(tmp_path: Path) -> None:
+    folder = tmp_path / "train"
+    folder.mkdir()
+    _write_shard(folder / "shard_00000.safetensors", 4, 0)
+    mitsuba = MitsubaSource(folder, lambda _: None, (H, W)).pool
+    assert mitsuba is not None and mitsuba.sky is not None
+    assert bool(mitsuba.sky[:, :, :4].all()) and not bool(mitsuba.sky[:, :, 4:].any())
+    config = dataclasses.replace(
+        _config(mitsuba_dir=str(folder), mitsuba_fraction=0.5, photo_textures=4),
+        model=te.ModelConfig(depth_channels=(4, 8, 8), intrinsic_channels=(4, 8, 8),
+                             sky_head=True),
+        loss=te.LossConfig(sky_weight=1.0), train=te.TrainConfig(batch_size=8, crop_size=32,
+                                                                 nets="sky"))
+    te.validate_config(config)
+    with pytest.raises(te.ConfigError, match="sky_head"):
+        te.validate_config(dataclasses.replace(config, model=te.ModelConfig(
+            depth_channels=(4, 8, 8), intrinsic_channels=(4, 8, 8))))
+    rooms = te.Pool(**{k: v for k, v in te.render_chunk([0, 1], 1, (H, W), 0,
+                                                        torch.device("cpu")).items()})
+    shapes = te.build_shapes_pool(2, 32, 0, 2, tmp_path, lambda _: None)
+    batch = te.sample_batch(rooms, shapes, config, _gen(1), mitsuba)
+    # Sky only where a path-traced crop had no surface; rooms and shapes are all surface.
+    assert not bool(batch["sky"][:4].any()) and bool(batch["sky"][4:].any())
+    assert bool(((batch["sky"] > 0.5) <= (batch["valid"] < 0.5)).all())
+    torch.manual_seed(0)
+    nets = te.Nets(UNet(depth_net_config(config.model.depth_channels, sky=True)),
+                   UNet(intrinsic_net_config(config.model.intrinsic_channels)),
+                   te.TRAINABLE["sky"])
+    before = {k: v.clone() for k, v in nets.depth.state_dict().items()}
+    optimizer = torch.optim.AdamW(nets.parameters(), lr=1e-2)
+    first = None
+    nets.train(True)
+    for _ in range(30):
+        losses = te.compute_losses(nets, batch, config, _gen(2))
+        optimizer.zero_grad()
+        losses["loss"].backward()
+        optimizer.step()
+        first = float(losses["sky"].detach()) if first is None else first
+    assert float(losses["sky"].detach()) < 0.5 * first  # it learns the void
+    for key, value in nets.depth.state_dict().items():
+        if ".sky." not in f".{key}":
+            assert torch.equal(value, before[key]), key  # the rest of the depth net is frozen
+    assert not all(torch.equal(v, before[k]) for k, v in nets.depth.state_dict().items())

@@ -78,3 +78,17 @@ def test_main_picks_alpha_on_validation_rooms_and_writes_loadable_assets(tmp_pat
     assert saved["metrics"]["validation_rooms"] == manifest["soup"]["validation"]["0.00"]
     assert (tmp_path / "none" / INTRINSICS_WEIGHTS_FILE).is_file()
     assert BundledDepth(tmp_path / "none")(torch.rand(1, 3, 16, 24)).normals is not None
+
+
+def test_a_head_only_the_tuned_net_has_comes_from_it() -> None:
+    torch.manual_seed(0)
+    base = UNet(depth_net_config(DEPTH))
+    tuned = UNet(depth_net_config(DEPTH, sky=True))
+    mixed = soup.interpolate(base, tuned, 0.5).state_dict()
+    for key, value in tuned.state_dict().items():
+        if ".sky." in f".{key}":
+            assert torch.equal(mixed[key], value), key
+        elif value.is_floating_point():
+            assert torch.allclose(mixed[key], torch.lerp(base.state_dict()[key], value, 0.5)), key
+    with pytest.raises(ValueError, match="architecture"):
+        soup.interpolate(tuned, base, 0.5)  # the base may not have a head the tuned one lacks
