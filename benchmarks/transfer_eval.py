@@ -1,6 +1,6 @@
 """Transfer to an independent renderer: relight path-traced scenes to a known lighting change.
 
-    python benchmarks/transfer_eval.py [--data runs/mitsuba/eval] [--weights DIR ...]
+    python benchmarks/transfer_eval.py [--data runs/mitsuba/eval_v2] [--weights DIR ...]
         [--out benchmarks/results] [--name transfer_eval]
 
 The scenes are Mitsuba 3 renders that no code of this project's rasteriser made and no estimator
@@ -79,7 +79,9 @@ from physlit_aug.physics.geometry import intrinsics_from_fov
 from physlit_aug.physics.lights import DirectionalLights, PointLights
 from physlit_aug.scenes.mitsuba import KINDS, NEAR_CLIP, read_manifest, read_shards
 
-DEFAULT_DATA = "runs/mitsuba/eval"
+DEFAULT_DATA = "runs/mitsuba/eval_v2"
+"""The evaluation split rendered with maps version 2 (``python -m training.render_mitsuba --out
+runs/mitsuba/eval_v2 --split eval --count 64 --size 128 160 --spp 64 --relight``)."""
 HF_SIGMA = 4.0
 """Gaussian sigma (pixels) of the high-pass: structure finer than about 10 px (a 16th of the
 images' 160 px width): blotches and edges, not the smooth part of a change."""

@@ -14,7 +14,8 @@ residual       (B,3,H,W)     optional: what ``A * S + specular`` does not explai
 specular       (B,3,H,W)     optional: specular radiance present in the image
 roughness      (B,1,H,W)     optional: perceptual roughness in [0, 1] (GGX ``alpha = r^2``)
 f0             (B,3,H,W)     optional: Fresnel reflectance at normal incidence in [0, 1]
-mask           (B,1,H,W)     optional: bool, pixels with valid geometry (False: sky, void)
+mask           (B,1,H,W)     optional: bool, pixels with a surface (False: sky, void, holes;
+                             relights keep those pixels as they are)
 confidence     (B,1,H,W)     optional: trust in the estimate per pixel, in [0, 1]; a relight
                              keeps only the smooth part of its change where it is low
                              (:mod:`physlit_aug.physics.fallback`)
