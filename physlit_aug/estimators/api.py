@@ -189,15 +189,16 @@ def estimate(
         mirror: also run the depth estimator on the left-right mirrored image: the normals are
             the mean of the two estimates and ``confidence`` their agreement
             (:func:`~physlit_aug.physics.fallback.mirror_confidence`), so that a relight keeps
-            only the smooth part of its change where they disagree. Not for depth given at full
+            only the smooth part of its change where they disagree; a pixel is without a
+            surface (sky) only where both estimates say so. Not for depth given at full
             resolution (a :class:`~physlit_aug.estimators.depth.GivenDepth` scene has no
             confidence: it is trusted).
 
     Returns:
         A batched :class:`SceneEstimate` (batch 1 for a single image) at the image's
         resolution with ``depth``, ``normals``, ``albedo``, ``shading`` (``I = A S`` in linear
-        RGB where the albedo is not clipped), ``K``, ``residual = I - A S``, ``mask`` (valid
-        depth) and, with ``mirror``, ``confidence``.
+        RGB where the albedo is not clipped), ``K``, ``residual = I - A S``, ``mask`` (the
+        pixels with a surface: valid depth, not sky) and, with ``mirror``, ``confidence``.
 
     Raises:
         ValueError / TypeError: invalid arguments (named in the message), an image below 16
@@ -264,6 +265,9 @@ def estimate(
         confidence_full = _resize(mirror_confidence(normals_pred, normals_back),
                                   full).clamp(0.0, 1.0)
         normals_pred = _unit(normals_pred + normals_back)
+        if prediction.mask is not None and mirrored.mask is not None:
+            # No surface only where both views say so: a false sky costs more than a missed one.
+            mask_pred = mask_pred | mirrored.mask.to(target).flip(-1)
 
     depth_full = _resize(pred_depth, full)
     normals_full = _unit(_resize(normals_pred, full))

@@ -127,3 +127,25 @@ def test_cache_and_scene_maps_carry_the_sky(tmp_path: Path) -> None:
     assert bool(loaded.mask[:, :, 100:].all()) and not bool(loaded.mask[:, :, :92].any())
     from_maps = maps_to_scene(image, scene_maps(scene))
     assert torch.equal(from_maps.mask, scene.mask)
+
+
+class SkyOnTheLeft:
+    """Marks the left quarter of whatever image it sees as sky (a mirror moves it)."""
+
+    identity = "sky-left"
+
+    def __call__(self, image: torch.Tensor) -> DepthPrediction:
+        b, _, h, w = image.shape
+        mask = torch.ones(b, 1, h, w, dtype=torch.bool)
+        mask[..., : w // 4] = False
+        return DepthPrediction(depth=torch.full((b, 1, h, w), 2.0), mask=mask)
+
+
+def test_the_sky_is_where_the_image_and_its_mirror_agree() -> None:
+    image = torch.rand(1, 3, 32, 48, generator=torch.Generator().manual_seed(5))
+    # The two views disagree everywhere: no pixel is sky.
+    assert bool(pa.estimate(image, depth=SkyOnTheLeft(), intrinsics=FAST).mask.all())
+    plain = pa.estimate(image, depth=SkyOnTheLeft(), intrinsics=FAST, mirror=False)
+    assert not bool(plain.mask[..., :12].any()) and bool(plain.mask[..., 12:].all())
+    agreed = pa.estimate(image, depth=WithSky(10), intrinsics=FAST)
+    assert not bool(agreed.mask[:, :, :10].any()) and bool(agreed.mask[:, :, 10:].all())
