@@ -88,6 +88,12 @@ def make_augment(arm: str, images: dict[str, Tensor], variants: dict[str, Tensor
         physics(indices, generator, "physics"), pipeline).float() / 255.0
 
 
+ARCHITECTURES = ("small", "wide")
+"""The study's model families: ``small`` (:func:`small_classifier`, :class:`TinyUNet` with
+BatchNorm) and ``wide`` (:func:`max_pool_classifier`, the wider :class:`TinyUNet` with
+GroupNorm): models of different architectures for the benchmarks' rank correlation."""
+
+
 def _block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout),
                          nn.ReLU(inplace=True))
@@ -107,18 +113,39 @@ def small_classifier(classes: int) -> nn.Module:
                          nn.Flatten(), nn.Linear(64, classes))
 
 
-class TinyUNet(nn.Module):
-    """A three-level U-Net (8-16-32 channels) on the input average-pooled by
-    :data:`INPUT_POOL`, its per-pixel class logits upsampled (bilinear) to the input's size."""
+def _group_block(cin: int, cout: int, kernel: int = 3) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, kernel, 1, kernel // 2, bias=False),
+                         nn.GroupNorm(4, cout), nn.GELU())
 
-    def __init__(self, classes: int) -> None:
+
+def max_pool_classifier(classes: int) -> nn.Module:
+    """The second architecture (:data:`ARCHITECTURES`): average pooling
+    (:data:`INPUT_POOL`), a 5x5 stem and two 3x3 layers (24-48-96) with GroupNorm and GELU,
+    max pooling between them and over the whole image, a linear layer. GroupNorm normalises
+    each image by its own statistics (BatchNorm by the training batches'), a different
+    relation to an image's brightness."""
+    return nn.Sequential(nn.AvgPool2d(INPUT_POOL), _group_block(3, 24, 5), nn.MaxPool2d(2),
+                         _group_block(24, 48), nn.MaxPool2d(2), _group_block(48, 96),
+                         nn.AdaptiveMaxPool2d(1), nn.Flatten(), nn.Linear(96, classes))
+
+
+class TinyUNet(nn.Module):
+    """A three-level U-Net (8-16-32 channels; ``wide``: 12-24-48 with GroupNorm and GELU, the
+    second architecture) on the input average-pooled by :data:`INPUT_POOL`, its per-pixel class
+    logits upsampled (bilinear) to the input's size."""
+
+    def __init__(self, classes: int, wide: bool = False) -> None:
         super().__init__()
+        block = (lambda cin, cout, stride=1: nn.Sequential(  # noqa: E731
+            nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.GroupNorm(4, cout),
+            nn.GELU())) if wide else _block
+        c1, c2, c3 = (12, 24, 48) if wide else (8, 16, 32)
         self.pool = nn.AvgPool2d(INPUT_POOL)
-        self.enc1, self.enc2 = _block(3, 8), _block(8, 16, 2)
-        self.enc3 = nn.Sequential(_block(16, 32, 2), _block(32, 32))
-        self.up2, self.dec2 = nn.Upsample(scale_factor=2), _block(32 + 16, 16)
-        self.up1, self.dec1 = nn.Upsample(scale_factor=2), _block(16 + 8, 8)
-        self.head = nn.Conv2d(8, classes, 1)
+        self.enc1, self.enc2 = block(3, c1), block(c1, c2, 2)
+        self.enc3 = nn.Sequential(block(c2, c3, 2), block(c3, c3))
+        self.up2, self.dec2 = nn.Upsample(scale_factor=2), block(c3 + c2, c2)
+        self.up1, self.dec1 = nn.Upsample(scale_factor=2), block(c2 + c1, c1)
+        self.head = nn.Conv2d(c1, classes, 1)
 
     def forward(self, x: Tensor) -> Tensor:
         e1 = self.enc1(self.pool(x))

@@ -39,7 +39,14 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from benchmarks.value_study.arms import ARMS, TinyUNet, make_augment, small_classifier
+from benchmarks.value_study.arms import (
+    ARCHITECTURES,
+    ARMS,
+    TinyUNet,
+    make_augment,
+    max_pool_classifier,
+    small_classifier,
+)
 from benchmarks.value_study.data import (
     BENCH_SEVERITIES,
     BRIGHTNESS_LEVELS,
@@ -77,6 +84,8 @@ class Config:
     test_limit: int | None = None
     test_split: str = "test"
     """``"second"``: the confirmation scenes, which no setting was chosen on."""
+    architecture: str = "small"
+    """The models' family (:data:`~benchmarks.value_study.arms.ARCHITECTURES`)."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.short_epochs <= self.epochs:
@@ -92,10 +101,17 @@ class Config:
             raise ValueError(f"physics_severity must be in 1..5, got {self.physics_severity}")
         if self.short_seeds < 0:
             raise ValueError(f"short_seeds must be >= 0, got {self.short_seeds}")
+        if self.architecture not in ARCHITECTURES:
+            raise ValueError(f"architecture must be one of {ARCHITECTURES}, got "
+                             f"{self.architecture!r}")
 
 
-def make_model(task: str) -> nn.Module:
-    return small_classifier(len(ALBEDO_CLASSES)) if task == "colour" else TinyUNet(SEG_CLASSES)
+def make_model(task: str, architecture: str = "small") -> nn.Module:
+    """The task's model in one of :data:`~benchmarks.value_study.arms.ARCHITECTURES`."""
+    wide = architecture == "wide"
+    if task == "colour":
+        return (max_pool_classifier if wide else small_classifier)(len(ALBEDO_CLASSES))
+    return TinyUNet(SEG_CLASSES, wide=wide)
 
 
 def task_labels(task: str, split: Any) -> Tensor:
@@ -146,7 +162,7 @@ def train(task: str, arm: str, data: StudyData, config: Config, seed: int,
     generator = torch.Generator().manual_seed(seed)
     augment = make_augment(arm, data.train.images, data.variants, seed)
     labels = task_labels(task, data.train)
-    model = make_model(task)
+    model = make_model(task, config.architecture)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate,
                                   weight_decay=config.weight_decay)
     weight = None
@@ -260,6 +276,8 @@ def journal_key(config: Config, data: StudyData) -> str:
     """What a finished run depends on: the training and evaluation settings (not the arm, seed
     or task lists, which only pick runs) and the data."""
     settings = {k: v for k, v in asdict(config).items() if k not in ("seeds", "arms", "tasks")}
+    if settings["architecture"] == "small":  # journals written before there was a choice
+        del settings["architecture"]
     text = json.dumps([settings, data.train.seeds, data.test.seeds, data.info.get("estimator"),
                        sorted(data.test_sets)])
     return hashlib.sha256(text.encode()).hexdigest()[:12]
@@ -508,6 +526,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                              "these results files together (written as NAME_pooled.md/json)")
     parser.add_argument("--test-split", choices=("test", "second"), default="test",
                         help="second: the confirmation scenes (render --second)")
+    parser.add_argument("--architecture", choices=ARCHITECTURES, default="small",
+                        help="the models' family (wide: GroupNorm, max pooling, wider U-Net)")
     parser.add_argument("--train-limit", type=int, default=None)
     parser.add_argument("--test-limit", type=int, default=None)
     parser.add_argument("--results-dir", type=Path, default=RESULTS_DIR)
@@ -529,7 +549,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                     short_seeds=args.short_seeds, physics_severity=args.physics_severity,
                     seeds=tuple(range(args.seeds)), arms=tuple(args.arms),
                     tasks=tuple(args.tasks), train_limit=args.train_limit,
-                    test_limit=args.test_limit, test_split=args.test_split)
+                    test_limit=args.test_limit, test_split=args.test_split,
+                    architecture=args.architecture)
     command = "python -m benchmarks.value_study.run " + " ".join(shlex.quote(a) for a in argv)
     results = run_study(config, args.out, command=command.strip())
     for path in write_outputs(results, args.out, None if args.no_results else args.results_dir,

@@ -138,3 +138,17 @@ def test_mitsuba_render_maps() -> None:
     assert (render.normals[..., 2] < 0).mean() > 0.9
     # The floor (bottom rows) faces up, which is -y in the camera frame (y down).
     assert render.normals[-1, :, 1].mean() < -0.3
+
+
+def test_both_architectures_give_each_task_its_output() -> None:
+    from benchmarks.value_study.run import ALBEDO_CLASSES, SEG_CLASSES, Config, make_model
+
+    x = torch.rand(2, 3, 64, 64, generator=torch.Generator().manual_seed(0))
+    for architecture in ("small", "wide"):
+        assert make_model("colour", architecture)(x).shape == (2, len(ALBEDO_CLASSES))
+        assert make_model("segmentation", architecture)(x).shape == (2, SEG_CLASSES, 64, 64)
+    small, wide = make_model("colour"), make_model("colour", "wide")
+    assert any(isinstance(m, torch.nn.GroupNorm) for m in wide.modules())
+    assert not any(isinstance(m, torch.nn.GroupNorm) for m in small.modules())
+    with pytest.raises(ValueError, match="architecture"):
+        Config(architecture="huge")
