@@ -113,8 +113,8 @@ def small_classifier(classes: int) -> nn.Module:
                          nn.Flatten(), nn.Linear(64, classes))
 
 
-def _group_block(cin: int, cout: int, kernel: int = 3) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, kernel, 1, kernel // 2, bias=False),
+def _group_block(cin: int, cout: int, stride: int = 1, kernel: int = 3) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, kernel, stride, kernel // 2, bias=False),
                          nn.GroupNorm(4, cout), nn.GELU())
 
 
@@ -124,7 +124,7 @@ def max_pool_classifier(classes: int) -> nn.Module:
     max pooling between them and over the whole image, a linear layer. GroupNorm normalises
     each image by its own statistics (BatchNorm by the training batches'), a different
     relation to an image's brightness."""
-    return nn.Sequential(nn.AvgPool2d(INPUT_POOL), _group_block(3, 24, 5), nn.MaxPool2d(2),
+    return nn.Sequential(nn.AvgPool2d(INPUT_POOL), _group_block(3, 24, kernel=5), nn.MaxPool2d(2),
                          _group_block(24, 48), nn.MaxPool2d(2), _group_block(48, 96),
                          nn.AdaptiveMaxPool2d(1), nn.Flatten(), nn.Linear(96, classes))
 
@@ -136,9 +136,7 @@ class TinyUNet(nn.Module):
 
     def __init__(self, classes: int, wide: bool = False) -> None:
         super().__init__()
-        block = (lambda cin, cout, stride=1: nn.Sequential(  # noqa: E731
-            nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.GroupNorm(4, cout),
-            nn.GELU())) if wide else _block
+        block = _group_block if wide else _block
         c1, c2, c3 = (12, 24, 48) if wide else (8, 16, 32)
         self.pool = nn.AvgPool2d(INPUT_POOL)
         self.enc1, self.enc2 = block(3, c1), block(c1, c2, 2)
