@@ -111,7 +111,7 @@ MIN_INPUT_SIZE = 8
 DEFAULT_BATCH_SIZE = 16
 """Images per network call (bounds memory for large batches)."""
 
-SKY_THRESHOLD = 0.5
+SKY_THRESHOLD = 0.9
 """A pixel shows no surface (sky, void) where the sky head's probability exceeds this."""
 
 FACING_MARGIN = 0.05
