@@ -112,7 +112,10 @@ DEFAULT_BATCH_SIZE = 16
 """Images per network call (bounds memory for large batches)."""
 
 SKY_THRESHOLD = 0.9
-"""A pixel shows no surface (sky, void) where the sky head's probability exceeds this."""
+"""A pixel shows no surface (sky, void) where the sky head's probability exceeds this. A surface
+marked as sky is not relit at all, which costs more than a missed sky: on the path-traced eval
+split 0.9 marks 26% of the sky at a precision of 100% (0.5: 45% at 67%, which cost the indoor
+scenes 0.1 dB; ``benchmarks/results/estimators_phase5.md``)."""
 
 FACING_MARGIN = 0.05
 """Facing margin at the net's resolution: larger than the ray change across a bilinear
