@@ -1,8 +1,8 @@
 # Bundled estimators, phase 5 (issue 24): continue from phase 4 with its sky head
 # (training/configs/estimators_sky.yaml, runs/estimators_sky/assets), everything trained, on the
-# 1,264 path-traced scenes rendered by now (60% of each batch) and the same rooms, shapes and
-# augmentations (and random skies in place of the renderer's constant one), so the cached
-# pools are reused:
+# path-traced scenes (60% of each batch; 1,264 at the start, 1,472 at the end) and the same
+# rooms, shapes and augmentations (and random skies in place of the renderer's constant one),
+# so the cached pools are reused:
 #   python -m training.train_estimators --config training/configs/estimators_v4.yaml \
 #          --init-from runs/estimators_sky/assets --out runs/estimators_v4 \
 #          --pool-dir runs/estimators_v2/pool --assets-dir runs/estimators_v4/assets
