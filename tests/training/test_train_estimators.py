@@ -49,7 +49,8 @@ def _gen(seed: int = 0) -> torch.Generator:
 
 @pytest.mark.parametrize("name", ["estimators.yaml", "estimators_pairs.yaml",
                                   "estimators_v2.yaml", "estimators_v3.yaml",
-                                  "estimators_sky.yaml", "estimators_v4.yaml"])
+                                  "estimators_sky.yaml", "estimators_v4.yaml",
+                                  "estimators_v5.yaml"])
 def test_shipped_configs_are_valid(name: str) -> None:
     config = te.load_config(Path(__file__).resolve().parents[2] / "training" / "configs" / name)
     te.validate_config(config)
