@@ -3,7 +3,7 @@
 The depth map is validated once, at construction: shape ``(B,1,H,W)`` or ``(1,H,W)``, floating
 point, finite and positive. Sensor holes (``0``, negative, NaN or Inf) are an error by default;
 with ``holes="fill"`` they are filled from their valid surroundings by a push-pull pyramid and
-reported in the prediction's ``mask`` (so relighting can leave them alone).
+reported in the prediction's ``mask``: relights leave those pixels as they are.
 """
 
 from __future__ import annotations
