@@ -149,3 +149,15 @@ def test_the_sky_is_where_the_image_and_its_mirror_agree() -> None:
     assert not bool(plain.mask[..., :12].any()) and bool(plain.mask[..., 12:].all())
     agreed = pa.estimate(image, depth=WithSky(10), intrinsics=FAST)
     assert not bool(agreed.mask[:, :, :10].any()) and bool(agreed.mask[:, :, 10:].all())
+
+
+def test_filled_sensor_holes_are_left_as_they_are() -> None:
+    from physlit_aug.estimators.depth import GivenDepth
+
+    image = torch.rand(1, 3, 24, 32, generator=torch.Generator().manual_seed(6))
+    depth = torch.full((1, 1, 24, 32), 2.0)
+    depth[..., 5:9, 10:16] = 0.0  # a sensor hole
+    scene = pa.estimate(image, depth=GivenDepth(depth, holes="fill"), intrinsics=FAST)
+    out = pa.relight(image, _sun_lighting(image, scene), scene)
+    assert torch.equal(out[..., 5:9, 10:16], image[..., 5:9, 10:16])
+    assert not torch.equal(out, image)
