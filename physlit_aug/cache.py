@@ -31,6 +31,7 @@ import warnings
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from safetensors import SafetensorError, safe_open
@@ -214,7 +215,8 @@ def expand_scene(image: Tensor, compact: CompactScene,
 
 
 def pack_mask(mask: Tensor) -> Tensor:
-    """A bool ``(..., w)`` mask as uint8 ``(..., ceil(w / 8))``, 8 pixels to a byte.
+    """A bool ``(..., w)`` CPU mask as uint8 ``(..., ceil(w / 8))``, 8 pixels to a byte
+    (:func:`numpy.packbits`, first pixel in the lowest bit).
 
     Example:
         >>> mask = torch.tensor([[True, False, True, True, False, False, False, False, True]])
@@ -222,18 +224,13 @@ def pack_mask(mask: Tensor) -> Tensor:
         >>> packed.tolist(), torch.equal(unpack_mask(packed, 9), mask)
         ([[13, 1]], True)
     """
-    width = int(mask.shape[-1])
-    padded = F.pad(mask.to(torch.uint8), (0, -width % 8))
-    bits = padded.unflatten(-1, (-1, 8)).to(torch.int32)
-    weights = 2 ** torch.arange(8, dtype=torch.int32)
-    return (bits * weights).sum(-1).to(torch.uint8)
+    return torch.from_numpy(np.packbits(mask.numpy(), axis=-1, bitorder="little"))
 
 
 def unpack_mask(packed: Tensor, width: int) -> Tensor:
     """The bool mask of :func:`pack_mask` (``width``: its last dimension)."""
-    weights = 2 ** torch.arange(8, dtype=torch.int32)
-    bits = (packed.to(torch.int32)[..., None] & weights) > 0
-    return bits.flatten(-2)[..., :width]
+    bits = np.unpackbits(packed.numpy(), axis=-1, count=width, bitorder="little")
+    return torch.from_numpy(bits.astype(bool))
 
 
 def tensors_checksum(tensors: dict[str, Tensor]) -> str:

@@ -19,7 +19,7 @@ from physlit_aug.estimators.api import estimate
 from physlit_aug.image_types import batch_to_image, image_to_batch
 from physlit_aug.physics import shading
 from physlit_aug.physics.color import srgb_to_linear
-from physlit_aug.physics.fallback import smooth_change
+from physlit_aug.physics.fallback import Fallback
 from physlit_aug.physics.fitting import ALBEDO_FIT_FLOOR, FIT_SMOOTHNESS, fit_linear_lighting
 from physlit_aug.physics.lights import Lighting, match_lighting
 from physlit_aug.physics.scene import SceneEstimate, match_scene
@@ -107,9 +107,9 @@ def relight(image: Tensor, lighting: Lighting, scene: SceneEstimate | None = Non
     lighting = match_lighting(lighting, b, batch.device, work_dtype)
     _check_visibility(visibility, lighting, b, height, width)
     out = shading.relight(batch, lighting, scene, visibility)
-    surface = None if scene.mask is None or bool(scene.mask.all()) else scene.mask
-    if scene.confidence is not None or surface is not None:
-        out = smooth_change(batch, out, scene.confidence, surface)
+    fallback = Fallback.of_scene(batch, scene.confidence, scene.mask)
+    if fallback is not None:
+        out = fallback(out)
     return batch_to_image(out, unbatched, dtype)
 
 

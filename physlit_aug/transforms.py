@@ -173,15 +173,6 @@ def shade_srgb(prepared: PreparedRelight, lighting: Lighting,
     return linear_to_srgb_clipped(relit)
 
 
-def fallback_of(image: Tensor, scene: SceneEstimate) -> Fallback | None:
-    """The :class:`~physlit_aug.physics.fallback.Fallback` of a scene with a confidence or
-    with pixels that show no surface (a host synchronisation, once per scene)."""
-    surface = None if scene.mask is None or bool(scene.mask.all()) else scene.mask
-    if scene.confidence is None and surface is None:
-        return None
-    return Fallback.of(image, scene.confidence, surface)
-
-
 def fall_back(context: RelightContext, out: Tensor) -> Tensor:
     """``out`` with its change kept only in its smooth part where the scene's confidence is
     low (:func:`~physlit_aug.physics.fallback.smooth_change`) and the input put back where the
@@ -488,7 +479,8 @@ class PhysicsRelight(nn.Module):
                                   mean_basis=mean_basis, prepared=None, shadow=shadow,
                                   meter=meter, base_luminance=self._base_luminance(base, meter),
                                   reference=reference_irradiance(scene),
-                                  fallback=fallback_of(batch_image, scene))
+                                  fallback=Fallback.of_scene(batch_image, scene.confidence,
+                                                             scene.mask))
         linear = srgb_to_linear(batch_image)
         # One SH basis serves the fit, the metering and the ratio shading.
         basis = sh_basis_maps(scene.normals)
@@ -510,7 +502,8 @@ class PhysicsRelight(nn.Module):
                               points=prepared.points.view(b, 3, height, width), shadow=shadow,
                               meter=meter, base_luminance=self._base_luminance(base, meter),
                               reference=reference_irradiance(scene),
-                              fallback=fallback_of(batch_image, scene))
+                              fallback=Fallback.of_scene(batch_image, scene.confidence,
+                                                         scene.mask))
 
     @staticmethod
     def _base_luminance(base: Lighting, meter: MeterGrid | None) -> Tensor | None:

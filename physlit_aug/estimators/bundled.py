@@ -431,11 +431,6 @@ class BundledDepth(_BundledNet):
             self._ray_cache = (key, camera_rays(K, height, width))
         return self._ray_cache[1]
 
-    @property
-    def predicts_sky(self) -> bool:
-        """Whether the net has the sky head (the prediction then has a ``mask``)."""
-        return SKY_HEAD in self.net.config.heads
-
     @torch.no_grad()
     def _predict(self, image: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
         """Log depth, camera-facing normals (half the working resolution) and the sky logit
@@ -472,6 +467,8 @@ class BundledDepth(_BundledNet):
         image = _check_image("image", image)
         height, width = image.shape[-2:]
         depths, normals_out, masks = [], [], []
+        # Logits are upsampled: the sky's boundary is where they cross the threshold's logit.
+        sky_logit = math.log(SKY_THRESHOLD / (1.0 - SKY_THRESHOLD))
         for chunk in image.split(self.batch_size):
             log_depth, normals, sky = self._predict(chunk.clamp(0.0, 1.0))
             shrinking = height < normals.shape[-2] or width < normals.shape[-1]
@@ -481,9 +478,8 @@ class BundledDepth(_BundledNet):
             if shrinking:  # a wide antialiasing filter: check facing at the output rays
                 normals = face_camera(normals, self._rays(height, width, image.device))
             normals_out.append(normals)
-            if sky is not None:  # logits are upsampled: the boundary is where they cross
-                threshold = math.log(SKY_THRESHOLD / (1.0 - SKY_THRESHOLD))
-                masks.append(resize(sky, (height, width)) <= threshold)
+            if sky is not None:
+                masks.append(resize(sky, (height, width)) <= sky_logit)
         return DepthPrediction(depth=torch.cat(depths).to(image.dtype),
                                normals=torch.cat(normals_out).to(image.dtype), K=None,
                                is_metric=False, mask=torch.cat(masks) if masks else None)

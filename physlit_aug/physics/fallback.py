@@ -95,37 +95,48 @@ def low_pass(x: Tensor) -> Tensor:
 @dataclass(frozen=True)
 class Fallback:
     """What a relight's last step needs of an image and its scene, computed once per scene (a
-    transform keeps it in its context): ``base`` the offset image ``image + e``, ``distrust``
-    ``1 - confidence`` spread over the three channels (dense, so the blend does not broadcast;
-    None: the scene is trusted) and ``surface`` the bool ``(B,1,H,W)`` pixels with a surface
-    (None: all; the others keep their values, those of ``image``)."""
+    transform keeps it in its context): the ``image``, ``base`` the offset image ``image + e``,
+    ``distrust`` ``1 - confidence`` spread over the three channels (dense, so the blend does not
+    broadcast; None: the scene is trusted) and ``outside`` the bool ``(B,1,H,W)`` pixels without
+    a surface (None: there are none), which keep their values."""
 
+    image: Tensor
     base: Tensor
     distrust: Tensor | None
-    surface: Tensor | None = None
-    image: Tensor | None = None
+    outside: Tensor | None = None
 
     @classmethod
     def of(cls, image: Tensor, confidence: Tensor | None,
            surface: Tensor | None = None) -> Fallback:
         distrust = (None if confidence is None
                     else (1.0 - confidence.to(image.dtype)).expand_as(image).contiguous())
-        return cls(base=image + RATIO_EPS, distrust=distrust, surface=surface,
-                   image=None if surface is None else image)
+        return cls(image=image, base=image + RATIO_EPS, distrust=distrust,
+                   outside=None if surface is None else ~surface)
+
+    @classmethod
+    def of_scene(cls, image: Tensor, confidence: Tensor | None,
+                 mask: Tensor | None) -> Fallback | None:
+        """The fallback of an image whose scene has this ``confidence`` and surface ``mask``;
+        None when it would change nothing (no confidence, every pixel a surface). Checking the
+        mask is a host synchronisation: once per scene."""
+        surface = None if mask is None or bool(mask.all()) else mask
+        if confidence is None and surface is None:
+            return None
+        return cls.of(image, confidence, surface)
 
     def __call__(self, relit: Tensor) -> Tensor:
         """:func:`smooth_change` of ``relit`` (the relight of this image), with the pixels
         without a surface put back."""
-        base = self.base.to(relit.dtype)
         if self.distrust is not None:
+            base = self.base.to(relit.dtype)
             ratio = (relit + RATIO_EPS).div_(base)
-            if self.surface is not None:  # no change comes from the sky into the smooth part
-                ratio = torch.where(self.surface, ratio, torch.ones_like(ratio))
+            if self.outside is not None:  # no change comes from the sky into the smooth part
+                ratio.masked_fill_(self.outside, 1.0)
             smooth = low_pass(ratio) - ratio  # not in place: low_pass may return ratio itself
             blended = ratio.addcmul_(self.distrust.to(relit.dtype), smooth)
             relit = blended.mul_(base).sub_(RATIO_EPS).clamp_(0.0, 1.0)
-        if self.surface is not None and self.image is not None:
-            relit = torch.where(self.surface, relit, self.image.to(relit.dtype))
+        if self.outside is not None:
+            relit = torch.where(self.outside, self.image.to(relit.dtype), relit)
         return relit
 
 

@@ -97,9 +97,7 @@ def test_bundled_depth_with_a_sky_head_marks_the_sky(tmp_path: Path) -> None:
             net.outputs[SKY_HEAD].weight.zero_()
             net.outputs[SKY_HEAD].bias.fill_(bias)
         save_net(net, tmp_path / "depth.safetensors")
-        depth = BundledDepth(tmp_path / "depth.safetensors")
-        assert depth.predicts_sky
-        prediction = depth(image)
+        prediction = BundledDepth(tmp_path / "depth.safetensors")(image)
         assert prediction.mask is not None and prediction.mask.shape == (1, 1, 64, 80)
         assert bool((~prediction.mask).all()) == sky_everywhere
         assert bool(prediction.mask.all()) == (not sky_everywhere)
