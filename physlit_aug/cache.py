@@ -44,6 +44,7 @@ from physlit_aug.io import atomic_write_bytes
 from physlit_aug.physics.color import srgb_to_linear
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
+from physlit_aug.physics.vectors import unit_or_facing
 
 CACHE_FORMAT = 3
 """Version of the entry layout: :class:`CompactScene` with the mask packed 8 pixels to a byte
@@ -96,13 +97,6 @@ def _resample(x: Tensor, size: tuple[int, int]) -> Tensor:
         return F.interpolate(x, size=size, mode="area")
     return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
 
-
-def _unit(vectors: Tensor) -> Tensor:
-    """Normalise along dim 1; vectors that cancelled in resampling face the camera."""
-    norm = vectors.norm(dim=1, keepdim=True)
-    facing = torch.zeros_like(vectors)
-    facing[:, 2] = -1.0
-    return torch.where(norm > 1e-6, vectors / norm.clamp_min(1e-6), facing)
 
 
 @dataclass(frozen=True)
@@ -167,7 +161,7 @@ def compact_scene(scene: SceneEstimate, short_side: int = CACHE_SHORT_SIDE,
         mask = F.interpolate(scene.mask.float(), size=grid, mode="area") > 0.5  # the majority
     return CompactScene(
         depth=_resample(scene.depth.float(), grid).to(dtype),
-        normals=_unit(_resample(scene.normals.float(), grid)).to(dtype),
+        normals=unit_or_facing(_resample(scene.normals.float(), grid)).to(dtype),
         shading=_resample(scene.shading.float(), grid).to(dtype),
         K=resize_intrinsics(scene.K.float(), (height, width), grid), mask=mask,
         confidence=None if scene.confidence is None
@@ -209,7 +203,7 @@ def expand_scene(image: Tensor, compact: CompactScene,
     confidence = (None if maps.confidence is None
                   else _resample(maps.confidence, full).clamp(0.0, 1.0))
     return SceneEstimate(depth=_resample(maps.depth, full).clamp_min(1e-6),
-                         normals=_unit(_resample(maps.normals, full)), albedo=albedo,
+                         normals=unit_or_facing(_resample(maps.normals, full)), albedo=albedo,
                          shading=shading, K=K, residual=linear - albedo * shading, mask=mask,
                          confidence=confidence)
 

@@ -41,6 +41,8 @@ from physlit_aug.estimators.base import (
     check_intrinsics,
     get_decomposer,
     get_depth_estimator,
+    named_decomposer,
+    named_depth_estimator,
     resize_intrinsics,
 )
 from physlit_aug.estimators.depth import GivenDepth
@@ -50,6 +52,7 @@ from physlit_aug.physics.color import srgb_to_linear
 from physlit_aug.physics.fallback import mirror_back, mirror_confidence
 from physlit_aug.physics.geometry import DEFAULT_FOV_DEG, depth_to_normals, intrinsics_from_fov
 from physlit_aug.physics.scene import SceneEstimate
+from physlit_aug.physics.vectors import unit_or_facing
 
 DEFAULT_DEPTH_ESTIMATOR = "bundled"
 """Depth estimator used when ``depth`` is not given (a registered name)."""
@@ -87,13 +90,6 @@ def working_size(height: int, width: int, max_side: int = DEFAULT_MAX_SIDE,
     scale = min(1.0, max(max_side / max(height, width), min_side / min(height, width)))
     return max(1, round(height * scale)), max(1, round(width * scale))
 
-
-def _unit(vectors: Tensor) -> Tensor:
-    """Normalise along dim 1; zero vectors (cancelled in resampling) face the camera."""
-    norm = vectors.norm(dim=1, keepdim=True)
-    facing = torch.zeros_like(vectors)
-    facing[:, 2] = -1.0
-    return torch.where(norm > 1e-6, vectors / norm.clamp_min(1e-6), facing)
 
 
 def _resize(x: Tensor, size: tuple[int, int]) -> Tensor:
@@ -137,15 +133,17 @@ def _normals(prediction: DepthPrediction, depth: Tensor, K: Tensor,
              discontinuity_threshold: float | None) -> Tensor:
     """The estimator's unit normals, or those of its depth."""
     if prediction.normals is not None:
-        return _unit(prediction.normals.to(device=depth.device, dtype=depth.dtype))
+        return unit_or_facing(prediction.normals.to(device=depth.device, dtype=depth.dtype))
     return depth_to_normals(depth, K, discontinuity_threshold)
 
 
 def _depth_estimator(depth: object) -> DepthEstimator:
     if depth is None:
-        return get_depth_estimator(DEFAULT_DEPTH_ESTIMATOR)
+        return named_depth_estimator(DEFAULT_DEPTH_ESTIMATOR)
     if isinstance(depth, Tensor):
         return GivenDepth(depth)
+    if isinstance(depth, str):
+        return named_depth_estimator(depth)
     return get_depth_estimator(depth)  # type: ignore[arg-type]
 
 
@@ -230,7 +228,8 @@ def estimate(
     work = working_size(height, width, max_side)
     user_K = _camera(K, fov_deg, batch, height, width, target, dtype)
     estimator = _depth_estimator(depth)
-    decomposer = get_decomposer(intrinsics if intrinsics is not None else DEFAULT_DECOMPOSER)
+    spec = intrinsics if intrinsics is not None else DEFAULT_DECOMPOSER
+    decomposer = named_decomposer(spec) if isinstance(spec, str) else get_decomposer(spec)
 
     work_image = _resize(batch_image, work)
     at_full = bool(getattr(estimator, "resolution_free", False))
@@ -264,15 +263,15 @@ def estimate(
                                             K_mirrored, discontinuity_threshold))
         confidence_full = _resize(mirror_confidence(normals_pred, normals_back),
                                   full).clamp(0.0, 1.0)
-        normals_pred = _unit(normals_pred + normals_back)
+        normals_pred = unit_or_facing(normals_pred + normals_back)
         if prediction.mask is not None and mirrored.mask is not None:
             # No surface only where both views say so: a false sky costs more than a missed one.
             mask_pred = mask_pred | mirrored.mask.to(target).flip(-1)
 
     depth_full = _resize(pred_depth, full)
-    normals_full = _unit(_resize(normals_pred, full))
+    normals_full = unit_or_facing(_resize(normals_pred, full))
     mask_full = _resize_mask(mask_pred, full)
-    normals_work = _unit(_resize(normals_pred, work))
+    normals_work = unit_or_facing(_resize(normals_pred, work))
 
     albedo_work, shading_work = check_decomposition(
         "intrinsic decomposer output", *decomposer(work_image, normals_work), batch, *work)

@@ -21,6 +21,7 @@ this version yet (``"bundled"``) resolves to a clear error that says what to pas
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib
 import inspect
@@ -285,12 +286,14 @@ _ALTERNATIVES = {
 def register_depth_estimator(name: str, factory: str | Factory) -> None:
     """Register a depth estimator factory under ``name`` (``"module:attribute"`` or callable)."""
     _DEPTH_ESTIMATORS[_check_name(name)] = factory
+    named_depth_estimator.cache_clear()
 
 
 def register_decomposer(name: str, factory: str | Factory) -> None:
     """Register an intrinsic decomposer factory under ``name`` (``"module:attribute"`` or
     callable)."""
     _DECOMPOSERS[_check_name(name)] = factory
+    named_decomposer.cache_clear()
 
 
 def available_depth_estimators() -> list[str]:
@@ -399,3 +402,26 @@ def get_decomposer(name_or_obj: str | IntrinsicDecomposer, **kwargs: Any) -> Int
         raise TypeError("an intrinsic decomposer needs __call__(image, normals) -> (albedo, "
                         f"shading) and an identity string, got {type(decomposer).__name__}")
     return decomposer
+
+
+NAMED_ESTIMATORS_KEPT = 4
+"""Estimators given by name that a process keeps built (least recently used dropped first)."""
+
+
+@functools.lru_cache(maxsize=NAMED_ESTIMATORS_KEPT)
+def named_depth_estimator(name: str) -> DepthEstimator:
+    """The depth estimator registered as ``name`` (``"name:argument"``), built once per process.
+
+    Building one builds its nets and reads its weights (the bundled ones: about as long as
+    estimating a 256x256 image; a third-party model: seconds), which ``estimate()`` given a
+    name would otherwise pay on every call. A weights file changed on disk is read again only
+    after ``named_depth_estimator.cache_clear()`` (registering a name clears it too).
+    """
+    return get_depth_estimator(name)
+
+
+@functools.lru_cache(maxsize=NAMED_ESTIMATORS_KEPT)
+def named_decomposer(name: str) -> IntrinsicDecomposer:
+    """The intrinsic decomposer registered as ``name``, built once per process (see
+    :func:`named_depth_estimator`)."""
+    return get_decomposer(name)

@@ -50,6 +50,7 @@ from torch import Tensor
 
 from physlit_aug.estimators.base import settings_hash
 from physlit_aug.physics.color import srgb_to_linear
+from physlit_aug.physics.vectors import normalize
 
 VERSION = "1"
 """Code version in :attr:`RetinexDecomposer.identity`; bump when the output changes."""
@@ -311,10 +312,6 @@ def multiscale_adam(gradient_fn: Callable[[Tensor], Tensor], start: Tensor, iter
     return start + compose_pyramid(params)
 
 
-def _unit(normals: Tensor) -> Tensor:
-    return normals / normals.norm(dim=1, keepdim=True).clamp_min(1e-12)
-
-
 def white_patch_scale(albedo: Tensor, percentile: float = WHITE_PERCENTILE) -> Tensor:
     """Per-image ``percentile`` of the per-pixel max channel of ``albedo`` (B,3,H,W) -> (B,1,1,1).
 
@@ -376,7 +373,7 @@ class RetinexDecomposer:
         if normals is None:
             total = self.shading_smoothness + self.geometry_smoothness
             return total, total
-        geo_x, geo_y = geometry_weights(_unit(normals))
+        geo_x, geo_y = geometry_weights(normalize(normals))
         return (self.shading_smoothness + self.geometry_smoothness * geo_x,
                 self.shading_smoothness + self.geometry_smoothness * geo_y)
 

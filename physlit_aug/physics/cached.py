@@ -46,6 +46,7 @@ from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.physics.sh import SH_BAND, SH_ZONAL_A, sh_basis, sh_basis_terms
 from physlit_aug.physics.shading import EPS, ratio_trust, unclipped_diffuse
 from physlit_aug.physics.shadows import screen_space_visibility
+from physlit_aug.physics.vectors import length
 
 
 @dataclass(frozen=True)
@@ -486,7 +487,7 @@ def compiled_light_visibility(points: Tensor, depth: Tensor, K: Tensor, extent: 
     """
     batch, _, height, width = depth.shape
     to_lamp = lamp_position[:, :, None, None] - points
-    lamp_distance = torch.linalg.vector_norm(to_lamp, dim=1, keepdim=True).clamp_min(1e-6)
+    lamp_distance = length(to_lamp).clamp_min(1e-6)
     to_light = torch.stack([to_lamp / lamp_distance,
                             sun_direction[:, :, None, None].expand(batch, 3, height, width)], 1)
     reach = torch.stack([lamp_distance, extent.expand(batch, 1, height, width)], 1)

@@ -26,6 +26,7 @@ import torch
 from torch import Tensor
 
 from physlit_aug.physics.color import luminance
+from physlit_aug.physics.vectors import length
 
 DEFAULT_FOV_DEG = 60.0
 """Horizontal field of view assumed when the intrinsics of an image are unknown."""
@@ -235,7 +236,7 @@ def points_to_normals(points: Tensor, discontinuity_threshold: float | None = No
     normals = torch.linalg.cross(d_dv, d_du, dim=1)
     facing = torch.where((normals * points).sum(dim=1, keepdim=True) > 0.0, -1.0, 1.0)
     normals = normals * facing.to(normals.dtype)
-    norm = normals.norm(dim=1, keepdim=True)
+    norm = length(normals)
     degenerate = norm <= 0.0
     unit = normals / torch.where(degenerate, torch.ones_like(norm), norm)
     toward_camera = torch.zeros_like(unit)
@@ -397,4 +398,4 @@ def sobel_normals(image: Tensor, strength: float = 1.0) -> Tensor:
     grad_x = gradient[:, 0, 0]
     grad_y = gradient[:, 0, 1]
     normals = torch.stack([-strength * grad_x, -strength * grad_y, -torch.ones_like(grad_x)], dim=1)
-    return normals / normals.norm(dim=1, keepdim=True)
+    return normals / length(normals)

@@ -7,6 +7,7 @@ two agree to rounding.
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor
 
 EPS = 1e-12
@@ -32,3 +33,19 @@ def normalize(x: Tensor, dim: int = 1, eps: float = EPS) -> Tensor:
         [[0.0, 1.0]]
     """
     return x / length(x, dim=dim).clamp_min(eps)
+
+
+def unit_or_facing(vectors: Tensor, eps: float = 1e-6) -> Tensor:
+    """Unit normals ``(B,3,H,W)`` along dim 1; vectors shorter than ``eps`` (cancelled in
+    resampling or averaging) face the camera, ``(0, 0, -1)``.
+
+    Example:
+        >>> import torch
+        >>> unit_or_facing(torch.tensor([[0.0, 0.0, 0.0], [0.0, 3.0, 0.0]]).view(2, 3, 1, 1)
+        ...                ).flatten(1).tolist()
+        [[0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]
+    """
+    norm = length(vectors)
+    facing = torch.zeros_like(vectors)
+    facing[:, 2] = -1.0
+    return torch.where(norm > eps, vectors / norm.clamp_min(eps), facing)

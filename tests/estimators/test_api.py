@@ -267,3 +267,35 @@ def test_depth_holes_reach_the_scene_mask() -> None:
     assert scene.mask is not None and int((~scene.mask).sum()) == 6
     assert not bool(scene.mask[..., 10:12, 20:23].any())
     assert scene.device == torch.device("cpu")
+
+
+def test_named_estimators_are_built_once_per_process(monkeypatch: pytest.MonkeyPatch) -> None:
+    """estimate() given names builds each estimator once (building reads weights), and
+    registering a name again builds the new one."""
+    monkeypatch.setattr(base, "_DEPTH_ESTIMATORS", dict(base._DEPTH_ESTIMATORS))
+    monkeypatch.setattr(base, "_DECOMPOSERS", dict(base._DECOMPOSERS))
+    built = []
+
+    class Flat:
+        identity = "flat-count-test"
+
+        def __call__(self, image: torch.Tensor) -> DepthPrediction:
+            return DepthPrediction(depth=torch.full_like(image[:, :1], 2.0))
+
+    def depth_factory() -> Flat:
+        built.append("depth")
+        return Flat()
+
+    def decomposer_factory() -> RetinexDecomposer:
+        built.append("intrinsics")
+        return FAST
+
+    base.register_depth_estimator("count_test", depth_factory)
+    base.register_decomposer("count_test", decomposer_factory)
+    image = torch.rand(3, 24, 32)
+    for _ in range(3):
+        estimate(image, depth="count_test", intrinsics="count_test", mirror=False)
+    assert built == ["depth", "intrinsics"]
+    base.register_depth_estimator("count_test", depth_factory)
+    estimate(image, depth="count_test", intrinsics="count_test", mirror=False)
+    assert built == ["depth", "intrinsics", "depth"]
