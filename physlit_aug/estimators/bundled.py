@@ -102,6 +102,12 @@ WEIGHTS_FORMAT = "physlit_aug.bundled/1"
 
 WORKING_SHORT_SIDE = 128
 """Short side (pixels) of the working resolution the nets run at."""
+DEPTH_SHORT_SIDE = 96
+"""Short side of the depth net's second, coarser pass, which gives the depth (the first gives
+the normals and the sky). The net learned from crops of 48-86% of a scene's short side, so a
+whole scene seen at 96 pixels has the context of its training; on the path-traced tuning split
+it lowers the depth error and raises the relight's PSNR, while normals are better at 128
+(``benchmarks/results/estimators_phase7.md``)."""
 MAX_ASPECT = 2.0
 """The long side of the working resolution is at most this times the short side."""
 SIZE_MULTIPLE = 32
@@ -395,9 +401,11 @@ class BundledDepth(_BundledNet):
         fov_deg: horizontal field of view used to make the normals face the camera (the
             prediction's ``K`` is ``None``, so callers assume :data:`DEFAULT_FOV_DEG` too).
         batch_size: images per network call.
-        short_side: short side of the working resolution.
+        short_side: short side of the working resolution (the normals and the sky).
         net: an already built net (training and evaluation); ``weights`` is then not read and
             the identity hashes the net's current parameters.
+        depth_short_side: short side of a second pass that gives the depth
+            (:data:`DEPTH_SHORT_SIDE`); ``None`` or ``short_side``: one pass gives everything.
 
     The prediction: ``depth`` ``(B,1,H,W)`` > 0 in approximate metres for indoor scenes (not
     metric, ``is_metric=False``), ``normals`` ``(B,3,H,W)`` unit and facing the camera, ``K=None``.
@@ -412,15 +420,23 @@ class BundledDepth(_BundledNet):
     def __init__(self, weights: str | Path | None = None,
                  device: torch.device | str | None = None, fov_deg: float = DEFAULT_FOV_DEG,
                  batch_size: int = DEFAULT_BATCH_SIZE,
-                 short_side: int = WORKING_SHORT_SIDE, net: UNet | None = None) -> None:
+                 short_side: int = WORKING_SHORT_SIDE, net: UNet | None = None,
+                 depth_short_side: int | None = DEPTH_SHORT_SIDE) -> None:
         if not 0.0 < float(fov_deg) < 180.0:
             raise ValueError(f"fov_deg must be in (0, 180), got {fov_deg}")
+        if depth_short_side is not None and depth_short_side < SIZE_MULTIPLE:
+            raise ValueError(f"depth_short_side must be >= {SIZE_MULTIPLE} or None, got "
+                             f"{depth_short_side}")
         self.fov_deg = float(fov_deg)
+        self.depth_short_side = depth_short_side
         self._ray_cache: tuple[tuple[int, int, str], Tensor] | None = None
         super().__init__(weights, DEPTH_WEIGHTS_FILE, device, batch_size, short_side, net)
 
     def _settings(self) -> dict[str, Any]:
-        return {"short_side": self.short_side, "fov_deg": self.fov_deg}
+        settings: dict[str, Any] = {"short_side": self.short_side, "fov_deg": self.fov_deg}
+        if self.depth_short_side not in (None, self.short_side):
+            settings["depth_short_side"] = self.depth_short_side
+        return settings
 
     def _rays(self, height: int, width: int, device: torch.device) -> Tensor:
         """Unit viewing rays ``(1,3,H,W)`` of the assumed camera (cached for the last size)."""
@@ -436,13 +452,19 @@ class BundledDepth(_BundledNet):
         """Log depth, camera-facing normals (half the working resolution) and the sky logit
         (a quarter of it; None without a sky head), float32."""
         net = self._net_on(image.device)
-        size = working_size(image.shape[-2], image.shape[-1], self.short_side)
-        x = resize(image.float(), size).to(next(net.parameters()).device)
-        K = intrinsics_from_fov(self.fov_deg, *size, device=x.device, dtype=torch.float32)
-        rays = ray_channels(K, *size)
-        heads = net(depth_net_input(net, x, rays))
+
+        def run(short_side: int) -> dict[str, Tensor]:
+            size = working_size(image.shape[-2], image.shape[-1], short_side)
+            x = resize(image.float(), size).to(next(net.parameters()).device)
+            K = intrinsics_from_fov(self.fov_deg, *size, device=x.device, dtype=torch.float32)
+            return net(depth_net_input(net, x, ray_channels(K, *size)))
+
+        heads = run(self.short_side)
         log_depth, normals = decode_geometry(heads["geometry"])
         out_height, out_width = normals.shape[-2:]
+        if self.depth_short_side not in (None, self.short_side):
+            coarse, _ = decode_geometry(run(self.depth_short_side)["geometry"])
+            log_depth = resize(coarse, (out_height, out_width))
         normals = face_camera(normals, self._rays(out_height, out_width, normals.device),
                               FACING_MARGIN)
         sky = heads.get(SKY_HEAD)

@@ -193,6 +193,32 @@ def test_in_memory_net_identity_tracks_parameters() -> None:
     assert BundledDepth(net=net).identity != first
 
 
+def test_the_depth_comes_from_the_coarser_pass_and_the_normals_from_the_finer() -> None:
+    """depth_short_side: the depth of a second pass at that side, the normals and the sky of
+    the working resolution's pass, unchanged; the identity says which."""
+    net = UNet(depth_net_config((4, 8, 8, 8, 8), sky=True)).eval()
+    image = _image(2, 64, 80, seed=9)
+    one = BundledDepth(net=net, depth_short_side=None)
+    two = BundledDepth(net=net, short_side=64, depth_short_side=32)
+    fine = BundledDepth(net=net, short_side=64, depth_short_side=None)
+    coarse = BundledDepth(net=net, short_side=32, depth_short_side=None)
+    both, alone, low = two(image), fine(image), coarse(image)
+    torch.testing.assert_close(both.normals, alone.normals)
+    assert both.mask is not None and torch.equal(both.mask, alone.mask)
+    log_coarse, _ = coarse.predict_working(image)
+    log_two, _ = two.predict_working(image)
+    expected = torch.nn.functional.interpolate(log_coarse, size=log_two.shape[-2:],
+                                               mode="bilinear", align_corners=False)
+    torch.testing.assert_close(log_two, expected)
+    assert not torch.allclose(both.depth, alone.depth)
+    assert float((both.depth.log() - low.depth.log()).abs().mean()) < float(
+        (both.depth.log() - alone.depth.log()).abs().mean())
+    assert len({one.identity, two.identity, fine.identity}) == 3
+    assert BundledDepth(net=net, short_side=64, depth_short_side=64).identity == fine.identity
+    with pytest.raises(ValueError, match="depth_short_side"):
+        BundledDepth(net=net, depth_short_side=8)
+
+
 # --- the shipped weights ------------------------------------------------------------------------
 
 
