@@ -234,9 +234,13 @@ def estimate(
     work_image = _resize(batch_image, work)
     at_full = bool(getattr(estimator, "resolution_free", False))
     pred_size = full if at_full else work
+    # A known camera goes to an estimator that can use it (its rays, not an assumed fov).
+    camera: dict[str, Tensor] = {}
+    if user_K is not None and getattr(estimator, "takes_camera", False):
+        camera["K"] = user_K if at_full else resize_intrinsics(user_K, full, work)
     prediction = check_depth_prediction(
-        "depth estimator output", estimator(batch_image if at_full else work_image), batch,
-        *pred_size)
+        "depth estimator output", estimator(batch_image if at_full else work_image, **camera),
+        batch, *pred_size)
     pred_depth = prediction.depth.to(device=target, dtype=dtype)
     if user_K is not None:
         K_full = user_K
@@ -255,10 +259,12 @@ def estimate(
     if mirror and not at_full:
         # Test-time mirroring: the mean normal is more accurate than either, and where the two
         # disagree the estimate is not to be trusted (physlit_aug.physics.fallback).
-        mirrored = check_depth_prediction("depth estimator output (mirrored image)",
-                                          estimator(work_image.flip(-1)), batch, *pred_size)
         K_mirrored = K_pred.clone()
         K_mirrored[:, 0, 2] = (pred_size[1] - 1) - K_pred[:, 0, 2]
+        mirrored = check_depth_prediction(
+            "depth estimator output (mirrored image)",
+            estimator(work_image.flip(-1), **({"K": K_mirrored} if camera else {})), batch,
+            *pred_size)
         normals_back = mirror_back(_normals(mirrored, mirrored.depth.to(device=target, dtype=dtype),
                                             K_mirrored, discontinuity_threshold))
         confidence_full = _resize(mirror_confidence(normals_pred, normals_back),

@@ -79,6 +79,10 @@ class DepthEstimator(Protocol):
     ``resolution_free`` (optional attribute, default ``False``): the estimator's cost and memory
     do not grow with the image (e.g. user-given depth), so :func:`physlit_aug.estimators.estimate`
     calls it at full resolution instead of the bounded working resolution.
+
+    ``takes_camera`` (optional attribute, default ``False``): ``__call__(image, K=...)`` accepts
+    the intrinsics ``(B,3,3)`` of ``image``; ``estimate`` passes them when its caller gives ``K``
+    or ``fov_deg`` (a known camera), and calls ``__call__(image)`` otherwise.
     """
 
     @property

@@ -59,6 +59,8 @@ from physlit_aug.estimators.base import (
     IDENTITY_HASH_CHARS,
     DepthPrediction,
     EstimatorNotAvailableError,
+    check_intrinsics,
+    resize_intrinsics,
     settings_hash,
     sha256_file,
     tensor_hash,
@@ -416,6 +418,9 @@ class BundledDepth(_BundledNet):
     """
 
     kind = "depth"
+    takes_camera = True
+    """``__call__`` accepts the image's intrinsics ``K`` (see :class:`~physlit_aug.estimators.
+    base.DepthEstimator`)."""
 
     def __init__(self, weights: str | Path | None = None,
                  device: torch.device | str | None = None, fov_deg: float = DEFAULT_FOV_DEG,
@@ -448,30 +453,39 @@ class BundledDepth(_BundledNet):
         return self._ray_cache[1]
 
     @torch.no_grad()
-    def _predict(self, image: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+    def _predict(self, image: Tensor, K: Tensor | None = None
+                 ) -> tuple[Tensor, Tensor, Tensor | None]:
         """Log depth, camera-facing normals (half the working resolution) and the sky logit
-        (a quarter of it; None without a sky head), float32."""
+        (a quarter of it; None without a sky head), float32. ``K`` ``(B,3,3)``: the camera of
+        ``image`` (None: the assumed :attr:`fov_deg`)."""
         net = self._net_on(image.device)
+        size_in = (image.shape[-2], image.shape[-1])
+
+        def camera(size: tuple[int, int], device: torch.device) -> Tensor:
+            if K is None:
+                return intrinsics_from_fov(self.fov_deg, *size, device=device,
+                                           dtype=torch.float32)
+            return resize_intrinsics(K.to(device=device, dtype=torch.float32), size_in, size)
 
         def run(short_side: int) -> dict[str, Tensor]:
-            size = working_size(image.shape[-2], image.shape[-1], short_side)
+            size = working_size(*size_in, short_side)
             x = resize(image.float(), size).to(next(net.parameters()).device)
-            K = intrinsics_from_fov(self.fov_deg, *size, device=x.device, dtype=torch.float32)
-            return net(depth_net_input(net, x, ray_channels(K, *size)))
+            return net(depth_net_input(net, x, ray_channels(camera(size, x.device), *size)))
 
         heads = run(self.short_side)
         log_depth, normals = decode_geometry(heads["geometry"])
-        out_height, out_width = normals.shape[-2:]
+        out_size = (normals.shape[-2], normals.shape[-1])
         if self.depth_short_side not in (None, self.short_side):
             coarse, _ = decode_geometry(run(self.depth_short_side)["geometry"])
-            log_depth = resize(coarse, (out_height, out_width))
-        normals = face_camera(normals, self._rays(out_height, out_width, normals.device),
-                              FACING_MARGIN)
+            log_depth = resize(coarse, out_size)
+        rays = (self._rays(*out_size, normals.device) if K is None
+                else camera_rays(camera(out_size, normals.device), *out_size))
+        normals = face_camera(normals, rays, FACING_MARGIN)
         sky = heads.get(SKY_HEAD)
         return (log_depth.to(image.device), normals.to(image.device),
                 None if sky is None else sky.to(image.device))
 
-    def predict_working(self, image: Tensor) -> tuple[Tensor, Tensor]:
+    def predict_working(self, image: Tensor, K: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Log depth and camera-facing normals at the net's output resolution (half the working
         resolution), float32.
 
@@ -479,26 +493,38 @@ class BundledDepth(_BundledNet):
         upsampling keeps them facing: each upsampled normal is a convex combination of net
         normals whose rays differ from its own by less than the margin.
         """
-        log_depth, normals, _ = self._predict(image)
+        log_depth, normals, _ = self._predict(image, K)
         return log_depth, normals
 
-    def __call__(self, image: Tensor) -> DepthPrediction:
+    def __call__(self, image: Tensor, K: Tensor | None = None) -> DepthPrediction:
         """``image`` ``(B,3,H,W)`` sRGB in [0, 1] -> :class:`DepthPrediction` at ``(H, W)``;
         with a sky head its ``mask`` is ``False`` where the image shows no surface (sky or
-        void: probability above :data:`SKY_THRESHOLD`), which relights leave as they are."""
+        void: probability above :data:`SKY_THRESHOLD`), which relights leave as they are.
+
+        ``K`` ``(B,3,3)`` or ``(3,3)``: the camera of ``image`` where it is known (the net then
+        sees its rays instead of the assumed :attr:`fov_deg`'s, and the normals face them);
+        :func:`~physlit_aug.estimators.estimate` passes the caller's ``K`` or ``fov_deg``."""
         image = _check_image("image", image)
         height, width = image.shape[-2:]
+        cameras: list[Tensor | None] = [None] * image.shape[0]
+        if K is not None:
+            cameras = list(check_intrinsics("K", K, image.shape[0]).expand(
+                image.shape[0], 3, 3).to(image.device).unbind(0))
         depths, normals_out, masks = [], [], []
         # Logits are upsampled: the sky's boundary is where they cross the threshold's logit.
         sky_logit = math.log(SKY_THRESHOLD / (1.0 - SKY_THRESHOLD))
-        for chunk in image.split(self.batch_size):
-            log_depth, normals, sky = self._predict(chunk.clamp(0.0, 1.0))
+        for start in range(0, image.shape[0], self.batch_size):
+            chunk = image[start:start + self.batch_size]
+            chunk_K = None if K is None else torch.stack(cameras[start:start + len(chunk)])
+            log_depth, normals, sky = self._predict(chunk.clamp(0.0, 1.0), chunk_K)
             shrinking = height < normals.shape[-2] or width < normals.shape[-1]
             both = resize(torch.cat([log_depth, normals], dim=1), (height, width))
             depths.append(both[:, :1].exp())
             normals = unit_vectors(both[:, 1:])
             if shrinking:  # a wide antialiasing filter: check facing at the output rays
-                normals = face_camera(normals, self._rays(height, width, image.device))
+                rays = (self._rays(height, width, image.device) if chunk_K is None
+                        else camera_rays(chunk_K.float(), height, width))
+                normals = face_camera(normals, rays)
             normals_out.append(normals)
             if sky is not None:
                 masks.append(resize(sky, (height, width)) <= sky_logit)

@@ -299,3 +299,29 @@ def test_named_estimators_are_built_once_per_process(monkeypatch: pytest.MonkeyP
     base.register_depth_estimator("count_test", depth_factory)
     estimate(image, depth="count_test", intrinsics="count_test", mirror=False)
     assert built == ["depth", "intrinsics", "depth"]
+
+
+def test_a_known_camera_reaches_an_estimator_that_takes_it() -> None:
+    """estimate(K=...) hands the working-resolution intrinsics (and the mirror's) to a depth
+    estimator with takes_camera; without a known camera it is called with the image alone."""
+    seen: list[torch.Tensor | None] = []
+
+    class Recording:
+        identity = "recording-test"
+        takes_camera = True
+
+        def __call__(self, image: torch.Tensor, K: torch.Tensor | None = None) -> DepthPrediction:
+            seen.append(K)
+            return DepthPrediction(depth=torch.full_like(image[:, :1], 2.0))
+
+    image = torch.rand(1, 3, 64, 96)
+    K = intrinsics_from_fov(70.0, 64, 96)
+    estimate(image, depth=Recording(), intrinsics=FAST, K=K, max_side=48)
+    assert len(seen) == 2 and all(k is not None for k in seen)
+    work_K = base.resize_intrinsics(K, (64, 96), working_size(64, 96, 48))
+    torch.testing.assert_close(seen[0], work_K)
+    width = working_size(64, 96, 48)[1]
+    torch.testing.assert_close(seen[1][:, 0, 2], (width - 1) - work_K[:, 0, 2])
+    seen.clear()
+    estimate(image, depth=Recording(), intrinsics=FAST, max_side=48)
+    assert seen == [None, None]

@@ -219,6 +219,23 @@ def test_the_depth_comes_from_the_coarser_pass_and_the_normals_from_the_finer() 
         BundledDepth(net=net, depth_short_side=8)
 
 
+def test_a_known_camera_gives_what_that_assumed_field_of_view_gives() -> None:
+    """BundledDepth(image, K=...) sees K's rays: with K of a 75-degree camera it predicts what
+    BundledDepth(fov_deg=75) predicts, which differs from the default 60 degrees (one pass at a
+    working size of the image's aspect, where both describe the same pixels)."""
+    net = UNet(depth_net_config((4, 8, 8, 8, 8), sky=True)).eval()
+    image = _image(2, 48, 72, seed=10)
+    K = intrinsics_from_fov(75.0, 48, 72, batch_size=2)
+    known = BundledDepth(net=net, depth_short_side=None)(image, K=K)
+    assumed = BundledDepth(net=net, fov_deg=75.0, depth_short_side=None)(image)
+    default = BundledDepth(net=net, depth_short_side=None)(image)
+    torch.testing.assert_close(known.depth, assumed.depth)
+    torch.testing.assert_close(known.normals, assumed.normals)
+    assert not torch.allclose(known.normals, default.normals)
+    single = BundledDepth(net=net, depth_short_side=None)(image[:1], K=K[0])
+    torch.testing.assert_close(single.depth, known.depth[:1])
+
+
 # --- the shipped weights ------------------------------------------------------------------------
 
 
