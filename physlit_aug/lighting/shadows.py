@@ -48,7 +48,8 @@ def shadow_geometry(scene: SceneEstimate, max_side: int = SHADOW_MAX_SIDE) -> Sh
     """The draw-independent part of :func:`relight_visibility` (compute it once per scene).
 
     The depth map is resampled (nearest) so that its longer side is at most ``max_side``, with
-    the intrinsics scaled to match (pixel centres at integer coordinates).
+    the intrinsics scaled to match (pixel centres at integer coordinates). Pixels outside the
+    scene's ``mask`` cast no shadow.
     """
     height, width = scene.size
     depth, K = scene.depth, scene.K
@@ -62,9 +63,16 @@ def shadow_geometry(scene: SceneEstimate, max_side: int = SHADOW_MAX_SIDE) -> Sh
         # pixel centres at integer coordinates: c' = (c + 0.5) s - 0.5
         K[:, 0, 2] = (scene.K[:, 0, 2] + 0.5) * (size[1] / width) - 0.5
         K[:, 1, 2] = (scene.K[:, 1, 2] + 0.5) * (size[0] / height) - 0.5
+    points = depth_to_points(depth, K)
+    if scene.mask is not None:
+        # No surface (sky, void), no occluder: such pixels read as the frame's outside does
+        # (depth 0 is never in front of a ray), and the sky's depth (whatever an estimator put
+        # there) does not set how far rays toward the sun march.
+        surface = scene.mask if scale >= 1.0 else F.interpolate(
+            scene.mask.float(), size=depth.shape[-2:], mode="nearest") > 0.5
+        depth = depth.masked_fill(~surface, 0.0)
     extent = depth.flatten(1).max(dim=1).values.view(-1, 1, 1, 1)
-    return ShadowGeometry(depth=depth, K=K, points=depth_to_points(depth, K), extent=extent,
-                          size=(height, width))
+    return ShadowGeometry(depth=depth, K=K, points=points, extent=extent, size=(height, width))
 
 
 def relight_visibility(scene: SceneEstimate, params: RelightParams,

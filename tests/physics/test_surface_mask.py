@@ -159,3 +159,30 @@ def test_filled_sensor_holes_are_left_as_they_are() -> None:
     out = pa.relight(image, _sun_lighting(image, scene), scene)
     assert torch.equal(out[..., 5:9, 10:16], image[..., 5:9, 10:16])
     assert not torch.equal(out, image)
+
+
+def test_pixels_without_a_surface_cast_no_shadow() -> None:
+    """A wall at 3 m under a grazing sun from above; the top rows (sky) hold a depth just in
+    front of it, as an estimator may put anywhere in the sky. Marked as sky they shadow
+    nothing; unmarked they shadow the wall below them."""
+    from physlit_aug.lighting import shadow_geometry
+    from physlit_aug.physics.geometry import intrinsics_from_fov
+    from physlit_aug.physics.shadows import screen_space_visibility
+
+    height, width = 32, 32
+    depth = torch.full((1, 1, height, width), 3.0)
+    depth[:, :, :8] = 2.8
+    scene = SceneEstimate(depth=depth, normals=torch.tensor([0.0, 0.0, -1.0]).view(
+        1, 3, 1, 1).expand(1, 3, height, width).clone(), albedo=torch.full((1, 3, height, width),
+        0.5), shading=torch.ones(1, 1, height, width), K=intrinsics_from_fov(60.0, height, width),
+        mask=_sky_rows(1, height, width, 8))
+    to_sun = torch.nn.functional.normalize(torch.tensor([0.0, -1.0, -0.05]), dim=0).view(
+        1, 3, 1, 1)
+
+    def visibility(of: SceneEstimate) -> torch.Tensor:
+        geometry = shadow_geometry(of)
+        return screen_space_visibility(geometry.points, geometry.depth, geometry.K, to_sun,
+                                       geometry.extent)[:, :, 8:]
+
+    assert float(visibility(scene).min()) == 1.0
+    assert float(visibility(dataclasses.replace(scene, mask=None)).min()) == 0.0
