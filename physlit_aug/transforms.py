@@ -59,6 +59,7 @@ from physlit_aug.lighting import (
     shadow_geometry,
 )
 from physlit_aug.lighting.shadows import SHADOW_STEPS
+from physlit_aug.physics.bounce import add_bounce_srgb
 from physlit_aug.physics.cached import (
     PreparedRelight,
     compiled_light_visibility,
@@ -171,6 +172,14 @@ def shade_srgb(prepared: PreparedRelight, lighting: Lighting,
     else:
         relit = relight_prepared(prepared, lighting, visibility)
     return linear_to_srgb_clipped(relit)
+
+
+def add_bounce(context: RelightContext, out: Tensor, lighting: Lighting,
+               visibility: Tensor | None) -> Tensor:
+    """``out`` (sRGB) with the first diffuse bounce of the draw's lamp and sun added
+    (:func:`~physlit_aug.physics.bounce.add_bounce_srgb`: the light they add, reflected once
+    more by the visible surfaces)."""
+    return add_bounce_srgb(out, context.scene, lighting, visibility, points=context.points)
 
 
 def fall_back(context: RelightContext, out: Tensor) -> Tensor:
@@ -562,6 +571,8 @@ class PhysicsRelight(nn.Module):
             out = self._relight_strips(context, lighting, visibility)
         else:
             out = shade_srgb(context.prepared, lighting, visibility)
+        if lit:
+            out = add_bounce(context, out, lighting, visibility)
         out = fall_back(context, out)
         if bool(params.applied.all()):
             return out
@@ -600,8 +611,12 @@ class PhysicsRelight(nn.Module):
         if self.shadows:
             visibility = compiled_visibility(context.scene, params, context.shadow)
             channels = (0, 1)
-        out = fall_back(context, compiled_shade_srgb(context.prepared, lighting, visibility,
-                                                     channels))
+        out = compiled_shade_srgb(context.prepared, lighting, visibility, channels)
+        # Both lights are always shaded here (zero power when off): the bounce of none is none,
+        # and the samples without a lamp or sun keep the shading's output bit for bit.
+        lit = (params.lamp_on | params.sun_on).view(-1, 1, 1, 1)
+        out = torch.where(lit, add_bounce(context, out, lighting, visibility), out)
+        out = fall_back(context, out)
         return torch.where(params.applied.view(-1, 1, 1, 1), out, image)
 
     @torch.no_grad()

@@ -60,7 +60,7 @@ def mirror_back(normals: Tensor) -> Tensor:
 
 
 @functools.lru_cache(maxsize=32)
-def _interpolation(size: int, cell: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+def cell_interpolation(size: int, cell: int, dtype: torch.dtype, device: torch.device) -> Tensor:
     """``(size, cells)`` matrix interpolating cell values linearly between the cells' centres
     (constant beyond the first and last centre); the last cell may be partial."""
     cells = -(-size // cell)
@@ -87,8 +87,8 @@ def low_pass(x: Tensor) -> Tensor:
     if cell == 1:
         return x
     small = F.avg_pool2d(x, cell, cell, ceil_mode=True, count_include_pad=False)
-    rows = _interpolation(height, cell, x.dtype, x.device)
-    columns = _interpolation(width, cell, x.dtype, x.device)
+    rows = cell_interpolation(height, cell, x.dtype, x.device)
+    columns = cell_interpolation(width, cell, x.dtype, x.device)
     return (rows @ small) @ columns.T  # the large product last: one matrix product over rows
 
 

@@ -1,0 +1,195 @@
+"""One diffuse bounce of added light among the visible surfaces (screen-space radiosity).
+
+A lamp or sun added to a scene lights the surfaces it reaches, and each of them reflects part of
+that light onto the others: a lamp in a room brightens the wall behind the camera's subject even
+where it does not reach it directly. The relight's direct terms miss that light.
+:func:`bounce_shading` estimates its first bounce from what the image shows: the visible surfaces,
+cut into patches on a coarse grid (:data:`BOUNCE_CELLS` over the longer side), exchange light by
+the form factor of two small patches, ``F_xy = cos_x cos_y a_y / (pi r^2)`` (radiosity, Cohen &
+Wallace 1993, ch. 4), with no occlusion between them, as screen-space global illumination does
+in real-time renderers. Surfaces the camera does not see reflect nothing here, so in open scenes
+and close-ups the estimate errs low rather than high.
+
+Checked against an independent path tracer (Mitsuba 3, two bounces): on its evaluation scenes the
+relight from the true scene comes 0.8 dB closer to the exact render with the bounce, from the
+estimated scene 0.4 dB (``benchmarks/results/estimators_phase7.md``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from physlit_aug.estimators.base import resize_intrinsics
+from physlit_aug.physics.color import linear_to_srgb_clipped, srgb_to_linear
+from physlit_aug.physics.fallback import cell_interpolation
+from physlit_aug.physics.geometry import depth_to_points
+from physlit_aug.physics.lights import Lighting
+from physlit_aug.physics.scene import SceneEstimate
+from physlit_aug.physics.shading import diffuse_shading
+from physlit_aug.physics.vectors import length
+
+BOUNCE_CELLS = 20
+"""Patches along the image's longer side (8 pixels per patch at 160): the bounce is smooth."""
+
+MIN_VIEW_COSINE = 0.2
+"""A patch seen at a grazing angle counts as seen at this cosine (its area stays bounded)."""
+
+PAIRS_PER_CHUNK = 1 << 22
+"""Patch pairs evaluated at once (bounds the memory of large batches)."""
+
+WORKING_SIDE = 8 * BOUNCE_CELLS
+"""Larger maps are area-averaged to this longer side before the patches are formed."""
+
+STRIP_PIXELS = 1 << 18
+"""Pixels per row strip when the bounce is added to a full-resolution image (peak memory)."""
+
+
+def _pool(x: Tensor, weight: Tensor, cell: int) -> Tensor:
+    """Weighted mean of ``x`` over ``cell x cell`` blocks (partial blocks at the edges)."""
+    total = F.avg_pool2d(x * weight, cell, cell, ceil_mode=True)
+    return total / F.avg_pool2d(weight, cell, cell, ceil_mode=True).clamp_min(1e-12)
+
+
+def patch_bounce(points: Tensor, normals: Tensor, albedo: Tensor, K: Tensor, lights: Lighting,
+                 visibility: Tensor | None = None, surface: Tensor | None = None
+                 ) -> tuple[Tensor, int]:
+    """The first diffuse bounce of ``lights`` (their point and directional lights; the SH
+    environment is ignored: an image's own light already holds its bounces) as shading
+    (``E / pi``) on the patches: ``(B,3,h,w)`` and the patches' side in pixels.
+
+    Args:
+        points, normals: camera-frame surface points and unit normals ``(B,3,H,W)``.
+        albedo: linear albedo ``(B,3,H,W)`` (what each patch reflects).
+        K: intrinsics ``(B,3,3)`` of these maps (patch areas).
+        lights: the added lights.
+        visibility: their visibility ``(B,L,H,W)`` (point lights first), or None.
+        surface: bool ``(B,1,H,W)``, False where there is no surface (it neither reflects nor
+            receives), or None.
+    """
+    batch, _, height, width = points.shape
+    dtype = points.dtype
+    weight = (torch.ones_like(points[:, :1]) if surface is None else surface.to(dtype))
+    cell = max(1, round(max(height, width) / BOUNCE_CELLS))
+    # Pixel areas on the surface: z^2 cos(alpha) / (fx fy cos_view), alpha the ray's angle to the
+    # optical axis, cos_view the normal's to the ray.
+    distance = length(points).clamp_min(1e-12)
+    cos_alpha = points[:, 2:3] / distance
+    cos_view = (-(normals * points).sum(1, keepdim=True) / distance).clamp_min(MIN_VIEW_COSINE)
+    focal = (K[:, 0, 0] * K[:, 1, 1]).view(-1, 1, 1, 1).to(dtype)
+    pixel_area = points[:, 2:3].square() * cos_alpha / (focal * cos_view) * weight
+    area = F.avg_pool2d(pixel_area, cell, cell, ceil_mode=True) * cell * cell  # (B,1,h,w)
+    p = _pool(points, weight, cell)
+    n = _pool(normals, weight, cell)
+    n = n / length(n).clamp_min(1e-12)
+    rho = _pool(albedo, weight, cell)
+    vis = None if visibility is None else _pool(visibility.to(dtype), weight, cell)
+    only = Lighting(sh=torch.zeros(batch, 9, 3, dtype=dtype, device=points.device),
+                    point_lights=lights.point_lights, directional_lights=lights.directional_lights)
+    direct = diffuse_shading(n, only, p, vis)  # (B,3,h,w)
+    small = p.shape[-2:]
+    # Radiance leaving each patch (image units: L = rho E / pi = rho S), then gathered.
+    leaving = (rho * direct).flatten(2)  # (B,3,N)
+    p, n, a = p.flatten(2), n.flatten(2), area.flatten(2)[:, 0]  # (B,3,N), (B,3,N), (B,N)
+    count = p.shape[-1]
+    gathered = torch.empty_like(leaving)
+    step = max(1, PAIRS_PER_CHUNK // max(1, count * count))
+    for start in range(0, batch, step):
+        part = slice(start, start + step)
+        diff = p[part, :, None, :] - p[part, :, :, None]  # (b,3,x,y): from x to y
+        # No closer than a patch's size (and patches without a surface, of area 0, at 0).
+        r2 = torch.maximum(diff.square().sum(1), a[part, None, :]).clamp_min(1e-12)
+        cos_x = (n[part, :, :, None] * diff).sum(1).clamp_min(0.0)
+        cos_y = (-(n[part, :, None, :] * diff).sum(1)).clamp_min(0.0)
+        form = cos_x * cos_y * a[part, None, :] / (math.pi * r2.square())
+        form.diagonal(dim1=1, dim2=2).zero_()
+        gathered[part] = torch.einsum("bxy,bcy->bcx", form, leaving[part])
+    return gathered.view(batch, 3, *small), cell
+
+
+def bounce_shading(points: Tensor, normals: Tensor, albedo: Tensor, K: Tensor,
+                   lights: Lighting, visibility: Tensor | None = None,
+                   surface: Tensor | None = None) -> Tensor:
+    """:func:`patch_bounce` interpolated linearly between the patches' centres to the maps'
+    resolution ``(B,3,H,W)`` (zero where there is no surface); multiply by the albedo for the
+    radiance the bounce adds."""
+    patches, cell = patch_bounce(points, normals, albedo, K, lights, visibility, surface)
+    height, width = points.shape[-2:]
+    rows = cell_interpolation(height, cell, patches.dtype, patches.device)
+    columns = cell_interpolation(width, cell, patches.dtype, patches.device)
+    out = (rows @ patches) @ columns.T
+    return out if surface is None else out * surface.to(out.dtype)
+
+
+def _resize_weights(size: int, source: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``(size, source)`` bilinear resampling weights (``align_corners=False``, edges clamped),
+    what ``F.interpolate`` applies along one axis."""
+    if size == source:
+        return torch.eye(size, dtype=dtype, device=device)
+    x = ((torch.arange(size, dtype=torch.float64) + 0.5) * source / size - 0.5).clamp(
+        0.0, source - 1)
+    low = x.floor().long().clamp(max=source - 1)
+    high = (low + 1).clamp(max=source - 1)
+    w = x - low
+    matrix = torch.zeros(size, source, dtype=torch.float64)
+    rows = torch.arange(size)
+    matrix[rows, low] += 1.0 - w
+    matrix[rows, high] += w
+    return matrix.to(dtype=dtype, device=device)
+
+
+def add_bounce_srgb(image: Tensor, scene: SceneEstimate, lights: Lighting,
+                    visibility: Tensor | None = None, points: Tensor | None = None) -> Tensor:
+    """``image`` (a relit sRGB batch ``(B,3,H,W)`` of ``scene``) with the first diffuse bounce
+    of ``lights`` added in linear RGB, clipped; a new tensor. Maps above
+    :data:`WORKING_SIDE` are area-averaged first, and the result is written row strip by row
+    strip, so that the peak memory stays a few full-resolution planes.
+
+    Args:
+        image: the relight without the bounce.
+        scene: its scene (depth, normals, albedo, K, mask).
+        lights: the added lights (lamp, sun) as they were shaded.
+        visibility: their visibility ``(B,L,H,W)``, or None.
+        points: the scene's camera points at full resolution, if at hand.
+    """
+    batch, _, height, width = image.shape
+    dtype = image.dtype
+    surface = None if scene.mask is None else scene.mask
+    scale = min(1.0, WORKING_SIDE / max(height, width))
+    if scale < 1.0:
+        size = (max(1, round(height * scale)), max(1, round(width * scale)))
+
+        def small(x: Tensor) -> Tensor:
+            return F.interpolate(x.to(dtype), size=size, mode="area")
+
+        K = resize_intrinsics(scene.K.to(dtype), (height, width), size)
+        maps_points = depth_to_points(small(scene.depth), K)
+        normals = small(scene.normals)
+        normals = normals / length(normals).clamp_min(1e-12)
+        albedo = small(scene.albedo)
+        vis = None if visibility is None else small(visibility)
+        small_surface = None if surface is None else small(surface.float()) > 0.5
+    else:
+        size, K = (height, width), scene.K.to(dtype)
+        maps_points = (points if points is not None
+                       else depth_to_points(scene.depth.to(dtype), K))
+        normals, albedo, vis, small_surface = scene.normals.to(dtype), scene.albedo.to(dtype), \
+            visibility, surface
+    patches, cell = patch_bounce(maps_points, normals, albedo, K, lights, vis, small_surface)
+    rows = _resize_weights(height, size[0], dtype, image.device) @ cell_interpolation(
+        size[0], cell, dtype, image.device)
+    columns = _resize_weights(width, size[1], dtype, image.device) @ cell_interpolation(
+        size[1], cell, dtype, image.device)
+    out = torch.empty_like(image)
+    step = max(1, STRIP_PIXELS // max(1, batch * width))
+    for start in range(0, height, step):
+        band = slice(start, start + step)
+        shading = (rows[band] @ patches) @ columns.T  # (B,3,rows,W)
+        added = scene.albedo[:, :, band].to(dtype) * shading
+        if surface is not None:
+            added = added * surface[:, :, band].to(dtype)
+        out[:, :, band] = linear_to_srgb_clipped(srgb_to_linear(image[:, :, band]) + added)
+    return out

@@ -1,0 +1,109 @@
+"""The first diffuse bounce of added light (physlit_aug.physics.bounce) against a quadrature of
+the radiosity integral over the same surfaces, and where it must add nothing."""
+
+import math
+
+import torch
+
+import physlit_aug as pa
+from physlit_aug.physics.bounce import add_bounce_srgb, bounce_shading
+from physlit_aug.physics.geometry import depth_to_points, intrinsics_from_fov
+from physlit_aug.physics.lights import DirectionalLights, Lighting
+from physlit_aug.physics.scene import SceneEstimate
+
+SIZE = 64
+WALL_Z, FLOOR_Y = 3.0, 1.0  # camera frame: x right, y down, z forward
+
+
+def corner(size: int = SIZE) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A wall at z = 3 facing the camera and a floor at y = 1 (below the camera) meeting it:
+    depth, normals, K."""
+    K = intrinsics_from_fov(60.0, size, size, dtype=torch.float64)
+    v, _ = torch.meshgrid(torch.arange(size, dtype=torch.float64),
+                          torch.arange(size, dtype=torch.float64), indexing="ij")
+    ry = (v - K[0, 1, 2]) / K[0, 1, 1]
+    floor = (ry > 0) & (FLOOR_Y / ry.clamp_min(1e-9) < WALL_Z)
+    depth = torch.where(floor, FLOOR_Y / ry.clamp_min(1e-9), torch.full_like(ry, WALL_Z))
+    normals = torch.zeros(1, 3, size, size, dtype=torch.float64)
+    normals[0, 1][floor] = -1.0
+    normals[0, 2][~floor] = -1.0
+    return depth[None, None], normals, K
+
+
+def wall_lamp() -> Lighting:
+    """A sun behind the camera, shining along +z: it lights the wall (irradiance pi: shading 1)
+    and grazes the floor (none)."""
+    return Lighting(sh=torch.zeros(1, 9, 3, dtype=torch.float64),
+                    directional_lights=DirectionalLights(
+                        torch.tensor([[[0.0, 0.0, -1.0]]], dtype=torch.float64),
+                        torch.full((1, 1, 3), math.pi, dtype=torch.float64)))
+
+
+def quadrature(point: torch.Tensor, K: torch.Tensor, radiance: float, steps: int = 1500) -> float:
+    """Bounce shading at a floor point from the visible part of the wall (uniform radiance):
+    ``(1 / pi) * integral of L cos_x cos_y / r^2 dA``, midpoint rule over the wall rectangle the
+    camera sees."""
+    half = (SIZE / 2) / K[0, 0, 0].item() * WALL_Z  # the frame's edges on the wall
+    top = (-0.5 - K[0, 1, 2].item()) / K[0, 1, 1].item() * WALL_Z
+    xs = -half + (torch.arange(steps, dtype=torch.float64) + 0.5) * (2 * half / steps)
+    ys = top + (torch.arange(steps, dtype=torch.float64) + 0.5) * ((FLOOR_Y - top) / steps)
+    x, y = torch.meshgrid(xs, ys, indexing="ij")
+    dx, dy, dz = x - point[0], y - point[1], WALL_Z - point[2]
+    r2 = dx * dx + dy * dy + dz * dz
+    cos_floor = -dy / r2.sqrt()  # floor normal (0, -1, 0)
+    cos_wall = dz / r2.sqrt()  # wall normal (0, 0, -1), toward the point
+    cell = (2 * half / steps) * ((FLOOR_Y - top) / steps)
+    integral = (radiance * cos_floor * cos_wall / r2).sum() * cell
+    return float(integral) / math.pi
+
+
+def test_the_bounce_from_a_lit_wall_onto_the_floor_matches_the_radiosity_integral() -> None:
+    depth, normals, K = corner()
+    albedo = torch.full((1, 3, SIZE, SIZE), 0.5, dtype=torch.float64)
+    points = depth_to_points(depth, K)
+    shading = bounce_shading(points, normals, albedo, K, wall_lamp())
+    floor_rows = [int(r) for r in torch.nonzero(normals[0, 1, :, SIZE // 2] < 0)[:, 0]]
+    checked = 0
+    for row in floor_rows[2:-2]:  # away from the corner and the frame's edge
+        point = points[0, :, row, SIZE // 2]
+        expected = quadrature(point, K, radiance=0.5 * 1.0)  # albedo x the wall's shading
+        assert abs(float(shading[0, 0, row, SIZE // 2]) / expected - 1.0) < 0.06, row
+        checked += 1
+    assert checked >= 5
+    # The wall far from the corner receives next to nothing (the floor is not lit; only the
+    # patches that straddle the corner are), and no channel differs.
+    top = float(shading[0, 0, :20].abs().max())
+    assert top < 0.01 * float(shading[0, 0, floor_rows].max())
+    torch.testing.assert_close(shading[:, 0], shading[:, 2])
+
+
+def test_no_light_no_surface_no_bounce() -> None:
+    depth, normals, K = corner()
+    albedo = torch.full((1, 3, SIZE, SIZE), 0.5, dtype=torch.float64)
+    points = depth_to_points(depth, K)
+    dark = Lighting(sh=torch.ones(1, 9, 3, dtype=torch.float64))  # SH only: already bounced
+    assert float(bounce_shading(points, normals, albedo, K, dark).abs().max()) == 0.0
+    surface = torch.ones(1, 1, SIZE, SIZE, dtype=torch.bool)
+    surface[:, :, : SIZE // 2] = False  # the upper wall is sky: it reflects nothing
+    lit = bounce_shading(points, normals, albedo, K, wall_lamp())
+    masked = bounce_shading(points, normals, albedo, K, wall_lamp(), surface=surface)
+    assert float(masked[:, :, : SIZE // 2].abs().max()) == 0.0
+    floor = normals[0, 1] < 0
+    assert bool((masked[0, 0][floor] < lit[0, 0][floor]).all())
+
+
+def test_a_large_image_gets_the_bounce_of_its_reduced_maps() -> None:
+    """add_bounce_srgb area-averages maps above its working side: a 4x larger rendering of the
+    same corner gets the same added light, up to the resampling."""
+    results = []
+    for size in (64, 256):
+        depth, normals, K = corner(size)
+        scene = SceneEstimate(depth=depth, normals=normals,
+                              albedo=torch.full((1, 3, size, size), 0.5, dtype=torch.float64),
+                              shading=torch.ones(1, 1, size, size, dtype=torch.float64), K=K)
+        image = torch.full((1, 3, size, size), 0.2, dtype=torch.float64)
+        out = add_bounce_srgb(image, scene, wall_lamp())
+        change = pa.physics.color.srgb_to_linear(out) - pa.physics.color.srgb_to_linear(image)
+        results.append(torch.nn.functional.interpolate(change, size=(16, 16), mode="area"))
+    assert float(results[0].max()) > 0.01
+    torch.testing.assert_close(results[1], results[0], atol=0.004, rtol=0.1)
