@@ -59,7 +59,7 @@ from physlit_aug.lighting import (
     shadow_geometry,
 )
 from physlit_aug.lighting.shadows import SHADOW_STEPS
-from physlit_aug.physics.bounce import add_bounce_srgb
+from physlit_aug.physics.bounce import Bounce
 from physlit_aug.physics.cached import (
     PreparedRelight,
     compiled_light_visibility,
@@ -159,8 +159,9 @@ def same_scene(kept: SceneEstimate, scene: SceneEstimate) -> bool:
 
 
 def shade_srgb(prepared: PreparedRelight, lighting: Lighting,
-               visibility: Tensor | None = None) -> Tensor:
-    """The per-pixel stage of a relight: shading from the cached buffers, clipped, in sRGB.
+               visibility: Tensor | None = None, added: Tensor | None = None) -> Tensor:
+    """The per-pixel stage of a relight: shading from the cached buffers, clipped, in sRGB;
+    ``added``: linear radiance ``(B,3,H,W)`` added before the encoding (the lights' bounce).
 
     Eager it uses :func:`~physlit_aug.physics.cached.relight_prepared`; under ``torch.compile``
     the pixelwise arrangement, which inductor fuses with the encoding into one loop over pixels
@@ -171,15 +172,9 @@ def shade_srgb(prepared: PreparedRelight, lighting: Lighting,
         relit = relight_prepared_pixelwise(prepared, lighting, visibility)
     else:
         relit = relight_prepared(prepared, lighting, visibility)
+    if added is not None:
+        relit = relit + added
     return linear_to_srgb_clipped(relit)
-
-
-def add_bounce(context: RelightContext, out: Tensor, lighting: Lighting,
-               visibility: Tensor | None) -> Tensor:
-    """``out`` (sRGB) with the first diffuse bounce of the draw's lamp and sun added
-    (:func:`~physlit_aug.physics.bounce.add_bounce_srgb`: the light they add, reflected once
-    more by the visible surfaces)."""
-    return add_bounce_srgb(out, context.scene, lighting, visibility, points=context.points)
 
 
 def fall_back(context: RelightContext, out: Tensor) -> Tensor:
@@ -520,7 +515,7 @@ class PhysicsRelight(nn.Module):
 
     @staticmethod
     def _relight_strips(context: RelightContext, lighting: Lighting,
-                        visibility: Tensor | None) -> Tensor:
+                        visibility: Tensor | None, bounce: Bounce | None = None) -> Tensor:
         """The relit sRGB image of a huge batch, strip by strip (see
         :data:`CONTEXT_CACHE_MAX_PIXELS`); the same per-pixel maths as the cached path."""
         image, scene = context.image, context.scene
@@ -531,7 +526,8 @@ class PhysicsRelight(nn.Module):
             ratio = ratio_scene(part, context.base, basis=sh_basis_maps(part.normals))
             prepared = prepare_relight(srgb_to_linear(image[:, :, rows]), ratio)
             out[:, :, rows] = shade_srgb(prepared, lighting,
-                                         None if visibility is None else visibility[:, :, rows])
+                                         None if visibility is None else visibility[:, :, rows],
+                                         None if bounce is None else bounce.radiance(rows))
         return out
 
     def transform(self, image: Tensor, scene: SceneEstimate, params: RelightParams,
@@ -567,12 +563,14 @@ class PhysicsRelight(nn.Module):
         if self.shadows and lit:
             visibility = relight_visibility(context.scene, params, geometry=context.shadow,
                                             lights=lit, trace=screen_space_visibility)
+        # The lamp's and sun's light reflected once more by the visible surfaces.
+        bounce = (Bounce.of(context.scene, lighting, visibility, context.points,
+                            dtype=image.dtype) if lit else None)
         if context.prepared is None:
-            out = self._relight_strips(context, lighting, visibility)
+            out = self._relight_strips(context, lighting, visibility, bounce)
         else:
-            out = shade_srgb(context.prepared, lighting, visibility)
-        if lit:
-            out = add_bounce(context, out, lighting, visibility)
+            out = shade_srgb(context.prepared, lighting, visibility,
+                             None if bounce is None else bounce.radiance())
         out = fall_back(context, out)
         if bool(params.applied.all()):
             return out
@@ -611,12 +609,10 @@ class PhysicsRelight(nn.Module):
         if self.shadows:
             visibility = compiled_visibility(context.scene, params, context.shadow)
             channels = (0, 1)
-        out = compiled_shade_srgb(context.prepared, lighting, visibility, channels)
-        # Both lights are always shaded here (zero power when off): the bounce of none is none,
-        # and the samples without a lamp or sun keep the shading's output bit for bit.
-        lit = (params.lamp_on | params.sun_on).view(-1, 1, 1, 1)
-        out = torch.where(lit, add_bounce(context, out, lighting, visibility), out)
-        out = fall_back(context, out)
+        # Both lights are always shaded here (zero power when off: their bounce is zero too).
+        bounce = Bounce.of(context.scene, lighting, visibility, context.points, dtype=image.dtype)
+        out = fall_back(context, compiled_shade_srgb(context.prepared, lighting, visibility,
+                                                     channels, added=bounce.radiance()))
         return torch.where(params.applied.view(-1, 1, 1, 1), out, image)
 
     @torch.no_grad()

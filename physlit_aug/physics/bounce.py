@@ -17,7 +17,9 @@ estimated scene 0.4 dB (``benchmarks/results/estimators_phase7.md``).
 
 from __future__ import annotations
 
+import functools
 import math
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -42,16 +44,18 @@ PAIRS_PER_CHUNK = 1 << 22
 """Patch pairs evaluated at once (bounds the memory of large batches)."""
 
 WORKING_SIDE = 8 * BOUNCE_CELLS
-"""Larger maps are area-averaged to this longer side before the patches are formed."""
+"""Maps of more than :data:`RESIZE_ABOVE_PIXELS` pixels are area-averaged to this longer side
+before the patches are formed (the patches' means then never hold a full-size temporary)."""
+
+RESIZE_ABOVE_PIXELS = 1 << 19
 
 STRIP_PIXELS = 1 << 18
 """Pixels per row strip when the bounce is added to a full-resolution image (peak memory)."""
 
 
-def _pool(x: Tensor, weight: Tensor, cell: int) -> Tensor:
-    """Weighted mean of ``x`` over ``cell x cell`` blocks (partial blocks at the edges)."""
-    total = F.avg_pool2d(x * weight, cell, cell, ceil_mode=True)
-    return total / F.avg_pool2d(weight, cell, cell, ceil_mode=True).clamp_min(1e-12)
+def _sums(x: Tensor, cell: int) -> Tensor:
+    """Sums of ``x`` over ``cell x cell`` blocks (partial blocks at the edges)."""
+    return F.avg_pool2d(x, cell, cell, ceil_mode=True, divisor_override=1)
 
 
 def patch_bounce(points: Tensor, normals: Tensor, albedo: Tensor, K: Tensor, lights: Lighting,
@@ -72,21 +76,30 @@ def patch_bounce(points: Tensor, normals: Tensor, albedo: Tensor, K: Tensor, lig
     """
     batch, _, height, width = points.shape
     dtype = points.dtype
-    weight = (torch.ones_like(points[:, :1]) if surface is None else surface.to(dtype))
     cell = max(1, round(max(height, width) / BOUNCE_CELLS))
-    # Pixel areas on the surface: z^2 cos(alpha) / (fx fy cos_view), alpha the ray's angle to the
-    # optical axis, cos_view the normal's to the ray.
-    distance = length(points).clamp_min(1e-12)
-    cos_alpha = points[:, 2:3] / distance
-    cos_view = (-(normals * points).sum(1, keepdim=True) / distance).clamp_min(MIN_VIEW_COSINE)
-    focal = (K[:, 0, 0] * K[:, 1, 1]).view(-1, 1, 1, 1).to(dtype)
-    pixel_area = points[:, 2:3].square() * cos_alpha / (focal * cos_view) * weight
-    area = F.avg_pool2d(pixel_area, cell, cell, ceil_mode=True) * cell * cell  # (B,1,h,w)
-    p = _pool(points, weight, cell)
-    n = _pool(normals, weight, cell)
+    # Means over each patch's surface pixels (their count: ``pixels``).
+    if surface is None:
+        pixels = _sums(torch.ones_like(points[:1, :1]), cell).expand(batch, 1, -1, -1)
+
+        def mean(x: Tensor) -> Tensor:
+            return _sums(x, cell) / pixels
+    else:
+        weight = surface.to(dtype)
+        pixels = _sums(weight, cell)
+
+        def mean(x: Tensor) -> Tensor:
+            return _sums(x * weight, cell) / pixels.clamp_min(1e-12)
+    p = mean(points)
+    n = mean(normals)
     n = n / length(n).clamp_min(1e-12)
-    rho = _pool(albedo, weight, cell)
-    vis = None if visibility is None else _pool(visibility.to(dtype), weight, cell)
+    rho = mean(albedo)
+    vis = None if visibility is None else mean(visibility.to(dtype))
+    # A patch's area: its pixels' footprints, z^2 cos(alpha) / (fx fy cos_view) each (alpha the
+    # ray's angle to the optical axis, cos_view the normal's to the ray), at the patch's mean.
+    distance = length(p).clamp_min(1e-12)
+    cos_view = (-(n * p).sum(1, keepdim=True) / distance).clamp_min(MIN_VIEW_COSINE)
+    focal = (K[:, 0, 0] * K[:, 1, 1]).view(-1, 1, 1, 1).to(dtype)
+    area = pixels * p[:, 2:3].square() * (p[:, 2:3] / distance) / (focal * cos_view)
     only = Lighting(sh=torch.zeros(batch, 9, 3, dtype=dtype, device=points.device),
                     point_lights=lights.point_lights, directional_lights=lights.directional_lights)
     direct = diffuse_shading(n, only, p, vis)  # (B,3,h,w)
@@ -124,6 +137,7 @@ def bounce_shading(points: Tensor, normals: Tensor, albedo: Tensor, K: Tensor,
     return out if surface is None else out * surface.to(out.dtype)
 
 
+@functools.lru_cache(maxsize=32)
 def _resize_weights(size: int, source: int, dtype: torch.dtype, device: torch.device) -> Tensor:
     """``(size, source)`` bilinear resampling weights (``align_corners=False``, edges clamped),
     what ``F.interpolate`` applies along one axis."""
@@ -141,12 +155,92 @@ def _resize_weights(size: int, source: int, dtype: torch.dtype, device: torch.de
     return matrix.to(dtype=dtype, device=device)
 
 
+@dataclass(frozen=True)
+class Bounce:
+    """The first diffuse bounce of a draw's added lights over an image: the patches' shading
+    ``(B,3,h,w)`` and the interpolation from them to the image's rows ``(H,h)`` and columns
+    ``(W,w)``, with the albedo and surface it is reflected by. :meth:`radiance` gives the
+    linear radiance it adds to a band of rows, so that huge images never hold it whole."""
+
+    patches: Tensor
+    rows: Tensor
+    columns: Tensor
+    albedo: Tensor
+    surface: Tensor | None
+
+    @classmethod
+    def of(cls, scene: SceneEstimate, lights: Lighting, visibility: Tensor | None = None,
+           points: Tensor | None = None, dtype: torch.dtype | None = None) -> Bounce:
+        """The bounce of ``lights`` (the added lamp and sun, as shaded) in ``scene``.
+
+        Args:
+            scene: the scene (depth, normals, albedo, K, mask) at the image's resolution.
+            lights: the added lights.
+            visibility: their visibility ``(B,L,H,W)``, or None.
+            points: the scene's camera points, if at hand.
+            dtype: compute dtype (default the scene's depth's).
+
+        Maps of more than :data:`RESIZE_ABOVE_PIXELS` pixels are area-averaged to
+        :data:`WORKING_SIDE` first.
+        """
+        height, width = scene.depth.shape[-2:]
+        dtype = dtype or scene.depth.dtype
+        device = scene.depth.device
+        surface = scene.mask
+        if height * width > RESIZE_ABOVE_PIXELS:
+            scale = WORKING_SIDE / max(height, width)
+            size = (max(1, round(height * scale)), max(1, round(width * scale)))
+
+            def small(x: Tensor) -> Tensor:
+                return F.interpolate(x.to(dtype), size=size, mode="area")
+
+            K = resize_intrinsics(scene.K.to(dtype), (height, width), size)
+            maps_points = depth_to_points(small(scene.depth), K)
+            normals = small(scene.normals)
+            normals = normals / length(normals).clamp_min(1e-12)
+            albedo = small(scene.albedo)
+            vis = None if visibility is None else small(visibility)
+            small_surface = None if surface is None else small(surface.float()) > 0.5
+        else:
+            size, K = (height, width), scene.K.to(dtype)
+            maps_points = (points.to(dtype) if points is not None
+                           else depth_to_points(scene.depth.to(dtype), K))
+            normals, albedo = scene.normals.to(dtype), scene.albedo.to(dtype)
+            vis, small_surface = visibility, surface
+        patches, cell = patch_bounce(maps_points, normals, albedo, K, lights, vis, small_surface)
+        rows = cell_interpolation(size[0], cell, dtype, device)
+        columns = cell_interpolation(size[1], cell, dtype, device)
+        if size != (height, width):  # patches of the reduced maps, then bilinear to full size
+            rows = _resize_weights(height, size[0], dtype, device) @ rows
+            columns = _resize_weights(width, size[1], dtype, device) @ columns
+        return cls(patches=patches, rows=rows, columns=columns, albedo=scene.albedo,
+                   surface=surface)
+
+    def radiance(self, band: slice = slice(None)) -> Tensor:
+        """The linear radiance ``(B,3,rows,W)`` the bounce adds to the rows ``band``."""
+        shading = (self.rows[band] @ self.patches) @ self.columns.T
+        added = self.albedo[:, :, band].to(shading.dtype) * shading
+        if self.surface is not None:
+            added = added * self.surface[:, :, band].to(shading.dtype)
+        return added
+
+    def add_srgb(self, image: Tensor) -> Tensor:
+        """``image`` (sRGB ``(B,3,H,W)``) with the bounce added in linear RGB, clipped; a new
+        tensor, written row strip by row strip (peak memory: a few full-size planes)."""
+        batch, _, height, width = image.shape
+        out = torch.empty_like(image)
+        step = max(1, STRIP_PIXELS // max(1, batch * width))
+        for start in range(0, height, step):
+            band = slice(start, start + step)
+            out[:, :, band] = linear_to_srgb_clipped(
+                srgb_to_linear(image[:, :, band]) + self.radiance(band).to(image.dtype))
+        return out
+
+
 def add_bounce_srgb(image: Tensor, scene: SceneEstimate, lights: Lighting,
                     visibility: Tensor | None = None, points: Tensor | None = None) -> Tensor:
     """``image`` (a relit sRGB batch ``(B,3,H,W)`` of ``scene``) with the first diffuse bounce
-    of ``lights`` added in linear RGB, clipped; a new tensor. Maps above
-    :data:`WORKING_SIDE` are area-averaged first, and the result is written row strip by row
-    strip, so that the peak memory stays a few full-resolution planes.
+    of ``lights`` added in linear RGB, clipped (:class:`Bounce`); a new tensor.
 
     Args:
         image: the relight without the bounce.
@@ -155,41 +249,4 @@ def add_bounce_srgb(image: Tensor, scene: SceneEstimate, lights: Lighting,
         visibility: their visibility ``(B,L,H,W)``, or None.
         points: the scene's camera points at full resolution, if at hand.
     """
-    batch, _, height, width = image.shape
-    dtype = image.dtype
-    surface = None if scene.mask is None else scene.mask
-    scale = min(1.0, WORKING_SIDE / max(height, width))
-    if scale < 1.0:
-        size = (max(1, round(height * scale)), max(1, round(width * scale)))
-
-        def small(x: Tensor) -> Tensor:
-            return F.interpolate(x.to(dtype), size=size, mode="area")
-
-        K = resize_intrinsics(scene.K.to(dtype), (height, width), size)
-        maps_points = depth_to_points(small(scene.depth), K)
-        normals = small(scene.normals)
-        normals = normals / length(normals).clamp_min(1e-12)
-        albedo = small(scene.albedo)
-        vis = None if visibility is None else small(visibility)
-        small_surface = None if surface is None else small(surface.float()) > 0.5
-    else:
-        size, K = (height, width), scene.K.to(dtype)
-        maps_points = (points if points is not None
-                       else depth_to_points(scene.depth.to(dtype), K))
-        normals, albedo, vis, small_surface = scene.normals.to(dtype), scene.albedo.to(dtype), \
-            visibility, surface
-    patches, cell = patch_bounce(maps_points, normals, albedo, K, lights, vis, small_surface)
-    rows = _resize_weights(height, size[0], dtype, image.device) @ cell_interpolation(
-        size[0], cell, dtype, image.device)
-    columns = _resize_weights(width, size[1], dtype, image.device) @ cell_interpolation(
-        size[1], cell, dtype, image.device)
-    out = torch.empty_like(image)
-    step = max(1, STRIP_PIXELS // max(1, batch * width))
-    for start in range(0, height, step):
-        band = slice(start, start + step)
-        shading = (rows[band] @ patches) @ columns.T  # (B,3,rows,W)
-        added = scene.albedo[:, :, band].to(dtype) * shading
-        if surface is not None:
-            added = added * surface[:, :, band].to(dtype)
-        out[:, :, band] = linear_to_srgb_clipped(srgb_to_linear(image[:, :, band]) + added)
-    return out
+    return Bounce.of(scene, lights, visibility, points, dtype=image.dtype).add_srgb(image)

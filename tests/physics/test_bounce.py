@@ -6,7 +6,12 @@ import math
 import torch
 
 import physlit_aug as pa
-from physlit_aug.physics.bounce import add_bounce_srgb, bounce_shading
+from physlit_aug.physics.bounce import (
+    RESIZE_ABOVE_PIXELS,
+    WORKING_SIDE,
+    add_bounce_srgb,
+    bounce_shading,
+)
 from physlit_aug.physics.geometry import depth_to_points, intrinsics_from_fov
 from physlit_aug.physics.lights import DirectionalLights, Lighting
 from physlit_aug.physics.scene import SceneEstimate
@@ -93,10 +98,11 @@ def test_no_light_no_surface_no_bounce() -> None:
 
 
 def test_a_large_image_gets_the_bounce_of_its_reduced_maps() -> None:
-    """add_bounce_srgb area-averages maps above its working side: a 4x larger rendering of the
-    same corner gets the same added light, up to the resampling."""
+    """add_bounce_srgb area-averages maps above RESIZE_ABOVE_PIXELS to its working side: a 5x
+    larger rendering of the same corner gets the added light of the working-size one, up to the
+    resampling."""
     results = []
-    for size in (64, 256):
+    for size in (WORKING_SIDE, 5 * WORKING_SIDE):
         depth, normals, K = corner(size)
         scene = SceneEstimate(depth=depth, normals=normals,
                               albedo=torch.full((1, 3, size, size), 0.5, dtype=torch.float64),
@@ -105,5 +111,6 @@ def test_a_large_image_gets_the_bounce_of_its_reduced_maps() -> None:
         out = add_bounce_srgb(image, scene, wall_lamp())
         change = pa.physics.color.srgb_to_linear(out) - pa.physics.color.srgb_to_linear(image)
         results.append(torch.nn.functional.interpolate(change, size=(16, 16), mode="area"))
+    assert (5 * WORKING_SIDE) ** 2 > RESIZE_ABOVE_PIXELS >= WORKING_SIDE ** 2
     assert float(results[0].max()) > 0.01
     torch.testing.assert_close(results[1], results[0], atol=0.004, rtol=0.1)
