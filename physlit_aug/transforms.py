@@ -159,9 +159,8 @@ def same_scene(kept: SceneEstimate, scene: SceneEstimate) -> bool:
 
 
 def shade_srgb(prepared: PreparedRelight, lighting: Lighting,
-               visibility: Tensor | None = None, added: Tensor | None = None) -> Tensor:
-    """The per-pixel stage of a relight: shading from the cached buffers, clipped, in sRGB;
-    ``added``: linear radiance ``(B,3,H,W)`` added before the encoding (the lights' bounce).
+               visibility: Tensor | None = None) -> Tensor:
+    """The per-pixel stage of a relight: shading from the cached buffers, clipped, in sRGB.
 
     Eager it uses :func:`~physlit_aug.physics.cached.relight_prepared`; under ``torch.compile``
     the pixelwise arrangement, which inductor fuses with the encoding into one loop over pixels
@@ -172,9 +171,17 @@ def shade_srgb(prepared: PreparedRelight, lighting: Lighting,
         relit = relight_prepared_pixelwise(prepared, lighting, visibility)
     else:
         relit = relight_prepared(prepared, lighting, visibility)
-    if added is not None:
-        relit = relit + added
     return linear_to_srgb_clipped(relit)
+
+
+def add_bounce(context: RelightContext, out: Tensor, lighting: Lighting,
+               visibility: Tensor | None) -> Tensor:
+    """``out`` (sRGB, after :func:`fall_back`) with the first diffuse bounce of the draw's lamp
+    and sun added (:class:`~physlit_aug.physics.bounce.Bounce`: the light they add, reflected
+    once more by the visible surfaces). After the fallback, not before: the bounce is smooth by
+    construction, and in the fallback's ratio of relit to input it would not be."""
+    return Bounce.of(context.scene, lighting, visibility, context.points,
+                     dtype=out.dtype).add_srgb(out)
 
 
 def fall_back(context: RelightContext, out: Tensor) -> Tensor:
@@ -515,7 +522,7 @@ class PhysicsRelight(nn.Module):
 
     @staticmethod
     def _relight_strips(context: RelightContext, lighting: Lighting,
-                        visibility: Tensor | None, bounce: Bounce | None = None) -> Tensor:
+                        visibility: Tensor | None) -> Tensor:
         """The relit sRGB image of a huge batch, strip by strip (see
         :data:`CONTEXT_CACHE_MAX_PIXELS`); the same per-pixel maths as the cached path."""
         image, scene = context.image, context.scene
@@ -526,8 +533,7 @@ class PhysicsRelight(nn.Module):
             ratio = ratio_scene(part, context.base, basis=sh_basis_maps(part.normals))
             prepared = prepare_relight(srgb_to_linear(image[:, :, rows]), ratio)
             out[:, :, rows] = shade_srgb(prepared, lighting,
-                                         None if visibility is None else visibility[:, :, rows],
-                                         None if bounce is None else bounce.radiance(rows))
+                                         None if visibility is None else visibility[:, :, rows])
         return out
 
     def transform(self, image: Tensor, scene: SceneEstimate, params: RelightParams,
@@ -563,15 +569,13 @@ class PhysicsRelight(nn.Module):
         if self.shadows and lit:
             visibility = relight_visibility(context.scene, params, geometry=context.shadow,
                                             lights=lit, trace=screen_space_visibility)
-        # The lamp's and sun's light reflected once more by the visible surfaces.
-        bounce = (Bounce.of(context.scene, lighting, visibility, context.points,
-                            dtype=image.dtype) if lit else None)
         if context.prepared is None:
-            out = self._relight_strips(context, lighting, visibility, bounce)
+            out = self._relight_strips(context, lighting, visibility)
         else:
-            out = shade_srgb(context.prepared, lighting, visibility,
-                             None if bounce is None else bounce.radiance())
+            out = shade_srgb(context.prepared, lighting, visibility)
         out = fall_back(context, out)
+        if lit:
+            out = add_bounce(context, out, lighting, visibility)
         if bool(params.applied.all()):
             return out
         return torch.where(params.applied.view(-1, 1, 1, 1), out, image)
@@ -609,10 +613,10 @@ class PhysicsRelight(nn.Module):
         if self.shadows:
             visibility = compiled_visibility(context.scene, params, context.shadow)
             channels = (0, 1)
-        # Both lights are always shaded here (zero power when off: their bounce is zero too).
-        bounce = Bounce.of(context.scene, lighting, visibility, context.points, dtype=image.dtype)
         out = fall_back(context, compiled_shade_srgb(context.prepared, lighting, visibility,
-                                                     channels, added=bounce.radiance()))
+                                                     channels))
+        # Both lights are always shaded here (zero power when off: their bounce is zero too).
+        out = add_bounce(context, out, lighting, visibility)
         return torch.where(params.applied.view(-1, 1, 1, 1), out, image)
 
     @torch.no_grad()

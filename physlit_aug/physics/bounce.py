@@ -232,8 +232,12 @@ class Bounce:
         step = max(1, STRIP_PIXELS // max(1, batch * width))
         for start in range(0, height, step):
             band = slice(start, start + step)
-            out[:, :, band] = linear_to_srgb_clipped(
-                srgb_to_linear(image[:, :, band]) + self.radiance(band).to(image.dtype))
+            part = image[:, :, band]
+            bounced = linear_to_srgb_clipped(srgb_to_linear(part)
+                                             + self.radiance(band).to(image.dtype))
+            # Pixels without a surface keep their values bit for bit.
+            out[:, :, band] = (bounced if self.surface is None
+                               else torch.where(self.surface[:, :, band], bounced, part))
         return out
 
 
@@ -249,4 +253,5 @@ def add_bounce_srgb(image: Tensor, scene: SceneEstimate, lights: Lighting,
         visibility: their visibility ``(B,L,H,W)``, or None.
         points: the scene's camera points at full resolution, if at hand.
     """
-    return Bounce.of(scene, lights, visibility, points, dtype=image.dtype).add_srgb(image)
+    bounce = Bounce.of(scene, lights, visibility, points, dtype=image.dtype)
+    return bounce.add_srgb(image)

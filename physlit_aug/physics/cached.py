@@ -418,7 +418,7 @@ def _graph_input(value: Tensor) -> Tensor:
 
 def compiled_shade_srgb(prepared: PreparedRelight, lighting: Lighting,
                         visibility: Tensor | None = None, channels: Sequence[int] = (),
-                        backend: str = "inductor", added: Tensor | None = None) -> Tensor:
+                        backend: str = "inductor") -> Tensor:
     """The relit sRGB image ``(B,3,H,W)`` from the compiled per-pixel stage, built so that one
     graph serves every call of a process for a given dtype, device and kind of scene (diffuse,
     or with roughness and ``f0``).
@@ -441,22 +441,15 @@ def compiled_shade_srgb(prepared: PreparedRelight, lighting: Lighting,
         channels: which of ``lighting``'s lights (point lights first) ``visibility`` holds.
         backend: ``torch.compile`` backend (``"eager"`` traces without generating code, for
             tests of the graph count).
-        added: linear radiance ``(B,3,H,W)`` added before the encoding (the lights' bounce),
-            or None; it enters the graph through the ``kept`` planes, so it adds no graph.
 
     Returns:
-        sRGB in ``[0, 1]``, ``(B,3,H,W)``; equals :func:`relight_prepared` (plus ``added``)
-        encoded and clipped.
+        sRGB in ``[0, 1]``, ``(B,3,H,W)``; equals :func:`relight_prepared` encoded and clipped.
     """
     pixels = prepared.height * prepared.width
     padded, flat = with_light_slots(lighting, visibility, channels, pixels)
     dtype = prepared.basis.dtype
-    maps = prepared_planes(prepared)
-    if added is not None:
-        maps["kept"] = tuple(kept + extra for kept, extra in
-                             zip(maps["kept"], added.to(dtype).flatten(2).unbind(1), strict=True))
     planes = {name: tuple(_graph_input(plane) for plane in value)
-              for name, value in maps.items()}
+              for name, value in prepared_planes(prepared).items()}
     lights = {name: tuple(tuple(_graph_input(column) for column in group) for group in value)
               for name, value in light_scalars(padded, dtype).items()}
     seen = tuple(_graph_input(plane) for plane in flat.to(dtype).unbind(1))

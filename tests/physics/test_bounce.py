@@ -1,6 +1,7 @@
 """The first diffuse bounce of added light (physlit_aug.physics.bounce) against a quadrature of
 the radiosity integral over the same surfaces, and where it must add nothing."""
 
+import dataclasses
 import math
 
 import torch
@@ -114,3 +115,43 @@ def test_a_large_image_gets_the_bounce_of_its_reduced_maps() -> None:
     assert (5 * WORKING_SIDE) ** 2 > RESIZE_ABOVE_PIXELS >= WORKING_SIDE ** 2
     assert float(results[0].max()) > 0.01
     torch.testing.assert_close(results[1], results[0], atol=0.004, rtol=0.1)
+
+
+def test_physics_relight_adds_the_bounce_last_and_keeps_the_sky() -> None:
+    """PhysicsRelight eager and compiled: a lamp's relight is brighter with the bounce than
+    without, by the Bounce of the same draw added to the fallback's output; the sky rows keep
+    the input bit for bit."""
+    from physlit_aug import transforms
+    from physlit_aug.estimators.base import DepthPrediction
+    from physlit_aug.estimators.retinex import RetinexDecomposer
+
+    class CornerWithSky:
+        """The wall-and-floor corner, its top rows sky (normals from the depth)."""
+
+        identity = "corner-with-sky-test"
+
+        def __call__(self, image: torch.Tensor) -> DepthPrediction:
+            b, _, h, w = image.shape
+            mask = torch.ones(b, 1, h, w, dtype=torch.bool)
+            mask[:, :, :6] = False
+            depth = corner(h)[0].float().expand(b, 1, h, w)
+            return DepthPrediction(depth=depth, mask=mask)
+
+    image = torch.full((2, 3, SIZE, SIZE), 0.3)
+    scene = pa.estimate(image, depth=CornerWithSky(), fov_deg=60.0,
+                        intrinsics=RetinexDecomposer(iterations=10), mirror=False)
+    for compiled in (False, True):
+        transform = pa.PhysicsRelight(severity=5, seed=3, auto_exposure=False, compiled=compiled)
+        params = transform.make_params(scene)
+        params = dataclasses.replace(params, lamp_on=torch.ones(2, dtype=torch.bool),
+                                     applied=torch.ones(2, dtype=torch.bool))
+        out = transform.transform(image, scene, params)
+        assert torch.equal(out[:, :, :6], image[:, :, :6]), compiled
+        original = transforms.add_bounce
+        try:
+            transforms.add_bounce = lambda context, relit, lighting, vis: relit
+            without = transform.transform(image, scene, params)
+        finally:
+            transforms.add_bounce = original
+        assert bool((out[:, :, 6:] >= without[:, :, 6:] - 1e-6).all()), compiled
+        assert float((out - without).mean()) > 1e-4, compiled

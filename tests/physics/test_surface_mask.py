@@ -4,6 +4,7 @@ the cache and SceneMaps carry them."""
 import dataclasses
 from pathlib import Path
 
+import pytest
 import torch
 
 import physlit_aug as pa
@@ -59,7 +60,13 @@ def test_relight_keeps_the_sky_and_changes_nothing_else() -> None:
     assert float((everywhere[:, :, :10] - image[:, :, :10]).abs().max()) > 0.05  # a real change
 
 
-def test_physics_relight_keeps_the_sky_eager_and_compiled_with_the_fallback() -> None:
+def test_physics_relight_keeps_the_sky_eager_and_compiled_with_the_fallback(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The fallback is the relight's step before the lights' bounce: here without the bounce
+    (tests/physics/test_bounce.py covers it, and that it keeps the sky too)."""
+    from physlit_aug import transforms
+
+    monkeypatch.setattr(transforms, "add_bounce", lambda context, out, lighting, vis: out)
     image = torch.rand(2, 3, 32, 48, generator=torch.Generator().manual_seed(1))
     scene = pa.estimate(image, depth=WithSky(8), intrinsics=FAST, mirror=False)
     half = SceneEstimate(**{**scene.tensors(), "confidence": torch.full((2, 1, 32, 48), 0.5)})
