@@ -88,6 +88,10 @@ CONTEXT_CACHE_MAX_PIXELS = 1 << 21
 between calls. Larger batches are shaded in strips of rows of at most :data:`STRIP_PIXELS`
 pixels, each prepared and shaded in turn, so their memory stays bounded."""
 
+RELIGHT_MODEL_VERSION = 2
+"""Version of the relight's image formation (2: the added lights' first bounce); bump it when
+the relight of the same image, scene and draw changes, so that stored relights are redone."""
+
 STRIP_PIXELS = 1 << 18
 """Pixels per strip when a batch above :data:`CONTEXT_CACHE_MAX_PIXELS` is shaded in strips."""
 
