@@ -112,14 +112,19 @@ def patch_bounce(points: Tensor, normals: Tensor, albedo: Tensor, K: Tensor, lig
     step = max(1, PAIRS_PER_CHUNK // max(1, count * count))
     for start in range(0, batch, step):
         part = slice(start, start + step)
-        diff = p[part, :, None, :] - p[part, :, :, None]  # (b,3,x,y): from x to y
+        pt, nt = p[part].transpose(1, 2), n[part].transpose(1, 2)  # (b,N,3)
+        # With d = p_y - p_x: |d|^2, n_x . d and -n_y . d from three (N,3) x (3,N) products.
+        p_dot_p = torch.bmm(pt, p[part])  # [x, y] = p_x . p_y
+        square = p_dot_p.diagonal(dim1=1, dim2=2)  # |p|^2
+        own = (n[part] * p[part]).sum(1)  # n_x . p_x
+        distance2 = square[:, :, None] + square[:, None, :] - 2.0 * p_dot_p
         # No closer than a patch's size (and patches without a surface, of area 0, at 0).
-        r2 = torch.maximum(diff.square().sum(1), a[part, None, :]).clamp_min(1e-12)
-        cos_x = (n[part, :, :, None] * diff).sum(1).clamp_min(0.0)
-        cos_y = (-(n[part, :, None, :] * diff).sum(1)).clamp_min(0.0)
-        form = cos_x * cos_y * a[part, None, :] / (math.pi * r2.square())
+        r2 = torch.maximum(distance2, a[part, None, :]).clamp_min(1e-12)
+        cos_x = (torch.bmm(nt, p[part]) - own[:, :, None]).clamp_min(0.0)  # n_x . d
+        cos_y = (torch.bmm(pt, n[part]) - own[:, None, :]).clamp_min(0.0)  # -n_y . d
+        form = cos_x.mul_(cos_y).mul_(a[part, None, :]).div_(r2.square_().mul_(math.pi))
         form.diagonal(dim1=1, dim2=2).zero_()
-        gathered[part] = torch.einsum("bxy,bcy->bcx", form, leaving[part])
+        gathered[part] = torch.bmm(leaving[part], form.transpose(1, 2))  # (b,3,N)
     return gathered.view(batch, 3, *small), cell
 
 
