@@ -38,10 +38,10 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save
 from torch import Tensor
 
-from physlit_aug.estimators.base import resize_intrinsics
 from physlit_aug.estimators.retinex import least_squares_shading
 from physlit_aug.io import atomic_write_bytes
 from physlit_aug.physics.color import srgb_to_linear
+from physlit_aug.physics.geometry import resize_intrinsics
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.physics.vectors import unit_or_facing

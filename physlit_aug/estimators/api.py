@@ -43,14 +43,18 @@ from physlit_aug.estimators.base import (
     get_depth_estimator,
     named_decomposer,
     named_depth_estimator,
-    resize_intrinsics,
 )
 from physlit_aug.estimators.depth import GivenDepth
 from physlit_aug.estimators.retinex import least_squares_shading
 from physlit_aug.image_types import image_to_batch
 from physlit_aug.physics.color import srgb_to_linear
 from physlit_aug.physics.fallback import mirror_back, mirror_confidence
-from physlit_aug.physics.geometry import DEFAULT_FOV_DEG, depth_to_normals, intrinsics_from_fov
+from physlit_aug.physics.geometry import (
+    DEFAULT_FOV_DEG,
+    depth_to_normals,
+    intrinsics_from_fov,
+    resize_intrinsics,
+)
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.physics.vectors import unit_or_facing
 

@@ -164,41 +164,6 @@ def tensor_hash(*tensors: Tensor | None) -> str:
     return digest.hexdigest()[:IDENTITY_HASH_CHARS]
 
 
-def resize_intrinsics(K: Tensor, from_size: tuple[int, int], to_size: tuple[int, int]) -> Tensor:
-    """Intrinsics of the same camera after resampling the image from ``from_size`` to ``to_size``.
-
-    With pixel centres at integer coordinates, pixel ``u`` covers ``[u - 0.5, u + 0.5]`` and a
-    resize by ``s = W' / W`` maps ``u + 0.5 -> s (u + 0.5)``: ``fx' = s fx``,
-    ``cx' = s (cx + 0.5) - 0.5`` (same for ``y`` with ``H' / H``; skew scales with ``x``).
-
-    Args:
-        K: intrinsics ``(B,3,3)``.
-        from_size: ``(H, W)`` that ``K`` refers to.
-        to_size: ``(H', W')``.
-
-    Returns:
-        ``(B,3,3)``.
-
-    Reference:
-        Hartley & Zisserman 2004, section 6.1 (an image-plane affinity composes with ``K``).
-
-    Example:
-        >>> from physlit_aug.physics.geometry import intrinsics_from_fov
-        >>> K = resize_intrinsics(intrinsics_from_fov(60.0, 64, 64), (64, 64), (32, 32))
-        >>> torch.allclose(K, intrinsics_from_fov(60.0, 32, 32))
-        True
-    """
-    scale_y = to_size[0] / from_size[0]
-    scale_x = to_size[1] / from_size[1]
-    out = K.clone()
-    out[..., 0, 0] = K[..., 0, 0] * scale_x
-    out[..., 0, 1] = K[..., 0, 1] * scale_x
-    out[..., 0, 2] = (K[..., 0, 2] + 0.5) * scale_x - 0.5
-    out[..., 1, 1] = K[..., 1, 1] * scale_y
-    out[..., 1, 2] = (K[..., 1, 2] + 0.5) * scale_y - 0.5
-    return out
-
-
 def check_intrinsics(name: str, K: object, batch: int | None = None) -> Tensor:
     """Validate a pinhole matrix: ``(3,3)`` or ``(B,3,3)``, finite, positive focal lengths.
 

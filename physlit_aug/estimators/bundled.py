@@ -60,7 +60,6 @@ from physlit_aug.estimators.base import (
     DepthPrediction,
     EstimatorNotAvailableError,
     check_intrinsics,
-    resize_intrinsics,
     settings_hash,
     sha256_file,
     tensor_hash,
@@ -87,7 +86,7 @@ from physlit_aug.estimators.nets import (
     unit_vectors,
 )
 from physlit_aug.physics.color import luminance, srgb_to_linear
-from physlit_aug.physics.geometry import DEFAULT_FOV_DEG, intrinsics_from_fov
+from physlit_aug.physics.geometry import DEFAULT_FOV_DEG, intrinsics_from_fov, resize_intrinsics
 
 VERSION = "1"
 """Code version in the identities; bump when the output for the same weights could change."""

@@ -25,10 +25,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from physlit_aug.estimators.base import resize_intrinsics
 from physlit_aug.physics.color import linear_to_srgb_clipped, srgb_to_linear
 from physlit_aug.physics.fallback import cell_interpolation
-from physlit_aug.physics.geometry import depth_to_points
+from physlit_aug.physics.geometry import depth_to_points, resize_intrinsics
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.physics.shading import diffuse_shading

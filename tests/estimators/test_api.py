@@ -11,7 +11,7 @@ from physlit_aug.estimators.base import DepthPrediction, EstimatorNotAvailableEr
 from physlit_aug.estimators.depth import GivenDepth
 from physlit_aug.estimators.retinex import RetinexDecomposer
 from physlit_aug.physics.color import linear_to_srgb, srgb_to_linear
-from physlit_aug.physics.geometry import fov_from_intrinsics, intrinsics_from_fov
+from physlit_aug.physics.geometry import fov_from_intrinsics, intrinsics_from_fov, resize_intrinsics
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.physics.sh import sh_irradiance
 
@@ -318,7 +318,7 @@ def test_a_known_camera_reaches_an_estimator_that_takes_it() -> None:
     K = intrinsics_from_fov(70.0, 64, 96)
     estimate(image, depth=Recording(), intrinsics=FAST, K=K, max_side=48)
     assert len(seen) == 2 and all(k is not None for k in seen)
-    work_K = base.resize_intrinsics(K, (64, 96), working_size(64, 96, 48))
+    work_K = resize_intrinsics(K, (64, 96), working_size(64, 96, 48))
     torch.testing.assert_close(seen[0], work_K)
     width = working_size(64, 96, 48)[1]
     torch.testing.assert_close(seen[1][:, 0, 2], (width - 1) - work_K[:, 0, 2])

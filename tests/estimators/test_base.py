@@ -10,11 +10,10 @@ from physlit_aug.estimators.base import (
     check_depth_prediction,
     get_decomposer,
     get_depth_estimator,
-    resize_intrinsics,
 )
 from physlit_aug.estimators.depth import GivenDepth
 from physlit_aug.estimators.retinex import RetinexDecomposer
-from physlit_aug.physics.geometry import depth_to_points, intrinsics_from_fov
+from physlit_aug.physics.geometry import depth_to_points, intrinsics_from_fov, resize_intrinsics
 
 
 class ConstantDepth:
