@@ -3,7 +3,7 @@
 A lamp or sun added to a scene lights the surfaces it reaches, and each of them reflects part of
 that light onto the others: a lamp in a room brightens the wall behind the camera's subject even
 where it does not reach it directly. The relight's direct terms miss that light.
-:func:`bounce_shading` estimates its first bounce from what the image shows: the visible surfaces,
+:class:`Bounce` estimates its first bounce from what the image shows: the visible surfaces,
 cut into patches on a coarse grid (:data:`BOUNCE_CELLS` over the longer side), exchange light by
 the form factor of two small patches, ``F_xy = cos_x cos_y a_y / (pi r^2)`` (radiosity, Cohen &
 Wallace 1993, ch. 4), with no occlusion between them, as screen-space global illumination does
@@ -47,6 +47,7 @@ WORKING_SIDE = 8 * BOUNCE_CELLS
 before the patches are formed (the patches' means then never hold a full-size temporary)."""
 
 RESIZE_ABOVE_PIXELS = 1 << 19
+"""Maps with more pixels than this (about 724 x 724) are reduced to :data:`WORKING_SIDE` first."""
 
 STRIP_PIXELS = 1 << 18
 """Pixels per row strip when the bounce is added to a full-resolution image (peak memory)."""
@@ -127,36 +128,13 @@ def patch_bounce(points: Tensor, normals: Tensor, albedo: Tensor, K: Tensor, lig
     return gathered.view(batch, 3, *small), cell
 
 
-def bounce_shading(points: Tensor, normals: Tensor, albedo: Tensor, K: Tensor,
-                   lights: Lighting, visibility: Tensor | None = None,
-                   surface: Tensor | None = None) -> Tensor:
-    """:func:`patch_bounce` interpolated linearly between the patches' centres to the maps'
-    resolution ``(B,3,H,W)`` (zero where there is no surface); multiply by the albedo for the
-    radiance the bounce adds."""
-    patches, cell = patch_bounce(points, normals, albedo, K, lights, visibility, surface)
-    height, width = points.shape[-2:]
-    rows = cell_interpolation(height, cell, patches.dtype, patches.device)
-    columns = cell_interpolation(width, cell, patches.dtype, patches.device)
-    out = (rows @ patches) @ columns.T
-    return out if surface is None else out * surface.to(out.dtype)
-
-
 @functools.lru_cache(maxsize=32)
 def _resize_weights(size: int, source: int, dtype: torch.dtype, device: torch.device) -> Tensor:
-    """``(size, source)`` bilinear resampling weights (``align_corners=False``, edges clamped),
-    what ``F.interpolate`` applies along one axis."""
-    if size == source:
-        return torch.eye(size, dtype=dtype, device=device)
-    x = ((torch.arange(size, dtype=torch.float64) + 0.5) * source / size - 0.5).clamp(
-        0.0, source - 1)
-    low = x.floor().long().clamp(max=source - 1)
-    high = (low + 1).clamp(max=source - 1)
-    w = x - low
-    matrix = torch.zeros(size, source, dtype=torch.float64)
-    rows = torch.arange(size)
-    matrix[rows, low] += 1.0 - w
-    matrix[rows, high] += w
-    return matrix.to(dtype=dtype, device=device)
+    """``(size, source)`` weights of ``F.interpolate``'s bilinear resampling along one axis
+    (``align_corners=False``): the interpolation of an identity matrix."""
+    eye = torch.eye(source, dtype=torch.float64)[None, None]
+    weights = F.interpolate(eye, size=(size, source), mode="bilinear", align_corners=False)
+    return weights[0, 0].to(dtype=dtype, device=device)
 
 
 @dataclass(frozen=True)
@@ -220,13 +198,18 @@ class Bounce:
         return cls(patches=patches, rows=rows, columns=columns, albedo=scene.albedo,
                    surface=surface)
 
+    def shading(self, band: slice = slice(None)) -> Tensor:
+        """The bounce's shading ``(B,3,rows,W)`` (``E / pi``) on the rows ``band``, interpolated
+        linearly between the patches' centres; zero where there is no surface."""
+        shading = (self.rows[band] @ self.patches) @ self.columns.T
+        if self.surface is not None:
+            shading = shading * self.surface[:, :, band].to(shading.dtype)
+        return shading
+
     def radiance(self, band: slice = slice(None)) -> Tensor:
         """The linear radiance ``(B,3,rows,W)`` the bounce adds to the rows ``band``."""
-        shading = (self.rows[band] @ self.patches) @ self.columns.T
-        added = self.albedo[:, :, band].to(shading.dtype) * shading
-        if self.surface is not None:
-            added = added * self.surface[:, :, band].to(shading.dtype)
-        return added
+        shading = self.shading(band)
+        return self.albedo[:, :, band].to(shading.dtype) * shading
 
     def add_srgb(self, image: Tensor) -> Tensor:
         """``image`` (sRGB ``(B,3,H,W)``) with the bounce added in linear RGB, clipped; a new
@@ -244,18 +227,3 @@ class Bounce:
                                else torch.where(self.surface[:, :, band], bounced, part))
         return out
 
-
-def add_bounce_srgb(image: Tensor, scene: SceneEstimate, lights: Lighting,
-                    visibility: Tensor | None = None, points: Tensor | None = None) -> Tensor:
-    """``image`` (a relit sRGB batch ``(B,3,H,W)`` of ``scene``) with the first diffuse bounce
-    of ``lights`` added in linear RGB, clipped (:class:`Bounce`); a new tensor.
-
-    Args:
-        image: the relight without the bounce.
-        scene: its scene (depth, normals, albedo, K, mask).
-        lights: the added lights (lamp, sun) as they were shaded.
-        visibility: their visibility ``(B,L,H,W)``, or None.
-        points: the scene's camera points at full resolution, if at hand.
-    """
-    bounce = Bounce.of(scene, lights, visibility, points, dtype=image.dtype)
-    return bounce.add_srgb(image)

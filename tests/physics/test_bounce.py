@@ -7,12 +7,7 @@ import math
 import torch
 
 import physlit_aug as pa
-from physlit_aug.physics.bounce import (
-    RESIZE_ABOVE_PIXELS,
-    WORKING_SIDE,
-    add_bounce_srgb,
-    bounce_shading,
-)
+from physlit_aug.physics.bounce import RESIZE_ABOVE_PIXELS, WORKING_SIDE, Bounce
 from physlit_aug.physics.geometry import depth_to_points, intrinsics_from_fov
 from physlit_aug.physics.lights import DirectionalLights, Lighting
 from physlit_aug.physics.scene import SceneEstimate
@@ -34,6 +29,15 @@ def corner(size: int = SIZE) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     normals[0, 1][floor] = -1.0
     normals[0, 2][~floor] = -1.0
     return depth[None, None], normals, K
+
+
+def corner_scene(size: int = SIZE, mask: torch.Tensor | None = None) -> SceneEstimate:
+    """The corner as a scene of albedo 0.5."""
+    depth, normals, K = corner(size)
+    return SceneEstimate(depth=depth, normals=normals,
+                         albedo=torch.full((1, 3, size, size), 0.5, dtype=torch.float64),
+                         shading=torch.ones(1, 1, size, size, dtype=torch.float64), K=K,
+                         mask=mask)
 
 
 def wall_lamp() -> Lighting:
@@ -64,10 +68,9 @@ def quadrature(point: torch.Tensor, K: torch.Tensor, radiance: float, steps: int
 
 
 def test_the_bounce_from_a_lit_wall_onto_the_floor_matches_the_radiosity_integral() -> None:
-    depth, normals, K = corner()
-    albedo = torch.full((1, 3, SIZE, SIZE), 0.5, dtype=torch.float64)
-    points = depth_to_points(depth, K)
-    shading = bounce_shading(points, normals, albedo, K, wall_lamp())
+    scene = corner_scene()
+    points, normals, K = depth_to_points(scene.depth, scene.K), scene.normals, scene.K
+    shading = Bounce.of(scene, wall_lamp()).shading()
     floor_rows = [int(r) for r in torch.nonzero(normals[0, 1, :, SIZE // 2] < 0)[:, 0]]
     checked = 0
     for row in floor_rows[2:-2]:  # away from the corner and the frame's edge
@@ -84,32 +87,27 @@ def test_the_bounce_from_a_lit_wall_onto_the_floor_matches_the_radiosity_integra
 
 
 def test_no_light_no_surface_no_bounce() -> None:
-    depth, normals, K = corner()
-    albedo = torch.full((1, 3, SIZE, SIZE), 0.5, dtype=torch.float64)
-    points = depth_to_points(depth, K)
+    scene = corner_scene()
     dark = Lighting(sh=torch.ones(1, 9, 3, dtype=torch.float64))  # SH only: already bounced
-    assert float(bounce_shading(points, normals, albedo, K, dark).abs().max()) == 0.0
+    assert float(Bounce.of(scene, dark).shading().abs().max()) == 0.0
     surface = torch.ones(1, 1, SIZE, SIZE, dtype=torch.bool)
     surface[:, :, : SIZE // 2] = False  # the upper wall is sky: it reflects nothing
-    lit = bounce_shading(points, normals, albedo, K, wall_lamp())
-    masked = bounce_shading(points, normals, albedo, K, wall_lamp(), surface=surface)
+    lit = Bounce.of(scene, wall_lamp()).shading()
+    masked = Bounce.of(corner_scene(mask=surface), wall_lamp()).shading()
     assert float(masked[:, :, : SIZE // 2].abs().max()) == 0.0
-    floor = normals[0, 1] < 0
+    floor = scene.normals[0, 1] < 0
     assert bool((masked[0, 0][floor] < lit[0, 0][floor]).all())
 
 
 def test_a_large_image_gets_the_bounce_of_its_reduced_maps() -> None:
-    """add_bounce_srgb area-averages maps above RESIZE_ABOVE_PIXELS to its working side: a 5x
-    larger rendering of the same corner gets the added light of the working-size one, up to the
+    """Bounce area-averages maps above RESIZE_ABOVE_PIXELS to its working side: a 5x larger
+    rendering of the same corner gets the added light of the working-size one, up to the
     resampling."""
     results = []
     for size in (WORKING_SIDE, 5 * WORKING_SIDE):
-        depth, normals, K = corner(size)
-        scene = SceneEstimate(depth=depth, normals=normals,
-                              albedo=torch.full((1, 3, size, size), 0.5, dtype=torch.float64),
-                              shading=torch.ones(1, 1, size, size, dtype=torch.float64), K=K)
+        scene = corner_scene(size)
         image = torch.full((1, 3, size, size), 0.2, dtype=torch.float64)
-        out = add_bounce_srgb(image, scene, wall_lamp())
+        out = Bounce.of(scene, wall_lamp()).add_srgb(image)
         change = pa.physics.color.srgb_to_linear(out) - pa.physics.color.srgb_to_linear(image)
         results.append(torch.nn.functional.interpolate(change, size=(16, 16), mode="area"))
     assert (5 * WORKING_SIDE) ** 2 > RESIZE_ABOVE_PIXELS >= WORKING_SIDE ** 2
