@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -59,7 +59,7 @@ from physlit_aug.lighting import (
     shadow_geometry,
 )
 from physlit_aug.lighting.shadows import SHADOW_STEPS
-from physlit_aug.physics.bounce import Bounce
+from physlit_aug.physics.bounce import SceneBounce
 from physlit_aug.physics.cached import (
     PreparedRelight,
     compiled_light_visibility,
@@ -133,6 +133,17 @@ class RelightContext:
     base_luminance: Tensor | None = None  # meter_luminance(base, meter): no draw changes it
     reference: Tensor | None = None  # reference_irradiance(scene): what new lights are sized by
     fallback: Fallback | None = None  # confidence and surface at work (None: trusted, all surface)
+    _bounces: dict[torch.dtype, SceneBounce] = field(default_factory=dict, repr=False,
+                                                     compare=False)
+
+    def scene_bounce(self, dtype: torch.dtype) -> SceneBounce:
+        """The scene's :class:`~physlit_aug.physics.bounce.SceneBounce` in ``dtype`` (its
+        patches and form factors), built at the first draw that adds a light and kept for the
+        next draws of this context."""
+        setup = self._bounces.get(dtype)
+        if setup is None:
+            setup = self._bounces[dtype] = SceneBounce.of(self.scene, self.points, dtype=dtype)
+        return setup
 
 
 @dataclass(frozen=True)
@@ -184,8 +195,7 @@ def add_bounce(context: RelightContext, out: Tensor, lighting: Lighting,
     and sun added (:class:`~physlit_aug.physics.bounce.Bounce`: the light they add, reflected
     once more by the visible surfaces). After the fallback, not before: the bounce is smooth by
     construction, and in the fallback's ratio of relit to input it would not be."""
-    return Bounce.of(context.scene, lighting, visibility, context.points,
-                     dtype=out.dtype).add_srgb(out)
+    return context.scene_bounce(out.dtype).bounce(lighting, visibility).add_srgb(out)
 
 
 def fall_back(context: RelightContext, out: Tensor) -> Tensor:

@@ -17,6 +17,7 @@ estimated scene 0.4 dB (``benchmarks/results/estimators_phase7.md``).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -40,7 +41,12 @@ MIN_VIEW_COSINE = 0.2
 """A patch seen at a grazing angle counts as seen at this cosine (its area stays bounded)."""
 
 PAIRS_PER_CHUNK = 1 << 22
-"""Patch pairs evaluated at once (bounds the memory of large batches)."""
+"""Patch pairs evaluated at once when the form factors are formed per draw."""
+
+FORM_FACTORS_KEPT = 1 << 24
+"""Batches with at most this many patch pairs (64 MB in float32: 100 images of 20 x 20
+patches) keep their form factors from scene to draw (:class:`PatchGeometry`); larger ones
+form them per draw, :data:`PAIRS_PER_CHUNK` at a time."""
 
 WORKING_SIDE = 8 * BOUNCE_CELLS
 """Maps of more than :data:`RESIZE_ABOVE_PIXELS` pixels are area-averaged to this longer side
@@ -58,74 +64,103 @@ def _sums(x: Tensor, cell: int) -> Tensor:
     return F.avg_pool2d(x, cell, cell, ceil_mode=True, divisor_override=1)
 
 
-def patch_bounce(points: Tensor, normals: Tensor, albedo: Tensor, K: Tensor, lights: Lighting,
-                 visibility: Tensor | None = None, surface: Tensor | None = None
-                 ) -> tuple[Tensor, int]:
-    """The first diffuse bounce of ``lights`` (their point and directional lights; the SH
-    environment is ignored: an image's own light already holds its bounces) as shading
-    (``E / pi``) on the patches: ``(B,3,h,w)`` and the patches' side in pixels.
+@dataclass(frozen=True)
+class PatchGeometry:
+    """What a scene's bounce needs that no draw changes: its visible surfaces as patches on a
+    ``cell x cell`` pixel grid (mean points ``(B,3,N)``, unit normals ``(B,3,N)``, albedo
+    ``(B,3,h,w)``, the pooling weights of per-pixel maps) and the patches' form factors
+    ``(B,N,N)`` (``[x, y]``: the share of patch ``y``'s radiance that reaches patch ``x``, times
+    pi), or None for batches above :data:`FORM_FACTORS_KEPT`, whose are formed per draw in
+    chunks. Built once per scene (:meth:`of`); :meth:`gather` is the per-draw part."""
 
-    Args:
-        points, normals: camera-frame surface points and unit normals ``(B,3,H,W)``.
-        albedo: linear albedo ``(B,3,H,W)`` (what each patch reflects).
-        K: intrinsics ``(B,3,3)`` of these maps (patch areas).
-        lights: the added lights.
-        visibility: their visibility ``(B,L,H,W)`` (point lights first), or None.
-        surface: bool ``(B,1,H,W)``, False where there is no surface (it neither reflects nor
-            receives), or None.
-    """
-    batch, _, height, width = points.shape
-    dtype = points.dtype
-    cell = max(1, round(max(height, width) / BOUNCE_CELLS))
-    # Means over each patch's surface pixels (their count: ``pixels``).
-    if surface is None:
-        pixels = _sums(torch.ones_like(points[:1, :1]), cell).expand(batch, 1, -1, -1)
+    points: Tensor
+    normals: Tensor
+    albedo: Tensor
+    area: Tensor
+    weight: Tensor | None
+    pixels: Tensor
+    cell: int
+    form: Tensor | None
 
-        def mean(x: Tensor) -> Tensor:
-            return _sums(x, cell) / pixels
-    else:
-        weight = surface.to(dtype)
-        pixels = _sums(weight, cell)
+    @classmethod
+    def of(cls, points: Tensor, normals: Tensor, albedo: Tensor, K: Tensor,
+           surface: Tensor | None = None) -> PatchGeometry:
+        """The patches of maps ``(B,3,H,W)`` (camera-frame points, unit normals, linear albedo)
+        with intrinsics ``K`` ``(B,3,3)``; ``surface``: bool ``(B,1,H,W)``, False where there is
+        no surface (it neither reflects nor receives), or None."""
+        batch, _, height, width = points.shape
+        dtype = points.dtype
+        cell = max(1, round(max(height, width) / BOUNCE_CELLS))
+        weight = None if surface is None else surface.to(dtype)
+        pixels = (_sums(torch.ones_like(points[:1, :1]), cell).expand(batch, 1, -1, -1)
+                  if weight is None else _sums(weight, cell))
+        geometry = cls(points=points, normals=normals, albedo=albedo, area=pixels,
+                       weight=weight, pixels=pixels, cell=cell, form=None)
+        p = geometry.mean(points)
+        n = geometry.mean(normals)
+        n = n / length(n).clamp_min(1e-12)
+        # A patch's area: its pixels' footprints, z^2 cos(alpha) / (fx fy cos_view) each (alpha
+        # the ray's angle to the optical axis, cos_view the normal's to the ray), at its mean.
+        distance = length(p).clamp_min(1e-12)
+        cos_view = (-(n * p).sum(1, keepdim=True) / distance).clamp_min(MIN_VIEW_COSINE)
+        focal = (K[:, 0, 0] * K[:, 1, 1]).view(-1, 1, 1, 1).to(dtype)
+        area = pixels * p[:, 2:3].square() * (p[:, 2:3] / distance) / (focal * cos_view)
+        p, n, a = p.flatten(2), n.flatten(2), area.flatten(2)[:, 0]
+        count = p.shape[-1]
+        form = form_factors(p, n, a) if batch * count * count <= FORM_FACTORS_KEPT else None
+        return dataclasses.replace(geometry, points=p, normals=n, albedo=geometry.mean(albedo),
+                                   area=a, form=form)
 
-        def mean(x: Tensor) -> Tensor:
-            return _sums(x * weight, cell) / pixels.clamp_min(1e-12)
-    p = mean(points)
-    n = mean(normals)
-    n = n / length(n).clamp_min(1e-12)
-    rho = mean(albedo)
-    vis = None if visibility is None else mean(visibility.to(dtype))
-    # A patch's area: its pixels' footprints, z^2 cos(alpha) / (fx fy cos_view) each (alpha the
-    # ray's angle to the optical axis, cos_view the normal's to the ray), at the patch's mean.
-    distance = length(p).clamp_min(1e-12)
-    cos_view = (-(n * p).sum(1, keepdim=True) / distance).clamp_min(MIN_VIEW_COSINE)
-    focal = (K[:, 0, 0] * K[:, 1, 1]).view(-1, 1, 1, 1).to(dtype)
-    area = pixels * p[:, 2:3].square() * (p[:, 2:3] / distance) / (focal * cos_view)
-    only = Lighting(sh=torch.zeros(batch, 9, 3, dtype=dtype, device=points.device),
-                    point_lights=lights.point_lights, directional_lights=lights.directional_lights)
-    direct = diffuse_shading(n, only, p, vis)  # (B,3,h,w)
-    small = p.shape[-2:]
-    # Radiance leaving each patch (image units: L = rho E / pi = rho S), then gathered.
-    leaving = (rho * direct).flatten(2)  # (B,3,N)
-    p, n, a = p.flatten(2), n.flatten(2), area.flatten(2)[:, 0]  # (B,3,N), (B,3,N), (B,N)
-    count = p.shape[-1]
-    gathered = torch.empty_like(leaving)
-    step = max(1, PAIRS_PER_CHUNK // max(1, count * count))
-    for start in range(0, batch, step):
-        part = slice(start, start + step)
-        pt, nt = p[part].transpose(1, 2), n[part].transpose(1, 2)  # (b,N,3)
-        # With d = p_y - p_x: |d|^2, n_x . d and -n_y . d from three (N,3) x (3,N) products.
-        p_dot_p = torch.bmm(pt, p[part])  # [x, y] = p_x . p_y
-        square = p_dot_p.diagonal(dim1=1, dim2=2)  # |p|^2
-        own = (n[part] * p[part]).sum(1)  # n_x . p_x
-        distance2 = square[:, :, None] + square[:, None, :] - 2.0 * p_dot_p
-        # No closer than a patch's size (and patches without a surface, of area 0, at 0).
-        r2 = torch.maximum(distance2, a[part, None, :]).clamp_min(1e-12)
-        cos_x = (torch.bmm(nt, p[part]) - own[:, :, None]).clamp_min(0.0)  # n_x . d
-        cos_y = (torch.bmm(pt, n[part]) - own[:, None, :]).clamp_min(0.0)  # -n_y . d
-        form = cos_x.mul_(cos_y).mul_(a[part, None, :]).div_(r2.square_().mul_(math.pi))
-        form.diagonal(dim1=1, dim2=2).zero_()
-        gathered[part] = torch.bmm(leaving[part], form.transpose(1, 2))  # (b,3,N)
-    return gathered.view(batch, 3, *small), cell
+    def mean(self, x: Tensor) -> Tensor:
+        """Means of a per-pixel map ``(B,C,H,W)`` over each patch's surface pixels."""
+        if self.weight is None:
+            return _sums(x, self.cell) / self.pixels
+        return _sums(x * self.weight, self.cell) / self.pixels.clamp_min(1e-12)
+
+    def gather(self, lights: Lighting, visibility: Tensor | None = None) -> Tensor:
+        """The first diffuse bounce of ``lights`` (their point and directional lights; the SH
+        environment is ignored: an image's own light already holds its bounces) as shading
+        (``E / pi``) on the patches, ``(B,3,h,w)``; ``visibility``: the lights' ``(B,L,H,W)``
+        (point lights first), or None."""
+        batch, _, count = self.points.shape
+        small = self.albedo.shape[-2:]
+        vis = None if visibility is None else self.mean(visibility.to(self.points.dtype))
+        only = Lighting(sh=torch.zeros(batch, 9, 3, dtype=self.points.dtype,
+                                       device=self.points.device),
+                        point_lights=lights.point_lights,
+                        directional_lights=lights.directional_lights)
+        p = self.points.view(batch, 3, *small)
+        n = self.normals.view(batch, 3, *small)
+        direct = diffuse_shading(n, only, p, vis)  # (B,3,h,w)
+        # Radiance leaving each patch (image units: L = rho E / pi = rho S), then gathered.
+        leaving = (self.albedo * direct).flatten(2)  # (B,3,N)
+        if self.form is not None:
+            return torch.bmm(leaving, self.form.transpose(1, 2)).view(batch, 3, *small)
+        gathered = torch.empty_like(leaving)
+        step = max(1, PAIRS_PER_CHUNK // max(1, count * count))
+        for start in range(0, batch, step):
+            part = slice(start, start + step)
+            form = form_factors(self.points[part], self.normals[part], self.area[part])
+            gathered[part] = torch.bmm(leaving[part], form.transpose(1, 2))
+        return gathered.view(batch, 3, *small)
+
+
+def form_factors(p: Tensor, n: Tensor, a: Tensor) -> Tensor:
+    """Form factors ``(B,N,N)`` of patches at points ``p`` ``(B,3,N)`` with unit normals ``n``
+    and areas ``a`` ``(B,N)``: ``[x, y] = cos_x cos_y a_y / (pi r^2)`` (no patch with itself)."""
+    pt, nt = p.transpose(1, 2), n.transpose(1, 2)  # (B,N,3)
+    # With d = p_y - p_x: |d|^2, n_x . d and -n_y . d from three (N,3) x (3,N) products.
+    p_dot_p = torch.bmm(pt, p)  # [x, y] = p_x . p_y
+    square = p_dot_p.diagonal(dim1=1, dim2=2)  # |p|^2
+    own = (n * p).sum(1)  # n_x . p_x
+    distance2 = square[:, :, None] + square[:, None, :] - 2.0 * p_dot_p
+    # No closer than a patch's size (and patches without a surface, of area 0, at 0).
+    r2 = torch.maximum(distance2, a[:, None, :]).clamp_min(1e-12)
+    cos_x = (torch.bmm(nt, p) - own[:, :, None]).clamp_min(0.0)  # n_x . d
+    cos_y = (torch.bmm(pt, n) - own[:, None, :]).clamp_min(0.0)  # -n_y . d
+    form = cos_x.mul_(cos_y).mul_(a[:, None, :]).div_(r2.square_().mul_(math.pi))
+    form.diagonal(dim1=1, dim2=2).zero_()
+    return form
 
 
 @functools.lru_cache(maxsize=32)
@@ -135,6 +170,71 @@ def _resize_weights(size: int, source: int, dtype: torch.dtype, device: torch.de
     eye = torch.eye(source, dtype=torch.float64)[None, None]
     weights = F.interpolate(eye, size=(size, source), mode="bilinear", align_corners=False)
     return weights[0, 0].to(dtype=dtype, device=device)
+
+
+@dataclass(frozen=True)
+class SceneBounce:
+    """The draw-independent part of a scene's bounce: its :class:`PatchGeometry` and the
+    interpolation from the patches to the image's rows ``(H,h)`` and columns ``(W,w)``, with
+    the albedo and surface the bounce is reflected by (at the image's resolution) and, for maps
+    reduced before the patches were formed, the size per-pixel maps are reduced to. Built once
+    per scene (:meth:`of`, kept in the transform's context); :meth:`bounce` is a draw's."""
+
+    geometry: PatchGeometry
+    rows: Tensor
+    columns: Tensor
+    albedo: Tensor
+    surface: Tensor | None
+    reduced: tuple[int, int] | None
+
+    @classmethod
+    def of(cls, scene: SceneEstimate, points: Tensor | None = None,
+           dtype: torch.dtype | None = None) -> SceneBounce:
+        """The bounce setup of ``scene`` (depth, normals, albedo, K, mask at the image's
+        resolution); ``points``: its camera points, if at hand; ``dtype``: compute dtype
+        (default the depth's). Maps of more than :data:`RESIZE_ABOVE_PIXELS` pixels are
+        area-averaged to :data:`WORKING_SIDE` first."""
+        height, width = scene.depth.shape[-2:]
+        dtype = dtype or scene.depth.dtype
+        device = scene.depth.device
+        surface = scene.mask
+        reduced = None
+        if height * width > RESIZE_ABOVE_PIXELS:
+            scale = WORKING_SIDE / max(height, width)
+            size = reduced = (max(1, round(height * scale)), max(1, round(width * scale)))
+            K = resize_intrinsics(scene.K.to(dtype), (height, width), size)
+            maps_points = depth_to_points(_area(scene.depth, size, dtype), K)
+            normals = _area(scene.normals, size, dtype)
+            normals = normals / length(normals).clamp_min(1e-12)
+            albedo = _area(scene.albedo, size, dtype)
+            small_surface = None if surface is None else _area(surface, size, dtype) > 0.5
+        else:
+            size, K = (height, width), scene.K.to(dtype)
+            maps_points = (points.to(dtype) if points is not None
+                           else depth_to_points(scene.depth.to(dtype), K))
+            normals, albedo = scene.normals.to(dtype), scene.albedo.to(dtype)
+            small_surface = surface
+        geometry = PatchGeometry.of(maps_points, normals, albedo, K, small_surface)
+        rows = cell_interpolation(size[0], geometry.cell, dtype, device)
+        columns = cell_interpolation(size[1], geometry.cell, dtype, device)
+        if reduced is not None:  # patches of the reduced maps, then bilinear to full size
+            rows = _resize_weights(height, size[0], dtype, device) @ rows
+            columns = _resize_weights(width, size[1], dtype, device) @ columns
+        return cls(geometry=geometry, rows=rows, columns=columns, albedo=scene.albedo,
+                   surface=surface, reduced=reduced)
+
+    def bounce(self, lights: Lighting, visibility: Tensor | None = None) -> Bounce:
+        """The bounce of ``lights`` (the added lamp and sun, as shaded), whose visibility is
+        ``visibility`` ``(B,L,H,W)`` (point lights first), or None."""
+        if visibility is not None and self.reduced is not None:
+            visibility = _area(visibility, self.reduced, self.geometry.points.dtype)
+        return Bounce(patches=self.geometry.gather(lights, visibility), rows=self.rows,
+                      columns=self.columns, albedo=self.albedo, surface=self.surface)
+
+
+def _area(x: Tensor, size: tuple[int, int], dtype: torch.dtype) -> Tensor:
+    """``x`` area-averaged to ``size`` in ``dtype``."""
+    return F.interpolate(x.to(dtype), size=size, mode="area")
 
 
 @dataclass(frozen=True)
@@ -153,50 +253,10 @@ class Bounce:
     @classmethod
     def of(cls, scene: SceneEstimate, lights: Lighting, visibility: Tensor | None = None,
            points: Tensor | None = None, dtype: torch.dtype | None = None) -> Bounce:
-        """The bounce of ``lights`` (the added lamp and sun, as shaded) in ``scene``.
-
-        Args:
-            scene: the scene (depth, normals, albedo, K, mask) at the image's resolution.
-            lights: the added lights.
-            visibility: their visibility ``(B,L,H,W)``, or None.
-            points: the scene's camera points, if at hand.
-            dtype: compute dtype (default the scene's depth's).
-
-        Maps of more than :data:`RESIZE_ABOVE_PIXELS` pixels are area-averaged to
-        :data:`WORKING_SIDE` first.
-        """
-        height, width = scene.depth.shape[-2:]
-        dtype = dtype or scene.depth.dtype
-        device = scene.depth.device
-        surface = scene.mask
-        if height * width > RESIZE_ABOVE_PIXELS:
-            scale = WORKING_SIDE / max(height, width)
-            size = (max(1, round(height * scale)), max(1, round(width * scale)))
-
-            def small(x: Tensor) -> Tensor:
-                return F.interpolate(x.to(dtype), size=size, mode="area")
-
-            K = resize_intrinsics(scene.K.to(dtype), (height, width), size)
-            maps_points = depth_to_points(small(scene.depth), K)
-            normals = small(scene.normals)
-            normals = normals / length(normals).clamp_min(1e-12)
-            albedo = small(scene.albedo)
-            vis = None if visibility is None else small(visibility)
-            small_surface = None if surface is None else small(surface.float()) > 0.5
-        else:
-            size, K = (height, width), scene.K.to(dtype)
-            maps_points = (points.to(dtype) if points is not None
-                           else depth_to_points(scene.depth.to(dtype), K))
-            normals, albedo = scene.normals.to(dtype), scene.albedo.to(dtype)
-            vis, small_surface = visibility, surface
-        patches, cell = patch_bounce(maps_points, normals, albedo, K, lights, vis, small_surface)
-        rows = cell_interpolation(size[0], cell, dtype, device)
-        columns = cell_interpolation(size[1], cell, dtype, device)
-        if size != (height, width):  # patches of the reduced maps, then bilinear to full size
-            rows = _resize_weights(height, size[0], dtype, device) @ rows
-            columns = _resize_weights(width, size[1], dtype, device) @ columns
-        return cls(patches=patches, rows=rows, columns=columns, albedo=scene.albedo,
-                   surface=surface)
+        """The bounce of ``lights`` (the added lamp and sun, as shaded) in ``scene``:
+        ``SceneBounce.of(scene, points, dtype).bounce(lights, visibility)``
+        (:class:`SceneBounce`, which a caller relighting one scene several times keeps)."""
+        return SceneBounce.of(scene, points, dtype).bounce(lights, visibility)
 
     def shading(self, band: slice = slice(None)) -> Tensor:
         """The bounce's shading ``(B,3,rows,W)`` (``E / pi``) on the rows ``band``, interpolated

@@ -153,3 +153,45 @@ def test_physics_relight_adds_the_bounce_last_and_keeps_the_sky() -> None:
             transforms.add_bounce = original
         assert bool((out[:, :, 6:] >= without[:, :, 6:] - 1e-6).all()), compiled
         assert float((out - without).mean()) > 1e-4, compiled
+
+
+def test_a_scene_bounce_serves_every_draw_and_large_batches_form_factors_per_draw(
+        monkeypatch) -> None:
+    """SceneBounce (patches and form factors, once per scene) gives each draw's Bounce.of; a
+    batch above FORM_FACTORS_KEPT forms them per draw in chunks, to the same shading; the
+    transform's context builds it at the first lit draw and keeps it."""
+    from physlit_aug.physics import bounce as module
+
+    scene = corner_scene()
+    setup = module.SceneBounce.of(scene)
+    assert setup.geometry.form is not None
+    dimmer = wall_lamp()
+    dimmer = dataclasses.replace(dimmer, directional_lights=DirectionalLights(
+        dimmer.directional_lights.direction, dimmer.directional_lights.irradiance * 0.25))
+    for lights in (wall_lamp(), dimmer):
+        torch.testing.assert_close(setup.bounce(lights).shading(),
+                                   Bounce.of(scene, lights).shading())
+    monkeypatch.setattr(module, "FORM_FACTORS_KEPT", 0)
+    monkeypatch.setattr(module, "PAIRS_PER_CHUNK", 1)  # one image per chunk
+    batch = dataclasses.replace(scene, **{k: v.expand(2, *v.shape[1:]) for k, v in
+                                          scene.tensors().items() if v is not None})
+    chunked = module.SceneBounce.of(batch)
+    assert chunked.geometry.form is None
+    lights = Lighting(sh=torch.zeros(2, 9, 3, dtype=torch.float64),
+                      directional_lights=DirectionalLights(
+                          wall_lamp().directional_lights.direction.expand(2, 1, 3),
+                          wall_lamp().directional_lights.irradiance.expand(2, 1, 3)))
+    torch.testing.assert_close(chunked.bounce(lights).shading()[1],
+                               setup.bounce(wall_lamp()).shading()[0])
+
+    image = torch.full((1, 3, SIZE, SIZE), 0.3)
+    transform = pa.PhysicsRelight(severity=5, seed=0)
+    scene32 = pa.estimate(image, depth=corner(SIZE)[0].float(), fov_deg=60.0, mirror=False)
+    context = transform.prepare(image, scene32)
+    params = transform.make_params(scene32, context=context)
+    params = dataclasses.replace(params, lamp_on=torch.ones(1, dtype=torch.bool),
+                                 applied=torch.ones(1, dtype=torch.bool))
+    transform.transform(image, scene32, params, context=context)
+    kept = context.scene_bounce(torch.float32)
+    transform.transform(image, scene32, params, context=context)
+    assert context.scene_bounce(torch.float32) is kept
