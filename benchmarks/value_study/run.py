@@ -214,9 +214,11 @@ BENCHMARKS = {"relit mean": "physlit-aug bench build copies (severities 1-5, mea
               "clean": "the clean test set itself (no shift)"}
 
 
-def correlations(models: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+def correlations(models: list[dict[str, Any]], extra: Sequence[str] = ()
+                 ) -> dict[str, dict[str, Any]]:
     """Spearman rank correlation, over models, of each benchmark's score with the true shift's
-    (all models, and without the upper bound, which trained on the shift).
+    (all models, and without the upper bound, which trained on the shift); ``extra``: more
+    score names to rank (sets scored by :func:`rescore`).
 
     ``"<benchmark> drop"`` ranks the drops from the clean score instead (benchmark - clean
     against shift - clean): whether the benchmark sees robustness beyond what clean accuracy
@@ -229,7 +231,7 @@ def correlations(models: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
         truth = [m["scores"]["shift mean"] for m in chosen]
         clean = [m["scores"]["clean"] for m in chosen]
         drop = [t - c for t, c in zip(truth, clean, strict=True)]
-        names = [n for n in BENCHMARKS if n in chosen[0]["scores"]]
+        names = [n for n in (*BENCHMARKS, *extra) if n in chosen[0]["scores"]]
         out[subset] = {"models": len(chosen), **{
             name: spearman([m["scores"][name] for m in chosen], truth) for name in names}}
         out[subset].update({f"{name} drop": spearman(
@@ -310,7 +312,9 @@ def run_study(config: Config, root: Path | None, log: Callable[[str], None] = pr
             raise ValueError("run_study needs the render folder (root) or the data")
         data = load_data(root, config.train_limit, config.test_limit, log=log,
                          severity=config.physics_severity, test_split=config.test_split)
-    journal = None if root is None else root / f"journal-{journal_key(config, data)}.jsonl"
+    key = journal_key(config, data)
+    journal = None if root is None else root / f"journal-{key}.jsonl"
+    models_dir = None if root is None else root / f"models-{key}"
     done = read_journal(journal)
     if done:
         log(f"{len(done)} finished runs read from {journal}")
@@ -320,7 +324,7 @@ def run_study(config: Config, root: Path | None, log: Callable[[str], None] = pr
             for arm in config.arms:
                 record = done.get((task, arm, seed))
                 if record is None:
-                    record = train_and_evaluate(task, arm, data, config, seed)
+                    record = train_and_evaluate(task, arm, data, config, seed, models_dir)
                     if journal is not None:
                         journal.parent.mkdir(parents=True, exist_ok=True)
                         with journal.open("a", encoding="utf-8") as handle:
@@ -364,10 +368,39 @@ def run_study(config: Config, root: Path | None, log: Callable[[str], None] = pr
     }
 
 
+def model_path(folder: Path, task: str, arm: str, seed: int, epochs: int) -> Path:
+    """Where a run's model after ``epochs`` epochs is kept (:func:`run_study` with a root)."""
+    return folder / f"{task}-{arm}-seed{seed}-epochs{epochs}.safetensors"
+
+
+def save_model(model: nn.Module, path: Path) -> None:
+    """``model``'s weights as safetensors, written whole or not at all."""
+    from safetensors.torch import save_file
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(path.name + ".tmp")
+    save_file({k: v.detach().contiguous() for k, v in model.state_dict().items()},
+              str(temporary))
+    os.replace(temporary, path)
+
+
+def load_model(path: Path, task: str, architecture: str = "small") -> nn.Module:
+    """A model kept by :func:`save_model` (a clear error when it is missing)."""
+    from safetensors.torch import load_file
+
+    if not path.exists():
+        raise FileNotFoundError(f"no kept model at {path} (the study that trained it ran "
+                                f"before models were kept, or with other settings)")
+    model = make_model(task, architecture)
+    model.load_state_dict(load_file(str(path)))
+    return model.eval()
+
+
 def train_and_evaluate(task: str, arm: str, data: StudyData, config: Config,
-                       seed: int) -> dict[str, Any]:
+                       seed: int, models_dir: Path | None = None) -> dict[str, Any]:
     """One run: its scores on every test set after the short and the full training, and its
-    training time (evaluation excluded)."""
+    training time (evaluation excluded); with ``models_dir`` the evaluated models are kept
+    there (:func:`model_path`), so that new test sets can score them later (:func:`rescore`)."""
     start = time.perf_counter()
     evaluated = 0.0
     scores: dict[str, dict[str, float]] = {}
@@ -381,11 +414,44 @@ def train_and_evaluate(task: str, arm: str, data: StudyData, config: Config,
         if epoch in wanted:
             begin = time.perf_counter()
             scores[str(epoch)] = evaluate_sets(model, task, data)
+            if models_dir is not None:
+                save_model(model, model_path(models_dir, task, arm, seed, epoch))
             evaluated += time.perf_counter() - begin
 
     train(task, arm, data, config, seed, on_epoch)
     return {"task": task, "arm": arm, "seed": seed, "scores": scores,
             "train_time_s": time.perf_counter() - start - evaluated, "eval_time_s": evaluated}
+
+
+def rescore(results: dict[str, Any], root: Path, sets: dict[str, Tensor],
+            data: StudyData) -> dict[str, Any]:
+    """``results`` (of :func:`run_study` with ``root``) with every kept model also scored on
+    ``sets`` (name -> uint8 images of the test scenes, in the test set's order), and the
+    correlations recomputed: a new synthetic benchmark is ranked against the true shift without
+    training again. Names ending in `` sN`` are averaged into ``"<group> mean"`` as in
+    :func:`evaluate_sets`."""
+    config = Config(**{k: tuple(v) if isinstance(v, list) else v
+                       for k, v in results["config"].items()})
+    folder = root / f"models-{journal_key(config, data)}"
+    models = {}
+    for task, entries in results["models"].items():
+        labels = task_labels(task, data.test)
+        updated = []
+        for entry in entries:
+            model = load_model(model_path(folder, task, entry["arm"], entry["seed"],
+                                          entry["epochs"]), task, config.architecture)
+            extra = {name: score(model, task, images, labels) for name, images in sets.items()}
+            groups = {name.rsplit(" s", 1)[0] for name in extra if " s" in name}
+            for group in groups:
+                extra[f"{group} mean"] = float(np.mean(
+                    [v for k, v in extra.items() if k.startswith(f"{group} s")]))
+            updated.append({**entry, "scores": {**entry["scores"], **extra}})
+        models[task] = updated
+    names = sorted({n for entries in models.values() for m in entries for n in m["scores"]}
+                   - set(next(iter(results["models"].values()))[0]["scores"]))
+    correlation = {t: correlations(m, extra=names) for t, m in models.items()}
+    return {**results, "models": models, "correlation": correlation,
+            "rescored_sets": sorted(sets)}
 
 
 def markdown(results: dict[str, Any]) -> str:

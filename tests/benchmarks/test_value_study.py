@@ -152,3 +152,26 @@ def test_both_architectures_give_each_task_its_output() -> None:
     assert not any(isinstance(m, torch.nn.GroupNorm) for m in small.modules())
     with pytest.raises(ValueError, match="architecture"):
         Config(architecture="huge")
+
+
+def test_kept_models_score_new_test_sets_without_training(tmp_path: Path) -> None:
+    """A study with a root keeps every evaluated model; rescore scores them on a new set and
+    ranks it against the true shift; the clean set passed again as a new name scores as the
+    clean set did."""
+    from benchmarks.value_study.run import rescore
+
+    config = Config(epochs=2, short_epochs=1, seeds=(0,), arms=("none", "colorjitter"),
+                    tasks=("colour", "segmentation"))
+    data = synthetic_data()
+    results = run_study(config, root=tmp_path, data=data, log=lambda _: None)
+    kept = sorted(p.name for p in tmp_path.glob("models-*/*.safetensors"))
+    assert len(kept) == 2 * 2 * 2  # tasks x arms x (short, full)
+    clean = data.test.images[TRAIN_FAMILY]
+    again = rescore(results, tmp_path, {"same s1": clean, "same s2": clean}, data)
+    for task, models in again["models"].items():
+        for model in models:
+            assert model["scores"]["same mean"] == pytest.approx(model["scores"]["clean"])
+        corr = again["correlation"][task]["all models"]
+        assert "same mean" in corr and "same mean drop" in corr
+    with pytest.raises(FileNotFoundError, match="no kept model"):
+        rescore(results, tmp_path / "elsewhere", {"same s1": clean}, data)
