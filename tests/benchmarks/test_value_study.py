@@ -175,3 +175,18 @@ def test_kept_models_score_new_test_sets_without_training(tmp_path: Path) -> Non
         assert "same mean" in corr and "same mean drop" in corr
     with pytest.raises(FileNotFoundError, match="no kept model"):
         rescore(results, tmp_path / "elsewhere", {"same s1": clean}, data)
+
+
+def test_harsher_relit_copies_go_further_and_leave_the_product_alone() -> None:
+    """The experiment's levels past 5 move the images further from the originals than level 1
+    (mean absolute change), and the product's severity check is back in force afterwards."""
+    from benchmarks.value_study.harsher import relit_copies
+    from physlit_aug.lighting import sampling
+
+    images = (torch.rand(4, 3, 32, 32) * 255).to(torch.uint8)
+    copies = relit_copies(images, (1, 8), chunk=2)
+    assert set(copies) == {"harsh s1", "harsh s8"} and copies["harsh s8"].shape == images.shape
+    change = {k: float((v.float() - images.float()).abs().mean()) for k, v in copies.items()}
+    assert change["harsh s8"] > change["harsh s1"]
+    with pytest.raises(ValueError, match="severity"):
+        sampling.severity_level(8)
