@@ -11,6 +11,7 @@ from torch import Tensor
 
 from physlit_aug.lighting.parameters import (
     MIN_LIT_FRACTION,
+    MIN_MIRED,
     MIN_SHADING_FRACTION,
     NEUTRAL_MIRED,
     RelightParams,
@@ -157,7 +158,7 @@ def relit_lighting(base: Lighting, params: RelightParams,
         sh = sh * (before / after.clamp_min(1e-8))[:, None, None]
     scale = torch.exp2(params.stops)[:, None, None]
     ambient = torch.exp2(params.ambient_stops)
-    kelvin = mired_to_kelvin(NEUTRAL_MIRED + params.mired_shift)
+    kelvin = mired_to_kelvin((NEUTRAL_MIRED + params.mired_shift).clamp_min(MIN_MIRED))
     tint = white_balanced_rgb(kelvin.to(dtype)).to(base.sh.device)
     sh = sh * scale * tint[:, None, :]
     sh = torch.cat([sh[:, :1] * ambient[:, None, None], sh[:, 1:]], dim=1)

@@ -27,6 +27,10 @@ from physlit_aug.physics.sh import sh_basis
 
 NEUTRAL_KELVIN = 6504.0
 NEUTRAL_MIRED = 1e6 / NEUTRAL_KELVIN
+MIN_MIRED = 2.0
+"""The bluest light a draw gives: 500,000 K, the blue end of the Planckian locus (whose tint
+barely changes past it). A shift below ``MIN_MIRED - NEUTRAL_MIRED`` would be a negative
+temperature, which no black body has."""
 LAMP_KELVIN = (2700.0, 4000.0)
 SUN_KELVIN = (4500.0, 6500.0)
 SUN_ELEVATION_DEG = (20.0, 65.0)

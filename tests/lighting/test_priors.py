@@ -92,6 +92,15 @@ def test_stops_scale_and_mireds_warm_the_light() -> None:
     e_warm = sh_irradiance(normal, warm.sh)[0, :, 0, 0]
     # +100 mired from D65 is ~3870 K: redder than blue relative to the original light
     assert float(e_warm[0] / e_warm[2]) > 1.3 * float(e_base[0] / e_base[2])
+    # Past the blue end of the Planckian locus (a negative temperature) the light is the
+    # locus' end, not bluer: a shift of -500 mired gives what -(NEUTRAL_MIRED - MIN_MIRED) does.
+    from physlit_aug.lighting.parameters import MIN_MIRED, NEUTRAL_MIRED
+
+    end = relit_lighting(base, replace(params, mired_shift=torch.tensor(
+        [MIN_MIRED - NEUTRAL_MIRED])))
+    beyond = relit_lighting(base, replace(params, mired_shift=torch.tensor([-500.0])))
+    torch.testing.assert_close(beyond.sh, end.sh)
+    assert bool(torch.isfinite(beyond.sh).all())
 
 
 def test_lamp_sits_in_front_of_a_visible_surface_and_shadows_are_bounded() -> None:
