@@ -368,7 +368,7 @@ def severity_table() -> str:
     """The severity levels as a markdown table, read from :data:`SEVERITY_LEVELS`.
 
     Example:
-        >>> severity_table().splitlines()[2].startswith("| 1 | 15 |")
+        >>> severity_table().splitlines()[2].startswith("| 1 | 30 |")
         True
     """
     names = {f.name for f in fields(next(iter(SEVERITY_LEVELS.values())))}

@@ -184,9 +184,12 @@ def cache_key(train: Split, test: Split, draws: int, severity: int = PHYSICS_SEV
     import physlit_aug as pa
     from physlit_aug.transforms import RELIGHT_MODEL_VERSION
 
+    from physlit_aug.lighting.severity import SEVERITY_SCALE_VERSION
+
     text = json.dumps([CACHE_FORMAT, train.seeds, test.seeds, draws, severity,
                        estimator, pa.__version__, RELIGHT_MODEL_VERSION,
-                       list(BENCH_SEVERITIES), list(BRIGHTNESS_LEVELS)])
+                       list(BENCH_SEVERITIES), list(BRIGHTNESS_LEVELS)]
+                      + [SEVERITY_SCALE_VERSION])
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 

@@ -1,16 +1,19 @@
 """Would harsher relit test sets rank models as the true lighting shift does? (issue 25, item 3)
 
+The experiment that calibrated the severity scale's version 2 (``physlit_aug.lighting.severity``),
+kept to reproduce it: it draws from version 1's table (:data:`VERSION_1_LEVELS`) and levels 6-8
+continuing it, whatever the product's table is now.
+
     python -m benchmarks.value_study.harsher --results runs/value_study/value_study_kept.json \
         --out runs/value_study [--test-split test|second] [--test-limit 120]
 
 The study's relit benchmark shifts the test set far less than the path-traced lightings do
 (``docs/value_study.md``), and its rank correlation with the true shift rises with severity.
 This scores the models a study kept (:func:`benchmarks.value_study.run.rescore`; no training)
-on relit copies of the clean test set at severities beyond the product's 5, continuing its
-table (:data:`EXTRAPOLATED`), drawn as ``physlit-aug bench build`` draws them (each image's
-own generator, every image relit), and reports the Spearman correlations of the candidate
-benchmarks fixed here in advance (:data:`CANDIDATES`). Nothing in the product changes: the
-levels exist only in this experiment. Results: ``OUT/NAME.{json,md}``.
+on relit copies of the clean test set at version 1's severities and beyond its 5, continuing
+its table (:data:`EXTRAPOLATED`), every image relit, and reports the Spearman correlations of
+the candidate benchmarks fixed here in advance (:data:`CANDIDATES`). The levels exist only in
+this experiment. Results: ``OUT/NAME.{json,md}``.
 """
 
 from __future__ import annotations
@@ -27,14 +30,24 @@ from benchmarks.value_study.data import load_data, to_uint8
 from benchmarks.value_study.run import correlations, rescore
 from benchmarks.value_study.scenes import TRAIN_FAMILY
 from physlit_aug.lighting import sampling
-from physlit_aug.lighting.severity import SEVERITY_LEVELS, SeverityLevel, severity_level
+from physlit_aug.lighting.severity import SeverityLevel
+
+VERSION_1_LEVELS = {
+    1: SeverityLevel(15.0, 5.0, 0.25, 15.0, 0.25, 0.15, 0.10, 0.30, 0.3, 0.3),
+    2: SeverityLevel(30.0, 10.0, 0.50, 30.0, 0.50, 0.30, 0.20, 0.50, 0.5, 0.5),
+    3: SeverityLevel(60.0, 20.0, 1.00, 60.0, 0.75, 0.50, 0.30, 0.70, 0.8, 0.8),
+    4: SeverityLevel(90.0, 30.0, 1.50, 100.0, 1.00, 0.65, 0.40, 0.85, 1.2, 1.2),
+    5: SeverityLevel(135.0, 40.0, 2.00, 150.0, 1.50, 0.80, 0.50, 1.00, 1.6, 1.6),
+}
+"""The severity table's version 1 (``physlit_aug.lighting.severity``'s version 2 keeps its 5 as
+3 and its 2 as 1)."""
 
 EXTRAPOLATED = {
     6: SeverityLevel(180.0, 50.0, 2.50, 200.0, 2.00, 0.90, 0.60, 1.00, 2.2, 2.2),
     7: SeverityLevel(180.0, 60.0, 3.00, 275.0, 2.50, 1.00, 0.70, 1.00, 3.0, 3.0),
     8: SeverityLevel(180.0, 70.0, 3.50, 350.0, 3.00, 1.00, 0.80, 1.00, 4.0, 4.0),
 }
-"""Levels past 5, continuing each column of :mod:`physlit_aug.lighting.severity`'s table."""
+"""Levels past version 1's 5, continuing each of its columns."""
 
 CANDIDATES = {
     "relit mean": "the study's relit benchmark (bench build, severities 1-5, mean)",
@@ -50,14 +63,14 @@ CANDIDATES = {
 
 
 def extended_level(severity: int) -> SeverityLevel:
-    """The product's levels and :data:`EXTRAPOLATED`."""
-    return EXTRAPOLATED[severity] if severity in EXTRAPOLATED else severity_level(severity)
+    """:data:`VERSION_1_LEVELS` and :data:`EXTRAPOLATED`."""
+    return {**VERSION_1_LEVELS, **EXTRAPOLATED}[severity]
 
 
 @torch.no_grad()
 def relit_copies(images: Tensor, severities: tuple[int, ...], seed: int = 0,
                  chunk: int = 32) -> dict[str, Tensor]:
-    """Relit copies ``"harsh sN"`` (uint8) of ``images`` at each severity (the product's and
+    """Relit copies ``"harsh sN"`` (uint8) of ``images`` at each severity (of version 1 and
     :data:`EXTRAPOLATED`), every image relit, each chunk's draw from a generator seeded by
     ``(seed, chunk, severity)``."""
     import physlit_aug as pa
@@ -96,7 +109,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     data = load_data(args.out, config["train_limit"], config["test_limit"],
                      severity=config["physics_severity"], test_split=config["test_split"])
     clean = data.test.images[TRAIN_FAMILY]
-    sets = relit_copies(clean, (*sorted(SEVERITY_LEVELS), *sorted(EXTRAPOLATED)))
+    sets = relit_copies(clean, (*sorted(VERSION_1_LEVELS), *sorted(EXTRAPOLATED)))
     scored = rescore(results, args.out, sets, data)
     # (rescore averages every "harsh sN" into "harsh mean"; the candidates are set here.)
     for entries in scored["models"].values():

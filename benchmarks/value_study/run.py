@@ -56,6 +56,7 @@ from benchmarks.value_study.data import (
 )
 from benchmarks.value_study.scenes import ALBEDO_CLASSES, SHAPES, TEST_FAMILIES, TRAIN_FAMILY
 from physlit_aug.bench.agreement import spearman as agreement_spearman
+from physlit_aug.lighting.severity import SEVERITY_SCALE_VERSION
 from physlit_aug.transforms import RELIGHT_MODEL_VERSION
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -277,12 +278,14 @@ def provenance(root: Path | None) -> dict[str, Any]:
 
 def journal_key(config: Config, data: StudyData) -> str:
     """What a finished run depends on: the training and evaluation settings (not the arm, seed
-    or task lists, which only pick runs), the data and the relight's image formation."""
+    or task lists, which only pick runs), the data, the relight's image formation and the
+    severity scale."""
     settings = {k: v for k, v in asdict(config).items() if k not in ("seeds", "arms", "tasks")}
     if settings["architecture"] == "small":  # journals written before there was a choice
         del settings["architecture"]
     text = json.dumps([settings, data.train.seeds, data.test.seeds, data.info.get("estimator"),
-                       sorted(data.test_sets), RELIGHT_MODEL_VERSION])
+                       sorted(data.test_sets), RELIGHT_MODEL_VERSION]
+                      + [SEVERITY_SCALE_VERSION])
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 

@@ -201,10 +201,10 @@ class PhysicsRelight(ImageOnlyTransform):
         return self._relight(img, params=relight, scene=scene)
 
 
-def robust_lighting(severity: int = 5, physics_p: float = 0.8, p_2d: float = 0.5,
+def robust_lighting(severity: int = 3, physics_p: float = 0.8, p_2d: float = 0.5,
                     **relight_kwargs: Any) -> Any:
     """The lighting augmentation that held best against real lighting shifts, as one
-    ``A.Compose``: :class:`PhysicsRelight` (severity 5, applied with probability 0.8) followed
+    ``A.Compose``: :class:`PhysicsRelight` (severity 3, applied with probability 0.8) followed
     by albumentations' own lighting transforms (``Illumination``, ``RandomShadow``,
     ``PlanckianJitter``, ``RandomBrightnessContrast``, library defaults, each with ``p_2d``).
 
@@ -212,7 +212,8 @@ def robust_lighting(severity: int = 5, physics_p: float = 0.8, p_2d: float = 0.5
     tested under sun and sky, coloured light, night and a side lamp) this is the best arm on
     both tasks, on both scene sets: colour-class accuracy 0.821 / 0.826 (the 2D transforms alone
     0.660 / 0.674, no augmentation 0.394 / 0.447) and segmentation mIoU 0.431 / 0.424 (0.387 /
-    0.386, 0.145 / 0.151; ``benchmarks/results/value_study_phase4_*.md``). Use it
+    0.386, 0.145 / 0.151; ``benchmarks/results/value_study_phase4_*.md``, at the severity
+    scale's version 1, whose 5 is this 3). Use it
     inside a larger ``A.Compose`` like any transform; ``relight_kwargs`` go to
     :class:`PhysicsRelight` (``depth=``, ``intrinsics=``, ``shadows=``...).
 

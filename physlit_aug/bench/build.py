@@ -9,8 +9,9 @@ Layout of ``OUT`` (each severity folder is an ``ImageFolder`` tree, the same as 
 A manifest line holds the source path (relative to ``SRC``) and its SHA-256, the severity, the
 seed of the draw and the full lighting parameters of that draw (:meth:`RelightParams.as_dict`,
 which :meth:`RelightParams.from_dict` turns back into parameters that replay the output), the
-estimator identity, the shadows switch, the library version and the output path (relative to
-``OUT``).
+estimator identity, the shadows switch, the severity scale's version
+(:data:`~physlit_aug.lighting.severity.SEVERITY_SCALE_VERSION`), the library version and the
+output path (relative to ``OUT``).
 
 Guarantees:
 
@@ -63,6 +64,7 @@ from physlit_aug.files import (
 )
 from physlit_aug.image_types import ImageFormat, from_batch, keep_grayscale, read_image, to_batch
 from physlit_aug.lighting import RelightParams, sample_relight_params, severity_level
+from physlit_aug.lighting.severity import SEVERITY_SCALE_VERSION
 from physlit_aug.relighting import fit_lighting
 from physlit_aug.transforms import PhysicsRelight
 
@@ -207,14 +209,17 @@ def _relit_pixels(transform: PhysicsRelight, image: Tensor, fmt: ImageFormat,
 
 def _check_records(records: Sequence[dict[str, Any]], seed: int, identity: str,
                    shadows: bool, out: Path) -> None:
-    """Refuse to extend a build made with other settings (its outputs would be mixed)."""
+    """Refuse to extend a build made with other settings (its outputs would be mixed); a record
+    without ``severity_scale`` was made at version 1 of the severity table."""
     for record in records:
-        found = (record.get("seed"), record.get("estimator"), record.get("shadows"))
-        if found != (seed, identity, shadows):
+        found = (record.get("seed"), record.get("estimator"), record.get("shadows"),
+                 record.get("severity_scale", 1))
+        if found != (seed, identity, shadows, SEVERITY_SCALE_VERSION):
             raise ValueError(
                 f"{out} holds a build with seed={found[0]}, estimator={found[1]!r}, "
-                f"shadows={found[2]} but this run has seed={seed}, estimator={identity!r}, "
-                f"shadows={shadows}; use a new output folder (or the same settings)")
+                f"shadows={found[2]}, severity scale {found[3]} but this run has seed={seed}, "
+                f"estimator={identity!r}, shadows={shadows}, severity scale "
+                f"{SEVERITY_SCALE_VERSION}; use a new output folder (or the same settings)")
 
 
 def _check_layout(source: Path, out: Path, jobs: Sequence[Job]) -> None:
@@ -342,6 +347,7 @@ def _build_source(job: Job, out: Path, paths: Mapping[int, Path], todo: Sequence
                 "params": params.as_dict(),
                 "estimator": identity,
                 "shadows": transform.shadows,
+                "severity_scale": SEVERITY_SCALE_VERSION,
                 "version": __version__,
                 "output": relative_out,
             }

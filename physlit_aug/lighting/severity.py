@@ -7,11 +7,11 @@ are distinct on average and still varied within a level.
 ========  ========  =========  ======  ======  =======  ======  ======  ========
 severity  rotate    elevation  stops   mireds  ambient  lamp p  sun p   shadow
 ========  ========  =========  ======  ======  =======  ======  ======  ========
-1         15 deg    5 deg      0.25    15      0.25     0.15    0.10    0.30
-2         30 deg    10 deg     0.50    30      0.50     0.30    0.20    0.50
-3         60 deg    20 deg     1.00    60      0.75     0.50    0.30    0.70
-4         90 deg    30 deg     1.50    100     1.00     0.65    0.40    0.85
-5         135 deg   40 deg     2.00    150     1.50     0.80    0.50    1.00
+1         30 deg    10 deg     0.50    30      0.50     0.30    0.20    0.50
+2         75 deg    25 deg     1.25    80      0.90     0.60    0.35    0.80
+3         135 deg   40 deg     2.00    150     1.50     0.80    0.50    1.00
+4         180 deg   55 deg     2.75    240     2.25     0.95    0.65    1.00
+5         180 deg   70 deg     3.50    350     3.00     1.00    0.80    1.00
 ========  ========  =========  ======  ======  =======  ======  ======  ========
 
 * rotate / elevation: rotation of the environment (and of the dominant light with it) about the
@@ -19,10 +19,18 @@ severity  rotate    elevation  stops   mireds  ambient  lamp p  sun p   shadow
 * stops: exposure change, ``x 2^stops`` of the mean shading (the camera auto-exposes after the
   lamp and sun are added, :func:`physlit_aug.lighting.auto_expose`);
 * mireds: shift of the colour temperature of the light away from 6504 K (D65), applied as the
-  ratio of black-body white points (Planck's law; 1e6 / K);
+  ratio of black-body white points (Planck's law; 1e6 / K), no bluer than the locus' end
+  (:data:`~physlit_aug.lighting.parameters.MIN_MIRED`);
 * ambient: extra change in stops of the uniform (band-0) part of the environment;
 * lamp p / sun p: probability of adding a point lamp inside the room / a sun through a window;
 * shadow: strength of their shadows (1 = fully dark behind an occluder).
+
+The scale is calibrated against real lighting changes (version :data:`SEVERITY_SCALE_VERSION`;
+``docs/value_study.md``): on path-traced scenes under unseen lightings (sun, coloured lamps,
+night, a grazing lamp) the first scale (version 1, whose 5 is this 3) shifted test sets far
+less than the real lightings did, so relit test sets ranked segmentation models poorly, and
+models trained at its default severity lost to 2D lighting transforms. Level 3 is version 1's
+5, level 1 its 2; levels 4 and 5 continue each column past it.
 """
 
 from __future__ import annotations
@@ -30,6 +38,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 SEVERITIES = (1, 2, 3, 4, 5)
+
+SEVERITY_SCALE_VERSION = 2
+"""Version of :data:`SEVERITY_LEVELS` (1: the first table, whose 5 is this 3); relit sets,
+caches and manifests made at one version are not comparable with another's."""
 
 
 @dataclass(frozen=True)
@@ -51,11 +63,11 @@ class SeverityLevel:
 
 
 SEVERITY_LEVELS: dict[int, SeverityLevel] = {
-    1: SeverityLevel(15.0, 5.0, 0.25, 15.0, 0.25, 0.15, 0.10, 0.30, 0.3, 0.3),
-    2: SeverityLevel(30.0, 10.0, 0.50, 30.0, 0.50, 0.30, 0.20, 0.50, 0.5, 0.5),
-    3: SeverityLevel(60.0, 20.0, 1.00, 60.0, 0.75, 0.50, 0.30, 0.70, 0.8, 0.8),
-    4: SeverityLevel(90.0, 30.0, 1.50, 100.0, 1.00, 0.65, 0.40, 0.85, 1.2, 1.2),
-    5: SeverityLevel(135.0, 40.0, 2.00, 150.0, 1.50, 0.80, 0.50, 1.00, 1.6, 1.6),
+    1: SeverityLevel(30.0, 10.0, 0.50, 30.0, 0.50, 0.30, 0.20, 0.50, 0.5, 0.5),
+    2: SeverityLevel(75.0, 25.0, 1.25, 80.0, 0.90, 0.60, 0.35, 0.80, 1.0, 1.0),
+    3: SeverityLevel(135.0, 40.0, 2.00, 150.0, 1.50, 0.80, 0.50, 1.00, 1.6, 1.6),
+    4: SeverityLevel(180.0, 55.0, 2.75, 240.0, 2.25, 0.95, 0.65, 1.00, 2.6, 2.6),
+    5: SeverityLevel(180.0, 70.0, 3.50, 350.0, 3.00, 1.00, 0.80, 1.00, 4.0, 4.0),
 }
 
 

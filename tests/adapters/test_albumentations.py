@@ -262,12 +262,13 @@ def test_params_from_dict_round_trips_and_checks_keys() -> None:
 
 def test_robust_lighting_is_the_value_study_arm_and_behaves_like_a_compose() -> None:
     from benchmarks.value_study.arms import PHYSICS_P, albumentations_pipeline
+    from benchmarks.value_study.data import PHYSICS_SEVERITY
     from physlit_aug.adapters.albumentations import robust_lighting
 
     fast = RetinexDecomposer(iterations=3, levels=1)
     preset = robust_lighting(intrinsics=fast)
     first, *rest = preset.transforms
-    assert isinstance(first, PhysicsRelight) and first.severity == 5 and first.p == PHYSICS_P
+    assert isinstance(first, PhysicsRelight) and first.severity == PHYSICS_SEVERITY and first.p == PHYSICS_P
     study = albumentations_pipeline(seed=0).transforms
     assert [type(t) for t in rest] == [type(t) for t in study]
     assert [t.p for t in rest] == [t.p for t in study]

@@ -34,7 +34,7 @@ from physlit_aug.transforms import PhysicsRelight
 
 SOURCES = ("cat/a.png", "cat/b.png", "dog/c.png")
 RECORD_KEYS = {"format", "source", "source_sha256", "severity", "seed", "draw_seed", "params",
-               "estimator", "shadows", "version", "output"}
+               "estimator", "shadows", "severity_scale", "version", "output"}
 
 
 class _TiltedWall:
@@ -199,6 +199,15 @@ def test_settings_and_layout_errors_are_named(source: Path, tmp_path: Path) -> N
     with pytest.raises(ValueError, match="shadows"):
         build_relit_set(source, out, severities=[1], transform=_transform(shadows=False),
                         progress=False)
+    # A build made at the severity table's version 1 (records without the field) is not
+    # extended at another version.
+    manifest = out / "manifest.jsonl"
+    old = [json.loads(line) for line in manifest.read_text().splitlines()]
+    manifest.write_text("".join(json.dumps({k: v for k, v in r.items() if k != "severity_scale"})
+                                + "\n" for r in old))
+    with pytest.raises(ValueError, match="severity scale 1"):
+        build_relit_set(source, out, severities=[1], transform=_transform(), progress=False)
+    manifest.write_text("".join(json.dumps(r) + "\n" for r in old))
     with pytest.raises(ValueError, match="inside the input folder"):
         build_relit_set(source, source / "relit", transform=_transform(), progress=False)
     Image.new("RGB", (8, 8)).save(source / "cat" / "a.jpg")
