@@ -69,6 +69,8 @@ class RelightConfig:
 
     Attributes:
         severity: 1..5.
+        severity_scale: the severity table's version
+            (:data:`~physlit_aug.lighting.severity.SEVERITY_SCALES`; default the current one).
         p: probability that each sample is relit, in ``[0, 1]``.
         seed: the generator's seed, an int, or None (the transform draws one).
         depth, intrinsics: estimator names, estimator objects or None (the defaults).
@@ -84,6 +86,7 @@ class RelightConfig:
     """
 
     severity: int = 3
+    severity_scale: int = 2  # physlit_aug.lighting.severity.SEVERITY_SCALE_VERSION (checked)
     p: float = 1.0
     seed: int | None = None
     depth: Any = None
@@ -103,6 +106,12 @@ class RelightConfig:
         if isinstance(severity, bool) or not isinstance(severity, int) or (
                 severity not in SEVERITIES):
             raise ConfigError(f"severity must be an integer in 1..5, got {severity!r}")
+        from physlit_aug.lighting.severity import SEVERITY_SCALES
+
+        scale = self.severity_scale
+        if isinstance(scale, bool) or not isinstance(scale, int) or scale not in SEVERITY_SCALES:
+            raise ConfigError(f"severity_scale must be one of {sorted(SEVERITY_SCALES)}, got "
+                              f"{scale!r}")
         if not _is_number(self.p) or not 0.0 <= self.p <= 1.0:
             raise ConfigError(f"p must be a number in [0, 1], got {self.p!r}")
         if self.seed is not None and (isinstance(self.seed, bool)

@@ -331,6 +331,7 @@ def relight_settings(transform: PhysicsRelight, seed: int) -> dict[str, object]:
     """What decides the outputs of :func:`iter_relight` besides the inputs: the seed of the
     draws, the severity, the estimators and the transform's shading options."""
     return {"seed": seed, "severity": transform.severity,
+            "severity_scale": transform.severity_scale,
             "estimator": transform.estimator_identity(), "shadows": transform.shadows,
             "auto_exposure": transform.auto_exposure,
             "fit_smoothness": transform.fit_smoothness}
@@ -382,7 +383,8 @@ def _relight_one(job: Job, out: Path, todo: Sequence[int], seed: int,
         context = transform.prepare(image, scene, fit_lighting(image, scene))
         for k in todo:
             generator = torch.Generator().manual_seed(variant_seed(seed, job.relative, k))
-            params = sample_relight_params(scene, transform.severity, generator, p=1.0)
+            params = sample_relight_params(scene, transform.severity, generator, p=1.0,
+                                           scale=transform.severity_scale)
             relit = keep_grayscale(transform.transform(image, scene, params, context=context),
                                    fmt.grayscale).cpu()
             if fmt.channels in (1, 2):

@@ -58,6 +58,7 @@ from physlit_aug.lighting import (
     sample_relight_params,
     shadow_geometry,
 )
+from physlit_aug.lighting.severity import SEVERITY_SCALE_VERSION
 from physlit_aug.lighting.shadows import SHADOW_STEPS
 from physlit_aug.physics.bounce import SceneBounce
 from physlit_aug.physics.cached import (
@@ -259,6 +260,9 @@ class PhysicsRelight(nn.Module):
         auto_exposure: scale each new lighting so the image's mean luminance changes by exactly
             the draw's ``stops`` (a camera metering the scene, :func:`~physlit_aug.lighting.
             auto_expose`); False: an added lamp or sun also brightens the whole image.
+        severity_scale: the version of the severity table (:data:`~physlit_aug.lighting.severity.
+            SEVERITY_SCALES`; default the current one): what reproduces a relight, a benchmark
+            or a direction bank made at an earlier one.
         fit_smoothness: weight of the smoothness prior in the fit of each image's own lighting
             (:data:`~physlit_aug.relighting.FIT_SMOOTHNESS`, :func:`~physlit_aug.relighting.
             fit_lighting`); 0 is the plain ridge fit.
@@ -314,17 +318,19 @@ class PhysicsRelight(nn.Module):
                  shadows: bool = True, max_side: int = 512, *, auto_exposure: bool = True,
                  fit_smoothness: float = FIT_SMOOTHNESS, mode: str = "physics",
                  directions: Any = None, generator: Any = None,
-                 alpha_range: tuple[float, float] | None = None, compiled: bool = False) -> None:
+                 alpha_range: tuple[float, float] | None = None, compiled: bool = False,
+                 severity_scale: int = SEVERITY_SCALE_VERSION) -> None:
         super().__init__()
         if mode not in ("physics", "latent"):
             raise ConfigError(f"mode must be 'physics' or 'latent', got {mode!r}")
-        config = RelightConfig(severity=severity, p=p, seed=seed, depth=depth,
-                               intrinsics=intrinsics, fov_deg=fov_deg, shadows=shadows,
-                               max_side=max_side, auto_exposure=auto_exposure,
+        config = RelightConfig(severity=severity, severity_scale=severity_scale, p=p, seed=seed,
+                               depth=depth, intrinsics=intrinsics, fov_deg=fov_deg,
+                               shadows=shadows, max_side=max_side, auto_exposure=auto_exposure,
                                fit_smoothness=fit_smoothness, compiled=compiled)
         if config.seed is None:
             config = config.replace(seed=int(torch.randint(0, 2**62, (1,)).item()))
         self.severity = config.severity
+        self.severity_scale = config.severity_scale
         self.p = config.p
         self.seed: int = config.seed  # type: ignore[assignment]  # drawn above when None
         self.depth = config.depth
@@ -362,7 +368,8 @@ class PhysicsRelight(nn.Module):
     def config(self) -> RelightConfig:
         """The settings as one validated :class:`~physlit_aug.config.RelightConfig`, read from
         the attributes (so an attribute set after construction shows here)."""
-        return RelightConfig(severity=self.severity, p=self.p, seed=self.seed, depth=self.depth,
+        return RelightConfig(severity=self.severity, severity_scale=self.severity_scale, p=self.p,
+                             seed=self.seed, depth=self.depth,
                              intrinsics=self.intrinsics, fov_deg=self.fov_deg,
                              shadows=self.shadows, max_side=self.max_side,
                              auto_exposure=self.auto_exposure,
@@ -373,7 +380,9 @@ class PhysicsRelight(nn.Module):
                 f"auto_exposure={self.auto_exposure}"
                 + ("" if self.fit_smoothness == FIT_SMOOTHNESS
                    else f", fit_smoothness={self.fit_smoothness}")
-                + (", compiled=True" if self.compiled else ""))
+                + (", compiled=True" if self.compiled else "")
+                + ("" if self.severity_scale == SEVERITY_SCALE_VERSION
+                   else f", severity_scale={self.severity_scale}"))
 
     @property
     def generator(self) -> torch.Generator:
@@ -437,7 +446,8 @@ class PhysicsRelight(nn.Module):
         params = sample_relight_params(
             scene, self.severity, generator, self.p,
             points=None if context is None else context.points,
-            reference=None if context is None else context.reference)
+            reference=None if context is None else context.reference,
+            scale=self.severity_scale)
         if self.lighting_prior is not None:  # environments from the direction bank's prior
             from physlit_aug.latent.editing import sample_prior_sh
 

@@ -57,6 +57,7 @@ shared fields come from it, so a bank that records no value relights as it was t
 class PhysicsConfig:
     renderer: str = "sh_cook_torrance"
     severity: int = TARGETS.severity
+    severity_scale: int = TARGETS.severity_scale  # the severity table's version
     shadows: bool = TARGETS.shadows
     roughness: float = TARGETS.roughness  # Cook-Torrance targets: the scene's assumed roughness
     f0: float = TARGETS.f0
@@ -145,6 +146,10 @@ def validate_config(config: Config) -> None:
     require(e.retinex_iterations >= 1, "estimators.retinex_iterations must be >= 1")
     require(p.renderer in RENDERERS, f"physics.renderer must be one of {RENDERERS}")
     require(1 <= p.severity <= 5, "physics.severity must be in 1..5")
+    from physlit_aug.lighting.severity import SEVERITY_SCALES
+
+    require(p.severity_scale in SEVERITY_SCALES,
+            f"physics.severity_scale must be one of {sorted(SEVERITY_SCALES)}")
     require(not (p.renderer == "lambert_phong" and m.light_conditioned),
             "physics.renderer lambert_phong pairs each direction with a fixed light: "
             "method.light_conditioned must be false")

@@ -75,7 +75,8 @@ def make_estimators(config: Config, seed: int) -> Estimators:
         decomposer: Any = RetinexDecomposer(iterations=e.retinex_iterations)
     else:
         decomposer = get_decomposer("bundled")
-    relighter = PhysicsRelight(severity=config.physics.severity, seed=seed,
+    relighter = PhysicsRelight(severity=config.physics.severity,
+                               severity_scale=config.physics.severity_scale, seed=seed,
                                intrinsics=decomposer, shadows=config.physics.shadows,
                                fit_smoothness=config.physics.fit_smoothness)
     return Estimators(config=e, relighter=relighter, decomposer=decomposer)
@@ -106,7 +107,7 @@ def direction_params(config: Config) -> RelightParams:
     from physlit_aug.lighting import identity_params, severity_level
 
     k = config.method.num_directions
-    level = severity_level(config.physics.severity)
+    level = severity_level(config.physics.severity, config.physics.severity_scale)
     gen = torch.Generator().manual_seed(config.seed + 78)
     params = identity_params(k)
     azimuth = (torch.arange(k) + 0.5) * (2.0 * level.rotation_deg / k) - level.rotation_deg

@@ -184,9 +184,11 @@ class HeldOutTargets:
 
     def __init__(self, G: Generator, severity: int, embedded: bool, keep_exposure: bool,
                  offset: int = 0, lpips: LPIPS | None = None,
-                 fit_smoothness: float = td.PhysicsConfig.fit_smoothness) -> None:
+                 fit_smoothness: float = td.PhysicsConfig.fit_smoothness,
+                 severity_scale: int = td.PhysicsConfig.severity_scale) -> None:
         self.G, self.embedded, self.offset, self.lpips = G, embedded, offset, lpips
         self.config = td.Config(physics=td.PhysicsConfig(severity=severity,
+                                                         severity_scale=severity_scale,
                                                          keep_exposure=keep_exposure,
                                                          fit_smoothness=fit_smoothness))
         self.estimators = td.make_estimators(self.config, seed=0)  # the trainer's (impl2) targets
@@ -604,6 +606,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--alpha", type=float, default=None,
                         help="edit strength (default: the middle of the bank's training range)")
     parser.add_argument("--severity", type=int, default=4)
+    parser.add_argument("--severity-scale", type=int, default=td.PhysicsConfig.severity_scale,
+                        help="the severity table's version (1: the banks' training scale)")
     parser.add_argument("--vary-exposure", action="store_true",
                         help="targets change the exposure too (stops drawn at --severity)")
     parser.add_argument("--generator", default=None, help="default: the embedded generator")
@@ -646,7 +650,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     results = {}
     lpips = LPIPS(args.vgg_weights, args.lpips_weights) if args.vgg_weights else None
     targets = HeldOutTargets(G, args.severity, embedded, keep_exposure=not args.vary_exposure,
-                             offset=args.first, lpips=lpips, fit_smoothness=args.fit_smoothness)
+                             offset=args.first, lpips=lpips, fit_smoothness=args.fit_smoothness,
+                             severity_scale=args.severity_scale)
     for bank_path in args.banks:
         path = Path(bank_path)
         results[_name(path)] = evaluate_bank(path, G, args.seeds, args.severity, args.alpha,
@@ -674,7 +679,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     command = ["python", "-m", "training.eval_directions",
                *(sys.argv[1:] if argv is None else argv)]
     setup = {"command": shlex.join(command), "latents": args.seeds, "first": args.first,
-             "severity": args.severity, "fit_smoothness": args.fit_smoothness,
+             "severity": args.severity, "severity_scale": args.severity_scale,
+             "fit_smoothness": args.fit_smoothness,
              "exposure": "varied" if args.vary_exposure else "kept",
              "generator": args.generator or "embedded",
              "oracle_relightings": args.oracle_relightings if embedded else 0,

@@ -182,14 +182,13 @@ def albumentations_test_set(images: Tensor, seed: int = 7) -> dict[str, Tensor]:
 def cache_key(train: Split, test: Split, draws: int, severity: int = PHYSICS_SEVERITY) -> str:
     estimator = physics_transform().estimator_identity()
     import physlit_aug as pa
-    from physlit_aug.transforms import RELIGHT_MODEL_VERSION
-
     from physlit_aug.lighting.severity import SEVERITY_SCALE_VERSION
+    from physlit_aug.transforms import RELIGHT_MODEL_VERSION
 
     text = json.dumps([CACHE_FORMAT, train.seeds, test.seeds, draws, severity,
                        estimator, pa.__version__, RELIGHT_MODEL_VERSION,
-                       list(BENCH_SEVERITIES), list(BRIGHTNESS_LEVELS)]
-                      + [SEVERITY_SCALE_VERSION])
+                       list(BENCH_SEVERITIES), list(BRIGHTNESS_LEVELS),
+                       SEVERITY_SCALE_VERSION])
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 

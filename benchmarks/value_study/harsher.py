@@ -30,17 +30,10 @@ from benchmarks.value_study.data import load_data, to_uint8
 from benchmarks.value_study.run import correlations, rescore
 from benchmarks.value_study.scenes import TRAIN_FAMILY
 from physlit_aug.lighting import sampling
-from physlit_aug.lighting.severity import SeverityLevel
+from physlit_aug.lighting.severity import SEVERITY_SCALES, SeverityLevel
 
-VERSION_1_LEVELS = {
-    1: SeverityLevel(15.0, 5.0, 0.25, 15.0, 0.25, 0.15, 0.10, 0.30, 0.3, 0.3),
-    2: SeverityLevel(30.0, 10.0, 0.50, 30.0, 0.50, 0.30, 0.20, 0.50, 0.5, 0.5),
-    3: SeverityLevel(60.0, 20.0, 1.00, 60.0, 0.75, 0.50, 0.30, 0.70, 0.8, 0.8),
-    4: SeverityLevel(90.0, 30.0, 1.50, 100.0, 1.00, 0.65, 0.40, 0.85, 1.2, 1.2),
-    5: SeverityLevel(135.0, 40.0, 2.00, 150.0, 1.50, 0.80, 0.50, 1.00, 1.6, 1.6),
-}
-"""The severity table's version 1 (``physlit_aug.lighting.severity``'s version 2 keeps its 5 as
-3 and its 2 as 1)."""
+VERSION_1_LEVELS = SEVERITY_SCALES[1]
+"""The severity table's version 1 (version 2 keeps its 5 as 3 and its 2 as 1)."""
 
 EXTRAPOLATED = {
     6: SeverityLevel(180.0, 50.0, 2.50, 200.0, 2.00, 0.90, 0.60, 1.00, 2.2, 2.2),

@@ -284,8 +284,8 @@ def journal_key(config: Config, data: StudyData) -> str:
     if settings["architecture"] == "small":  # journals written before there was a choice
         del settings["architecture"]
     text = json.dumps([settings, data.train.seeds, data.test.seeds, data.info.get("estimator"),
-                       sorted(data.test_sets), RELIGHT_MODEL_VERSION]
-                      + [SEVERITY_SCALE_VERSION])
+                       sorted(data.test_sets), RELIGHT_MODEL_VERSION,
+                       SEVERITY_SCALE_VERSION])
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 

@@ -38,6 +38,7 @@ from physlit_aug.config import RelightConfig
 from physlit_aug.estimators.depth import GivenDepth
 from physlit_aug.image_types import to_batch
 from physlit_aug.lighting import RelightParams, sample_relight_params
+from physlit_aug.lighting.severity import SEVERITY_SCALE_VERSION
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.relighting import FIT_SMOOTHNESS
 
@@ -143,10 +144,12 @@ class PhysicsRelight(ImageOnlyTransform):
                  fov_deg: float | None = None, shadows: bool = True, max_side: int = 512,
                  depth_holes: Literal["error", "fill"] = "fill", p: float = 0.5,
                  auto_exposure: bool = True, compiled: bool = False,
-                 fit_smoothness: float = FIT_SMOOTHNESS) -> None:
+                 fit_smoothness: float = FIT_SMOOTHNESS,
+                 severity_scale: int = SEVERITY_SCALE_VERSION) -> None:
         # Checked by the configuration every adapter shares (physlit_aug.config), before
         # albumentations sees p: the same arguments are refused with the same messages.
-        config = RelightConfig(severity=severity, p=p, depth=depth, intrinsics=intrinsics,
+        config = RelightConfig(severity=severity, severity_scale=severity_scale, p=p,
+                               depth=depth, intrinsics=intrinsics,
                                fov_deg=fov_deg, shadows=shadows, max_side=max_side,
                                auto_exposure=auto_exposure, fit_smoothness=fit_smoothness,
                                compiled=compiled, depth_holes=depth_holes)
@@ -162,7 +165,7 @@ class PhysicsRelight(ImageOnlyTransform):
 
     def get_transform_init_args_names(self) -> tuple[str, ...]:
         return ("severity", "depth", "intrinsics", "fov_deg", "shadows", "max_side",
-                "depth_holes", "auto_exposure", "compiled", "fit_smoothness")
+                "depth_holes", "auto_exposure", "compiled", "fit_smoothness", "severity_scale")
 
     def _scene(self, image: np.ndarray, depth: np.ndarray | None) -> SceneEstimate:
         rgb, _, _ = to_batch("image", image)
@@ -181,7 +184,8 @@ class PhysicsRelight(ImageOnlyTransform):
         depth = data.get("depth")
         scene = self._scene(image, depth)
         generator = torch.Generator().manual_seed(params["relight_seed"])
-        drawn = sample_relight_params(scene, self.config.severity, generator, p=1.0)
+        drawn = sample_relight_params(scene, self.config.severity, generator, p=1.0,
+                                      scale=self.config.severity_scale)
         self._scene_cache = (image, scene) if "image" in data else None
         return {"relight_params": drawn.as_dict()}
 

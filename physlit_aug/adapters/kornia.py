@@ -37,6 +37,7 @@ from physlit_aug.config import RelightConfig
 from physlit_aug.image_types import to_batch
 from physlit_aug.lighting.parameters import RelightParams
 from physlit_aug.lighting.sampling import DRAWS, sample_relight_params
+from physlit_aug.lighting.severity import SEVERITY_SCALE_VERSION
 from physlit_aug.physics.fitting import FIT_SMOOTHNESS
 
 __all__ = ["PhysicsRelight"]
@@ -77,8 +78,9 @@ class PhysicsRelight(IntensityAugmentationBase2D):
                  max_side: int = 512, *, auto_exposure: bool = True,
                  fit_smoothness: float = FIT_SMOOTHNESS, compiled: bool = False,
                  p_batch: float = 1.0, same_on_batch: bool = False,
-                 keepdim: bool = False) -> None:
-        config = RelightConfig(severity=severity, p=p, depth=depth, intrinsics=intrinsics,
+                 keepdim: bool = False, severity_scale: int = SEVERITY_SCALE_VERSION) -> None:
+        config = RelightConfig(severity=severity, severity_scale=severity_scale, p=p,
+                               depth=depth, intrinsics=intrinsics,
                                fov_deg=fov_deg, shadows=shadows, max_side=max_side,
                                auto_exposure=auto_exposure, fit_smoothness=fit_smoothness,
                                compiled=compiled)
@@ -88,7 +90,7 @@ class PhysicsRelight(IntensityAugmentationBase2D):
         # Estimates and relights; its own generator is never used (the draws come from
         # generate_parameters), and kornia's gate decides which samples are relit.
         self.relight = core.PhysicsRelight.from_config(config.replace(p=1.0, seed=0))
-        self.flags = {"severity": config.severity}
+        self.flags = {"severity": config.severity, "severity_scale": config.severity_scale}
         self.last_params: RelightParams | None = None  # the lights of the last call
 
     def __repr__(self) -> str:
@@ -109,7 +111,8 @@ class PhysicsRelight(IntensityAugmentationBase2D):
         rgb, _, _ = to_batch("image", input)
         scene = self.relight.estimate_scene(rgb)
         relight = sample_relight_params(scene, flags["severity"], None, p=1.0,
-                                        uniforms=params["relight_uniforms"])
+                                        uniforms=params["relight_uniforms"],
+                                        scale=flags["severity_scale"])
         if "batch_prob" in params and not (self.p == 1.0 and self.p_batch == 1.0):
             applied = params["batch_prob"].to(relight.applied.device) > 0.5
             relight = dataclasses.replace(relight, applied=applied)

@@ -54,6 +54,7 @@ from physlit_aug.config import RelightConfig
 from physlit_aug.estimators.depth import GivenDepth
 from physlit_aug.image_types import to_batch
 from physlit_aug.lighting import RelightParams
+from physlit_aug.lighting.severity import SEVERITY_SCALE_VERSION
 from physlit_aug.physics.scene import SceneEstimate
 from physlit_aug.relighting import FIT_SMOOTHNESS
 
@@ -250,9 +251,11 @@ class PhysicsRelight(v2.Transform):
                  depth: Any = None, intrinsics: Any = None, fov_deg: float | None = None,
                  shadows: bool = True, max_side: int = 512, depth_holes: str = "fill", *,
                  auto_exposure: bool = True, compiled: bool = False,
-                 fit_smoothness: float = FIT_SMOOTHNESS) -> None:
+                 fit_smoothness: float = FIT_SMOOTHNESS,
+                 severity_scale: int = SEVERITY_SCALE_VERSION) -> None:
         super().__init__()
-        config = RelightConfig(severity=severity, p=p, seed=seed, depth=depth,
+        config = RelightConfig(severity=severity, severity_scale=severity_scale, p=p, seed=seed,
+                               depth=depth,
                                intrinsics=intrinsics, fov_deg=fov_deg, shadows=shadows,
                                max_side=max_side, auto_exposure=auto_exposure,
                                fit_smoothness=fit_smoothness, compiled=compiled,

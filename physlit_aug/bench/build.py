@@ -64,7 +64,6 @@ from physlit_aug.files import (
 )
 from physlit_aug.image_types import ImageFormat, from_batch, keep_grayscale, read_image, to_batch
 from physlit_aug.lighting import RelightParams, sample_relight_params, severity_level
-from physlit_aug.lighting.severity import SEVERITY_SCALE_VERSION
 from physlit_aug.relighting import fit_lighting
 from physlit_aug.transforms import PhysicsRelight
 
@@ -208,18 +207,18 @@ def _relit_pixels(transform: PhysicsRelight, image: Tensor, fmt: ImageFormat,
 
 
 def _check_records(records: Sequence[dict[str, Any]], seed: int, identity: str,
-                   shadows: bool, out: Path) -> None:
+                   shadows: bool, scale: int, out: Path) -> None:
     """Refuse to extend a build made with other settings (its outputs would be mixed); a record
     without ``severity_scale`` was made at version 1 of the severity table."""
     for record in records:
         found = (record.get("seed"), record.get("estimator"), record.get("shadows"),
                  record.get("severity_scale", 1))
-        if found != (seed, identity, shadows, SEVERITY_SCALE_VERSION):
+        if found != (seed, identity, shadows, scale):
             raise ValueError(
                 f"{out} holds a build with seed={found[0]}, estimator={found[1]!r}, "
                 f"shadows={found[2]}, severity scale {found[3]} but this run has seed={seed}, "
-                f"estimator={identity!r}, shadows={shadows}, severity scale "
-                f"{SEVERITY_SCALE_VERSION}; use a new output folder (or the same settings)")
+                f"estimator={identity!r}, shadows={shadows}, severity scale {scale}; use a new "
+                f"output folder (or the same settings: PhysicsRelight(severity_scale=...))")
 
 
 def _check_layout(source: Path, out: Path, jobs: Sequence[Job]) -> None:
@@ -291,7 +290,7 @@ def iter_relit_set(src: str | Path, out: str | Path, severities: Sequence[int] =
     if manifest.exists():
         read_manifest(manifest, repair=True)
     previous = read_manifests(out)
-    _check_records(previous, seed, identity, transform.shadows, out)
+    _check_records(previous, seed, identity, transform.shadows, transform.severity_scale, out)
     recorded = {record["output"] for record in previous}
 
     with open(manifest, "a", encoding="utf-8") as handle:
@@ -330,7 +329,8 @@ def _build_source(job: Job, out: Path, paths: Mapping[int, Path], todo: Sequence
         path = paths[severity]
         draw_seed = variant_seed(seed, job.relative, severity)
         generator = torch.Generator().manual_seed(draw_seed)
-        params = sample_relight_params(scene, severity, generator, p=1.0)
+        params = sample_relight_params(scene, severity, generator, p=1.0,
+                                       scale=transform.severity_scale)
         written = not path.exists()
         if written:
             save_png_atomic(_relit_pixels(transform, image, fmt, scene, params, context), path)
@@ -347,7 +347,7 @@ def _build_source(job: Job, out: Path, paths: Mapping[int, Path], todo: Sequence
                 "params": params.as_dict(),
                 "estimator": identity,
                 "shadows": transform.shadows,
-                "severity_scale": SEVERITY_SCALE_VERSION,
+                "severity_scale": transform.severity_scale,
                 "version": __version__,
                 "output": relative_out,
             }
@@ -452,7 +452,8 @@ def relight_corrupt(image: Any, severity: int, seed: int = 0,
     rgb, alpha, fmt = to_batch("image", image)
     scene = transform.estimate_scene(rgb)
     generator = torch.Generator().manual_seed(variant_seed(seed, Path(), severity))
-    params = sample_relight_params(scene, severity, generator, p=1.0)
+    params = sample_relight_params(scene, severity, generator, p=1.0,
+                                   scale=transform.severity_scale)
     out = transform.transform(rgb, scene, params)
     return from_batch(out, alpha, fmt)
 

@@ -60,6 +60,7 @@ class BankPhysics:
     direction trainer's ``physics`` section takes its defaults from these."""
 
     severity: int = 4
+    severity_scale: int = 2  # physlit_aug.lighting.severity.SEVERITY_SCALE_VERSION (tested)
     shadows: bool = True
     roughness: float = 0.4
     f0: float = 0.04
@@ -70,6 +71,10 @@ class BankPhysics:
 UNRECORDED_FIT_SMOOTHNESS = 0.0
 """``fit_smoothness`` of a bank whose training config does not record one: such banks were
 trained with the plain ridge fit, before the fit had its smoothness prior."""
+
+UNRECORDED_SEVERITY_SCALE = 1
+"""``severity_scale`` of a bank whose training config does not record one: such banks were
+trained before the severity table had versions (version 1)."""
 
 
 class RelightContextLike(Protocol):
@@ -157,9 +162,11 @@ def physics_draw(relighter: PhysicsRelighter, scene: SceneEstimate,
 def trained_physics(bank: DirectionBank) -> dict[str, Any]:
     """The physics targets ``bank`` was trained with, as a dict of :class:`BankPhysics`'s fields:
     those its training config records, :class:`BankPhysics`'s defaults for the others, and
-    :data:`UNRECORDED_FIT_SMOOTHNESS` where it records no ``fit_smoothness``."""
+    :data:`UNRECORDED_FIT_SMOOTHNESS` where it records no ``fit_smoothness``,
+    :data:`UNRECORDED_SEVERITY_SCALE` where it records no ``severity_scale``."""
     recorded = bank.training_config.get("config", {}).get("physics", {})
-    physics = dataclasses.asdict(BankPhysics(fit_smoothness=UNRECORDED_FIT_SMOOTHNESS))
+    physics = dataclasses.asdict(BankPhysics(fit_smoothness=UNRECORDED_FIT_SMOOTHNESS,
+                                             severity_scale=UNRECORDED_SEVERITY_SCALE))
     if isinstance(recorded, Mapping):
         physics.update({k: recorded[k] for k in physics if k in recorded})
     return physics
@@ -242,7 +249,9 @@ class LatentEditor(nn.Module):
                                 "physlit_aug.latent.relight.LatentRelight")
             # Seeded afresh from the caller's stream before every draw (conditions).
             self.relighter = relighter_factory(
-                severity=int(self.physics["severity"]), shadows=bool(self.physics["shadows"]),
+                severity=int(self.physics["severity"]),
+                severity_scale=int(self.physics["severity_scale"]),
+                shadows=bool(self.physics["shadows"]),
                 fit_smoothness=float(self.physics["fit_smoothness"]), seed=0)
 
     @torch.no_grad()

@@ -21,7 +21,7 @@ from physlit_aug.lighting.parameters import (
     RelightParams,
     white_balanced_rgb,
 )
-from physlit_aug.lighting.severity import severity_level
+from physlit_aug.lighting.severity import SEVERITY_SCALE_VERSION, severity_level
 from physlit_aug.physics.color import luminance
 from physlit_aug.physics.geometry import depth_to_points
 from physlit_aug.physics.scene import SceneEstimate
@@ -54,7 +54,8 @@ def reference_irradiance(scene: SceneEstimate) -> Tensor:
 def sample_relight_params(scene: SceneEstimate, severity: int, generator: torch.Generator | None,
                           p: float = 1.0, points: Tensor | None = None,
                           reference: Tensor | None = None,
-                          uniforms: Tensor | None = None) -> RelightParams:
+                          uniforms: Tensor | None = None,
+                          scale: int = SEVERITY_SCALE_VERSION) -> RelightParams:
     """Draw relighting parameters for every image of ``scene`` at ``severity`` (1..5).
 
     Random numbers come only from ``generator`` (CPU), in a fixed order, so a seed reproduces a
@@ -72,11 +73,13 @@ def sample_relight_params(scene: SceneEstimate, severity: int, generator: torch.
             ``generator`` (one row per sample; the kornia adapter draws them in its
             ``generate_parameters``); ``uniforms[i]`` gives sample ``i`` what a draw of the
             one-image batch ``i`` would give with the same numbers.
+        scale: the severity table's version (:data:`~physlit_aug.lighting.severity.
+            SEVERITY_SCALES`; default the current one).
 
     Returns:
         :class:`RelightParams` on the scene's device.
     """
-    level = severity_level(severity)
+    level = severity_level(severity, scale)
     if not 0.0 <= p <= 1.0:
         raise ValueError(f"p must be in [0, 1], got {p}")
     batch = scene.batch_size

@@ -62,17 +62,40 @@ class SeverityLevel:
     sun_share: float
 
 
-SEVERITY_LEVELS: dict[int, SeverityLevel] = {
-    1: SeverityLevel(30.0, 10.0, 0.50, 30.0, 0.50, 0.30, 0.20, 0.50, 0.5, 0.5),
-    2: SeverityLevel(75.0, 25.0, 1.25, 80.0, 0.90, 0.60, 0.35, 0.80, 1.0, 1.0),
-    3: SeverityLevel(135.0, 40.0, 2.00, 150.0, 1.50, 0.80, 0.50, 1.00, 1.6, 1.6),
-    4: SeverityLevel(180.0, 55.0, 2.75, 240.0, 2.25, 0.95, 0.65, 1.00, 2.6, 2.6),
-    5: SeverityLevel(180.0, 70.0, 3.50, 350.0, 3.00, 1.00, 0.80, 1.00, 4.0, 4.0),
+SEVERITY_SCALES: dict[int, dict[int, SeverityLevel]] = {
+    1: {
+        1: SeverityLevel(15.0, 5.0, 0.25, 15.0, 0.25, 0.15, 0.10, 0.30, 0.3, 0.3),
+        2: SeverityLevel(30.0, 10.0, 0.50, 30.0, 0.50, 0.30, 0.20, 0.50, 0.5, 0.5),
+        3: SeverityLevel(60.0, 20.0, 1.00, 60.0, 0.75, 0.50, 0.30, 0.70, 0.8, 0.8),
+        4: SeverityLevel(90.0, 30.0, 1.50, 100.0, 1.00, 0.65, 0.40, 0.85, 1.2, 1.2),
+        5: SeverityLevel(135.0, 40.0, 2.00, 150.0, 1.50, 0.80, 0.50, 1.00, 1.6, 1.6),
+    },
+    2: {
+        1: SeverityLevel(30.0, 10.0, 0.50, 30.0, 0.50, 0.30, 0.20, 0.50, 0.5, 0.5),
+        2: SeverityLevel(75.0, 25.0, 1.25, 80.0, 0.90, 0.60, 0.35, 0.80, 1.0, 1.0),
+        3: SeverityLevel(135.0, 40.0, 2.00, 150.0, 1.50, 0.80, 0.50, 1.00, 1.6, 1.6),
+        4: SeverityLevel(180.0, 55.0, 2.75, 240.0, 2.25, 0.95, 0.65, 1.00, 2.6, 2.6),
+        5: SeverityLevel(180.0, 70.0, 3.50, 350.0, 3.00, 1.00, 0.80, 1.00, 4.0, 4.0),
+    },
 }
+"""Every version of the table, by version: what a relight, a benchmark build or a direction
+bank made at an earlier version draws with (``severity_scale=``)."""
+
+SEVERITY_LEVELS: dict[int, SeverityLevel] = SEVERITY_SCALES[SEVERITY_SCALE_VERSION]
+"""The current table (the module's)."""
 
 
-def severity_level(severity: int) -> SeverityLevel:
-    """The :class:`SeverityLevel` for ``severity`` in 1..5; a clear error otherwise."""
+def check_severity_scale(scale: int) -> int:
+    """``scale`` if it is a version of :data:`SEVERITY_SCALES`; a clear error otherwise."""
+    if isinstance(scale, bool) or not isinstance(scale, int) or scale not in SEVERITY_SCALES:
+        raise ValueError(f"severity_scale must be one of {sorted(SEVERITY_SCALES)}, got "
+                         f"{scale!r}")
+    return scale
+
+
+def severity_level(severity: int, scale: int = SEVERITY_SCALE_VERSION) -> SeverityLevel:
+    """The :class:`SeverityLevel` for ``severity`` in 1..5 of the table's version ``scale``; a
+    clear error otherwise."""
     if isinstance(severity, bool) or not isinstance(severity, int) or severity not in SEVERITIES:
         raise ValueError(f"severity must be an integer in 1..5, got {severity!r}")
-    return SEVERITY_LEVELS[severity]
+    return SEVERITY_SCALES[check_severity_scale(scale)][severity]

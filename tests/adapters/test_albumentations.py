@@ -223,7 +223,7 @@ def test_serialisation_round_trip() -> None:
     t = PhysicsRelight(severity=2, intrinsics="retinex", fov_deg=55.0, shadows=False, p=0.75)
     assert t.get_transform_init_args_names() == (
         "severity", "depth", "intrinsics", "fov_deg", "shadows", "max_side", "depth_holes",
-        "auto_exposure", "compiled", "fit_smoothness")
+        "auto_exposure", "compiled", "fit_smoothness", "severity_scale")
     saved = json.loads(json.dumps(A.to_dict(A.Compose([t]))))
     entry = saved["transform"]["transforms"][0]
     assert entry["__class_fullname__"] == "physlit_aug.adapters.albumentations.PhysicsRelight"
@@ -268,7 +268,8 @@ def test_robust_lighting_is_the_value_study_arm_and_behaves_like_a_compose() -> 
     fast = RetinexDecomposer(iterations=3, levels=1)
     preset = robust_lighting(intrinsics=fast)
     first, *rest = preset.transforms
-    assert isinstance(first, PhysicsRelight) and first.severity == PHYSICS_SEVERITY and first.p == PHYSICS_P
+    assert isinstance(first, PhysicsRelight) and first.p == PHYSICS_P
+    assert first.severity == PHYSICS_SEVERITY
     study = albumentations_pipeline(seed=0).transforms
     assert [type(t) for t in rest] == [type(t) for t in study]
     assert [t.p for t in rest] == [t.p for t in study]

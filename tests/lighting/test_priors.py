@@ -498,3 +498,35 @@ def test_the_default_fit_explains_a_room_without_ringing_into_unseen_orientation
     # measured: seen 0.73 -> 0.16, turned by 60 deg 0.94 -> 0.46
     assert seen < 0.25 and seen < 0.4 * plain_seen
     assert turned < 0.6 * plain_turned
+
+
+def test_every_severity_scale_draws_its_own_table_and_transforms_carry_theirs() -> None:
+    """Version 2's 3 is version 1's 5 (the same draw for the same numbers); a transform or an
+    adapter at severity_scale=1 draws version 1's levels; the configuration's default is the
+    current version; an unknown version is refused by name."""
+    from physlit_aug.config import RelightConfig
+    from physlit_aug.latent.editing import BankPhysics
+    from physlit_aug.lighting.severity import (
+        SEVERITY_SCALE_VERSION,
+        SEVERITY_SCALES,
+        severity_level,
+    )
+
+    assert SEVERITY_SCALES[2][3] == SEVERITY_SCALES[1][5]
+    assert SEVERITY_SCALES[2][1] == SEVERITY_SCALES[1][2]
+    assert RelightConfig().severity_scale == SEVERITY_SCALE_VERSION
+    assert BankPhysics().severity_scale == SEVERITY_SCALE_VERSION
+    scene, _, _ = _scene_and_image(batch=4)
+    new = sample_relight_params(scene, 3, torch.Generator().manual_seed(5))
+    old = sample_relight_params(scene, 5, torch.Generator().manual_seed(5), scale=1)
+    torch.testing.assert_close(new.azimuth_deg, old.azimuth_deg)
+    torch.testing.assert_close(new.lamp_intensity, old.lamp_intensity)
+    transform = PhysicsRelight(severity=5, seed=2, severity_scale=1)
+    drawn = transform.make_params(scene)
+    bound = severity_level(5, scale=1).rotation_deg
+    assert float(drawn.azimuth_deg.abs().max()) <= bound
+    assert "severity_scale=1" in repr(transform)
+    with pytest.raises(ValueError, match="severity_scale must be one of"):
+        severity_level(3, scale=7)
+    with pytest.raises(Exception, match="severity_scale must be one of"):
+        PhysicsRelight(severity_scale=0)

@@ -401,8 +401,13 @@ def test_the_bundled_bank_is_the_impl2_config_run() -> None:
     from physlit_aug.latent.relight import DEFAULT_DIRECTIONS_PATH
 
     bank = DirectionBank.load(DEFAULT_DIRECTIONS_PATH)
-    # Read back through today's config (keys added since take their defaults).
-    recorded = td.as_dict(parse_section(td.Config, bank.training_config["config"]))
+    # Read back through today's config (keys added since take their defaults; a bank that
+    # records no severity scale was trained at version 1).
+    from physlit_aug.latent.editing import UNRECORDED_SEVERITY_SCALE
+
+    config = dict(bank.training_config["config"])
+    config["physics"] = {"severity_scale": UNRECORDED_SEVERITY_SCALE, **config["physics"]}
+    recorded = td.as_dict(parse_section(td.Config, config))
     shipped = td.as_dict(td.load_config(CONFIGS / "impl2.yaml"))
     for section in ("method", "estimators", "physics", "train", "loss"):
         assert recorded[section] == shipped[section], section
@@ -412,3 +417,5 @@ def test_the_bundled_bank_is_the_impl2_config_run() -> None:
     from physlit_aug.relighting import FIT_SMOOTHNESS
 
     assert trained_physics(bank)["fit_smoothness"] == FIT_SMOOTHNESS
+    # ... and draws at the severity table it was trained at (version 1: it records none).
+    assert trained_physics(bank)["severity_scale"] == 1

@@ -30,6 +30,7 @@ estimators:
 physics:
   renderer: sh_cook_torrance
   severity: 4
+  severity_scale: 1          # the severity table's version the bundled bank was trained at
   shadows: true
   roughness: 0.4
   f0: 0.04
