@@ -28,6 +28,7 @@ from physlit_aug.cli_common import (
     torch_device,
     user_errors,
 )
+from physlit_aug.lighting.severity import SEVERITY_SCALE_VERSION, SEVERITY_SCALES
 
 
 def _severity(text: str) -> int:
@@ -70,7 +71,8 @@ def _cmd_relight(args: argparse.Namespace) -> int:
     shard = args.shard if args.shard is not None else shard_from_env()
     transform = PhysicsRelight(severity=args.severity, seed=args.seed, depth=args.depth,
                                intrinsics=args.intrinsics, fov_deg=args.fov,
-                               shadows=not args.no_shadows, max_side=args.max_side)
+                               shadows=not args.no_shadows, max_side=args.max_side,
+                               severity_scale=args.severity_scale)
     summary = RunSummary()
     try:
         for step in iter_relight(args.inputs, args.out, variants=args.variants,
@@ -130,6 +132,9 @@ def build_parser() -> argparse.ArgumentParser:
     relight.add_argument("--out", required=True, help="output folder (not inside an input)")
     relight.add_argument("--variants", type=positive_int, default=4, help="copies per image")
     relight.add_argument("--severity", type=_severity, default=3, help="1..5")
+    relight.add_argument("--severity-scale", type=int, default=SEVERITY_SCALE_VERSION,
+                         choices=sorted(SEVERITY_SCALES),
+                         help="version of the severity table (the current one unless reproducing)")
     relight.add_argument("--seed", type=int, default=0, help="base seed of the draws")
     relight.add_argument("--device", type=torch_device, default="cpu",
                          help="torch device to estimate and relight on (cpu, cuda, cuda:1, ...)")

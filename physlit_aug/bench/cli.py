@@ -25,6 +25,7 @@ from physlit_aug.cli_common import (
     torch_device,
     user_errors,
 )
+from physlit_aug.lighting.severity import SEVERITY_SCALE_VERSION, SEVERITY_SCALES
 
 __all__ = ["EXIT_INTERRUPTED", "EXIT_USAGE", "add_bench_parser"]
 
@@ -46,7 +47,7 @@ def _cmd_bench_build(args: argparse.Namespace) -> int:
         shard = args.shard if args.shard is not None else shard_from_env()
         transform = PhysicsRelight(seed=args.seed, depth=args.depth, intrinsics=args.intrinsics,
                                    fov_deg=args.fov, shadows=not args.no_shadows,
-                                   max_side=args.max_side)
+                                   max_side=args.max_side, severity_scale=args.severity_scale)
         for step in iter_relit_set(args.src, args.out, severities=args.severities,
                                    seed=args.seed, transform=transform, shard=shard,
                                    progress=not args.quiet, strict=args.strict):
@@ -162,6 +163,9 @@ def add_bench_parser(commands: Any) -> argparse.ArgumentParser:
     build.add_argument("--severities", type=severities, default=SEVERITIES,
                        help="e.g. 1-5 or 1,3,5")
     build.add_argument("--seed", type=int, default=0, help="base seed of the draws")
+    build.add_argument("--severity-scale", type=int, default=SEVERITY_SCALE_VERSION,
+                       choices=sorted(SEVERITY_SCALES),
+                       help="version of the severity table (a build is extended only at its own)")
     add_estimator_arguments(build)
     add_file_job_arguments(build)
     build.set_defaults(run=_cmd_bench_build)
