@@ -551,8 +551,9 @@ def reading(stats: dict[str, dict[int, ChangeStats]], gain_lift: float,
         f"severities can swap).\n\nThe figure shows one draw per severity: "
         + "; ".join(f"severity {s}: {text}" for s, text in zip(SEVERITIES, figure_draws,
                                                               strict=True))
-        + ". Positive stops brighten; at severity 5 (up to +2 stops) bright regions clip "
-        "toward white, as a photo of the scene exposed that much longer would.")
+        + f". Positive stops brighten; at severity 5 (up to +{SEVERITY_LEVELS[5].stops:g} stops) "
+        "bright regions clip toward white, as a photo of the scene exposed that much longer "
+        "would.")
 
 
 def write_comparison(path: Path, stats: dict[str, dict[int, ChangeStats]],
