@@ -55,8 +55,9 @@ CANDIDATES = {
 """The benchmarks compared, fixed before any was scored."""
 
 
-def extended_level(severity: int) -> SeverityLevel:
-    """:data:`VERSION_1_LEVELS` and :data:`EXTRAPOLATED`."""
+def extended_level(severity: int, scale: int = 1) -> SeverityLevel:
+    """:data:`VERSION_1_LEVELS` and :data:`EXTRAPOLATED` (whatever table ``scale`` names: this
+    experiment is version 1's)."""
     return {**VERSION_1_LEVELS, **EXTRAPOLATED}[severity]
 
 
