@@ -22,10 +22,18 @@ from physlit_aug.lighting.priors import (
     scale_change,
     shadow_geometry,
 )
-from physlit_aug.lighting.severity import SEVERITY_LEVELS, SeverityLevel, severity_level
+from physlit_aug.lighting.severity import (
+    SEVERITY_LEVELS,
+    SEVERITY_SCALE_VERSION,
+    SEVERITY_SCALES,
+    SeverityLevel,
+    severity_level,
+)
 
 __all__ = [
     "SEVERITY_LEVELS",
+    "SEVERITY_SCALES",
+    "SEVERITY_SCALE_VERSION",
     "MeterGrid",
     "RelightParams",
     "SeverityLevel",
