@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from physlit_aug.estimators.depth import HOLE_POLICIES
+from physlit_aug.lighting.severity import SEVERITIES, SEVERITY_SCALE_VERSION, SEVERITY_SCALES
 from physlit_aug.physics.fitting import FIT_SMOOTHNESS
 
 MIN_MAX_SIDE = 16
@@ -86,7 +87,7 @@ class RelightConfig:
     """
 
     severity: int = 3
-    severity_scale: int = 2  # physlit_aug.lighting.severity.SEVERITY_SCALE_VERSION (checked)
+    severity_scale: int = SEVERITY_SCALE_VERSION
     p: float = 1.0
     seed: int | None = None
     depth: Any = None
@@ -100,14 +101,10 @@ class RelightConfig:
     depth_holes: str = "fill"
 
     def __post_init__(self) -> None:
-        from physlit_aug.lighting.severity import SEVERITIES
-
         severity = self.severity
         if isinstance(severity, bool) or not isinstance(severity, int) or (
                 severity not in SEVERITIES):
             raise ConfigError(f"severity must be an integer in 1..5, got {severity!r}")
-        from physlit_aug.lighting.severity import SEVERITY_SCALES
-
         scale = self.severity_scale
         if isinstance(scale, bool) or not isinstance(scale, int) or scale not in SEVERITY_SCALES:
             raise ConfigError(f"severity_scale must be one of {sorted(SEVERITY_SCALES)}, got "

@@ -105,7 +105,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     clean = data.test.images[TRAIN_FAMILY]
     sets = relit_copies(clean, (*sorted(VERSION_1_LEVELS), *sorted(EXTRAPOLATED)))
     scored = rescore(results, args.out, sets, data)
-    # (rescore averages every "harsh sN" into "harsh mean"; the candidates are set here.)
     for entries in scored["models"].values():
         for model in entries:
             s = model["scores"]

@@ -430,9 +430,8 @@ def rescore(results: dict[str, Any], root: Path, sets: dict[str, Tensor],
             data: StudyData) -> dict[str, Any]:
     """``results`` (of :func:`run_study` with ``root``) with every kept model also scored on
     ``sets`` (name -> uint8 images of the test scenes, in the test set's order), and the
-    correlations recomputed: a new synthetic benchmark is ranked against the true shift without
-    training again. Names ending in `` sN`` are averaged into ``"<group> mean"`` as in
-    :func:`evaluate_sets`."""
+    correlations recomputed with them: a new synthetic benchmark is ranked against the true
+    shift without training again."""
     config = Config(**{k: tuple(v) if isinstance(v, list) else v
                        for k, v in results["config"].items()})
     folder = root / f"models-{journal_key(config, data)}"
@@ -444,15 +443,9 @@ def rescore(results: dict[str, Any], root: Path, sets: dict[str, Tensor],
             model = load_model(model_path(folder, task, entry["arm"], entry["seed"],
                                           entry["epochs"]), task, config.architecture)
             extra = {name: score(model, task, images, labels) for name, images in sets.items()}
-            groups = {name.rsplit(" s", 1)[0] for name in extra if " s" in name}
-            for group in groups:
-                extra[f"{group} mean"] = float(np.mean(
-                    [v for k, v in extra.items() if k.startswith(f"{group} s")]))
             updated.append({**entry, "scores": {**entry["scores"], **extra}})
         models[task] = updated
-    names = sorted({n for entries in models.values() for m in entries for n in m["scores"]}
-                   - set(next(iter(results["models"].values()))[0]["scores"]))
-    correlation = {t: correlations(m, extra=names) for t, m in models.items()}
+    correlation = {t: correlations(m, extra=sorted(sets)) for t, m in models.items()}
     return {**results, "models": models, "correlation": correlation,
             "rescored_sets": sorted(sets)}
 

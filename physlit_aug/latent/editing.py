@@ -40,7 +40,7 @@ from physlit_aug.latent.directions import DirectionBank, scene_centre
 from physlit_aug.latent.inversion import DEFAULT_STEPS, invert
 from physlit_aug.latent.loaders import load_generator
 from physlit_aug.latent.stylegan2 import Generator
-from physlit_aug.lighting import RelightParams, relit_lighting
+from physlit_aug.lighting import SEVERITY_SCALE_VERSION, RelightParams, relit_lighting
 from physlit_aug.physics.fitting import FIT_SMOOTHNESS
 from physlit_aug.physics.lights import Lighting
 from physlit_aug.physics.scene import SceneEstimate
@@ -60,7 +60,7 @@ class BankPhysics:
     direction trainer's ``physics`` section takes its defaults from these."""
 
     severity: int = 4
-    severity_scale: int = 2  # physlit_aug.lighting.severity.SEVERITY_SCALE_VERSION (tested)
+    severity_scale: int = SEVERITY_SCALE_VERSION
     shadows: bool = True
     roughness: float = 0.4
     f0: float = 0.04

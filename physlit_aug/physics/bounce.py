@@ -17,7 +17,6 @@ estimated scene 0.4 dB (``benchmarks/results/estimators_phase7.md``).
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -64,6 +63,14 @@ def _sums(x: Tensor, cell: int) -> Tensor:
     return F.avg_pool2d(x, cell, cell, ceil_mode=True, divisor_override=1)
 
 
+def _patch_means(x: Tensor, cell: int, weight: Tensor | None, pixels: Tensor) -> Tensor:
+    """Means of ``x`` over each ``cell x cell`` patch's surface pixels (``weight``: the surface
+    as 0/1, None: every pixel; ``pixels``: their count per patch)."""
+    if weight is None:
+        return _sums(x, cell) / pixels
+    return _sums(x * weight, cell) / pixels.clamp_min(1e-12)
+
+
 @dataclass(frozen=True)
 class PatchGeometry:
     """What a scene's bounce needs that no draw changes: its visible surfaces as patches on a
@@ -94,10 +101,8 @@ class PatchGeometry:
         weight = None if surface is None else surface.to(dtype)
         pixels = (_sums(torch.ones_like(points[:1, :1]), cell).expand(batch, 1, -1, -1)
                   if weight is None else _sums(weight, cell))
-        geometry = cls(points=points, normals=normals, albedo=albedo, area=pixels,
-                       weight=weight, pixels=pixels, cell=cell, form=None)
-        p = geometry.mean(points)
-        n = geometry.mean(normals)
+        p = _patch_means(points, cell, weight, pixels)
+        n = _patch_means(normals, cell, weight, pixels)
         n = n / length(n).clamp_min(1e-12)
         # A patch's area: its pixels' footprints, z^2 cos(alpha) / (fx fy cos_view) each (alpha
         # the ray's angle to the optical axis, cos_view the normal's to the ray), at its mean.
@@ -108,14 +113,12 @@ class PatchGeometry:
         p, n, a = p.flatten(2), n.flatten(2), area.flatten(2)[:, 0]
         count = p.shape[-1]
         form = form_factors(p, n, a) if batch * count * count <= FORM_FACTORS_KEPT else None
-        return dataclasses.replace(geometry, points=p, normals=n, albedo=geometry.mean(albedo),
-                                   area=a, form=form)
+        return cls(points=p, normals=n, albedo=_patch_means(albedo, cell, weight, pixels),
+                   area=a, weight=weight, pixels=pixels, cell=cell, form=form)
 
     def mean(self, x: Tensor) -> Tensor:
         """Means of a per-pixel map ``(B,C,H,W)`` over each patch's surface pixels."""
-        if self.weight is None:
-            return _sums(x, self.cell) / self.pixels
-        return _sums(x * self.weight, self.cell) / self.pixels.clamp_min(1e-12)
+        return _patch_means(x, self.cell, self.weight, self.pixels)
 
     def gather(self, lights: Lighting, visibility: Tensor | None = None) -> Tensor:
         """The first diffuse bounce of ``lights`` (their point and directional lights; the SH

@@ -170,9 +170,10 @@ def test_kept_models_score_new_test_sets_without_training(tmp_path: Path) -> Non
     again = rescore(results, tmp_path, {"same s1": clean, "same s2": clean}, data)
     for task, models in again["models"].items():
         for model in models:
-            assert model["scores"]["same mean"] == pytest.approx(model["scores"]["clean"])
+            for name in ("same s1", "same s2"):
+                assert model["scores"][name] == pytest.approx(model["scores"]["clean"])
         corr = again["correlation"][task]["all models"]
-        assert "same mean" in corr and "same mean drop" in corr
+        assert {"same s1", "same s1 drop", "same s2", "same s2 drop"} <= set(corr)
     with pytest.raises(FileNotFoundError, match="no kept model"):
         rescore(results, tmp_path / "elsewhere", {"same s1": clean}, data)
 

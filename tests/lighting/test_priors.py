@@ -522,10 +522,19 @@ def test_every_severity_scale_draws_its_own_table_and_transforms_carry_theirs() 
     torch.testing.assert_close(new.azimuth_deg, old.azimuth_deg)
     torch.testing.assert_close(new.lamp_intensity, old.lamp_intensity)
     transform = PhysicsRelight(severity=5, seed=2, severity_scale=1)
-    drawn = transform.make_params(scene)
-    bound = severity_level(5, scale=1).rotation_deg
-    assert float(drawn.azimuth_deg.abs().max()) <= bound
+    drawn = transform.make_params(scene, generator=torch.Generator().manual_seed(9))
+    expected = sample_relight_params(scene, 5, torch.Generator().manual_seed(9), scale=1)
+    torch.testing.assert_close(drawn.azimuth_deg, expected.azimuth_deg)
+    torch.testing.assert_close(drawn.mired_shift, expected.mired_shift)
+    assert float(drawn.azimuth_deg.abs().max()) <= severity_level(5, scale=1).rotation_deg
     assert "severity_scale=1" in repr(transform)
+    from physlit_aug.adapters.albumentations import PhysicsRelight as AlbumentationsRelight
+    from physlit_aug.adapters.kornia import PhysicsRelight as KorniaRelight
+    from physlit_aug.adapters.torchvision import PhysicsRelight as TorchvisionRelight
+
+    assert AlbumentationsRelight(severity_scale=1).config.severity_scale == 1
+    assert KorniaRelight(severity_scale=1).flags["severity_scale"] == 1
+    assert TorchvisionRelight(severity_scale=1).relight.severity_scale == 1
     with pytest.raises(ValueError, match="severity_scale must be one of"):
         severity_level(3, scale=7)
     with pytest.raises(Exception, match="severity_scale must be one of"):
